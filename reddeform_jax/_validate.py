@@ -1,0 +1,52 @@
+"""Checks at the Python boundary: clear errors for bad input, never inside a trace."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def is_traced(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+def check_points(x, name: str, *, allow_empty: bool = False) -> jax.Array:
+    """``x`` as a float array of shape `(N, 3)`; finite when concrete."""
+    if is_traced(x):
+        if x.ndim != 2 or x.shape[-1] != 3:
+            raise ValueError(f"{name} must have shape (N, 3), got {tuple(x.shape)}")
+        return x
+    try:
+        arr = np.asarray(x)
+    except Exception as e:  # ragged lists and the like
+        raise ValueError(f"{name} must be an (N, 3) array of numbers: {e}") from None
+    if arr.dtype == object or not (
+        np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)
+    ):
+        raise TypeError(f"{name} must be a numeric array, got dtype {arr.dtype}")
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {arr.shape}")
+    if not allow_empty and arr.shape[0] == 0:
+        raise ValueError(f"{name} is empty: at least one point is needed")
+    if not np.all(np.isfinite(arr)):
+        bad = int(np.sum(~np.all(np.isfinite(arr), axis=1)))
+        raise ValueError(f"{name} contains NaN or inf ({bad} of {arr.shape[0]} rows)")
+    dtype = arr.dtype if np.issubdtype(arr.dtype, np.floating) else jnp.zeros(()).dtype
+    return jnp.asarray(x, dtype=dtype)
+
+
+def check_positive_int(value, name: str, *, upper: int | None = None, what: str = "") -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an integer, got {value!r}")
+    if value <= 0:
+        raise ValueError(f"{name} must be positive, got {value}")
+    if upper is not None and value > upper:
+        raise ValueError(f"{name}={value} exceeds {what} ({upper})")
+    return int(value)
+
+
+def check_choice(value, name: str, choices) -> str:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, choices))}; got {value!r}")
+    return value

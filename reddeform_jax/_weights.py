@@ -1,0 +1,139 @@
+"""Weight families ``w_j(x)`` and the sparse top-K binding of points to nodes (DESIGN §2).
+
+Every family is written as a function of the per-node width ``sigma_j`` and of the point's
+offset from the node, so that it is differentiable in the points, the node positions and
+the widths. What ``sigma`` means depends on the family:
+
+| family       | w_j(x)                                   | ``sigma_j`` is                       |
+| ------------ | ---------------------------------------- | ------------------------------------ |
+| `gaussian`   | ``exp(-|x-g_j|^2 / 2 sigma_j^2)``         | the standard deviation               |
+| `wendland`   | ``(1-r)^4 (4r+1)``, ``r = |x-g_j|/sigma_j`` | the support radius ``h_j``        |
+| `embedded`   | ``(1 - |x-g_j|/d_max(x))^2`` (Sumner)    | unused by w; ``d_max(x)`` is the distance from x to its (K+1)-th nearest node |
+| `cells`      | ``1`` inside the box ``|x-g_j|_inf <= sigma_j``, else 0 | the half edge of the cubic cell |
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.spatial
+from jaxtyping import Array, Float, Int
+
+WEIGHT_FAMILIES = ("gaussian", "wendland", "embedded", "cells")
+
+
+def _safe_norm(d: Float[Array, "... 3"]) -> Float[Array, "..."]:
+    # Gradient of |d| is NaN at d = 0; evaluate sqrt only where it is positive.
+    d2 = jnp.sum(d * d, axis=-1)
+    pos = d2 > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, d2, 1.0)), 0.0)
+
+
+def gaussian(offset: Float[Array, "... 3"], sigma: Float[Array, "..."]):
+    """``exp(-|offset|^2 / 2 sigma^2)``."""
+    return jnp.exp(-jnp.sum(offset**2, axis=-1) / (2.0 * sigma**2))
+
+
+def wendland(offset: Float[Array, "... 3"], radius: Float[Array, "..."]):
+    """Wendland's C2 function ``(1-r)^4 (4r+1)`` for ``r = |offset| / radius < 1``, else 0."""
+    r = jnp.minimum(_safe_norm(offset) / radius, 1.0)
+    return (1.0 - r) ** 4 * (4.0 * r + 1.0)
+
+
+def embedded(offset: Float[Array, "... 3"], d_max: Float[Array, "..."]):
+    """Sumner et al.'s ``(1 - |offset| / d_max)^2``, clamped at 0 beyond ``d_max``."""
+    return jnp.maximum(1.0 - _safe_norm(offset) / d_max, 0.0) ** 2
+
+
+def cell_indicator(offset: Float[Array, "... 3"], half_size: Float[Array, "..."]):
+    """``1`` where ``max_i |offset_i| <= half_size`` (closed cube), else ``0``."""
+    inside = jnp.max(jnp.abs(offset), axis=-1) <= half_size
+    return inside.astype(offset.dtype)
+
+
+class Binding(eqx.Module):
+    """Points bound to their K supporting nodes, computed once per point set.
+
+    **Fields:**
+    - `indices`: `(N, K)` int, the nodes that support each point (nearest first).
+    - `weights`: `(N, K)` normalised weights ``phi_j(x) = w_j(x) / sum_k w_k(x)``; each row
+      sums to 1. Differentiable in the points and in the model's ``nodes`` and ``sigma``.
+    - `raw_sum`: `(N,)` the un-normalised ``sum_k w_k(x)`` (0 means "outside every support").
+    """
+
+    indices: Int[Array, "N K"]
+    weights: Float[Array, "N K"]
+    raw_sum: Float[Array, " N"]
+
+
+def raw_weights(weight, nodes, sigma, points, indices, d_max=None):
+    """Un-normalised ``w_j(x)`` for ``j`` in ``indices``: `(N, K)`."""
+    offset = points[:, None, :] - nodes[indices]
+    width = sigma[indices]
+    if weight == "gaussian":
+        return gaussian(offset, width)
+    if weight == "wendland":
+        return wendland(offset, width)
+    if weight == "embedded":
+        return embedded(offset, d_max[:, None])
+    if weight == "cells":
+        return cell_indicator(offset, width)
+    raise ValueError(f"unknown weight {weight!r}; choose one of {WEIGHT_FAMILIES}")
+
+
+def _is_concrete(*xs) -> bool:
+    return not any(isinstance(x, jax.core.Tracer) for x in xs)
+
+
+def nearest_nodes(nodes, points, k: int) -> Int[Array, "N k"]:
+    """Indices of the ``k`` nearest nodes of every point, nearest first.
+
+    A KD-tree when the inputs are concrete (outside jit, or closed-over constants);
+    inside a trace, an exact brute-force top-k in chunks of points, O(N n) time.
+    Indices are piecewise constant, so gradients never flow through them.
+    """
+    n = nodes.shape[0]
+    if k > n:
+        raise ValueError(f"asked for {k} nearest nodes but the model has only {n}")
+    if _is_concrete(nodes, points):
+        tree = scipy.spatial.cKDTree(np.asarray(nodes, dtype=np.float64))
+        _, idx = tree.query(np.asarray(points, dtype=np.float64), k=k)
+        return jnp.asarray(np.asarray(idx).reshape(len(points), k), dtype=jnp.int32)
+    nodes = jax.lax.stop_gradient(nodes)
+    points = jax.lax.stop_gradient(points)
+    chunk = max(1, min(points.shape[0], 2**22 // max(n, 1)))
+    num = -(-points.shape[0] // chunk)
+    padded = jnp.pad(points, ((0, num * chunk - points.shape[0]), (0, 0)))
+
+    def one(block):
+        d2 = jnp.sum((block[:, None, :] - nodes[None]) ** 2, axis=-1)
+        return jax.lax.top_k(-d2, k)[1]
+
+    idx = jax.lax.map(one, padded.reshape(num, chunk, 3))
+    return idx.reshape(-1, k)[: points.shape[0]].astype(jnp.int32)
+
+
+def bind(weight: str, nodes, sigma, points, k_support: int) -> Binding:
+    """Bind ``points`` `(N, 3)` to their ``k_support`` nearest nodes with normalised weights.
+
+    Cost O(N K) to evaluate (plus the neighbour search); the result is reused by every
+    deformation of the same points.
+    """
+    n = nodes.shape[0]
+    k = min(k_support, n)
+    if weight == "embedded":
+        # Sumner's d_max: distance to the (K+1)-th nearest node (falls back to the K-th,
+        # scaled, when the model has exactly K nodes).
+        idx_all = nearest_nodes(nodes, points, min(k + 1, n))
+        idx = idx_all[:, :k]
+        far = nodes[idx_all[:, -1]] - points
+        d_max = _safe_norm(far) * (1.0 if k < n else 1.5)
+        w = raw_weights(weight, nodes, sigma, points, idx, d_max)
+    else:
+        idx = nearest_nodes(nodes, points, k)
+        w = raw_weights(weight, nodes, sigma, points, idx)
+    total = jnp.sum(w, axis=-1)
+    safe = jnp.where(total > 0, total, 1.0)
+    return Binding(idx, w / safe[:, None], total)
