@@ -1,0 +1,110 @@
+"""The built-in demo: a bar bent by 90 degrees and twisted by 90 degrees.
+
+`bar_scene` builds everything the demo needs (mesh, reduced model, handles and their
+targets) and `prescribed_pose` poses the nodes. For now the node transforms are
+*prescribed* (sampled from the exact bend-and-twist map) rather than solved for; once
+`rd.solve` exists the demo swaps `prescribed_pose` for
+``rd.solve(scene.model, scene.sources, scene.targets).transforms`` and nothing else.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import trimesh
+
+from ._model import ReducedModel
+from ._rigid import RigidTransforms
+
+
+@dataclasses.dataclass(frozen=True)
+class BarScene:
+    """A bar along x with handles at both ends.
+
+    - `mesh`: the rest-pose bar.
+    - `model`: its reduced model.
+    - `handle_indices`: `(L,)` vertex indices: the left end (held fixed) then the right end.
+    - `targets`: `(L, 3)` where the handle vertices must go (the exact bend-and-twist map).
+    - `bend`, `twist`: total angles in radians.
+    """
+
+    mesh: trimesh.Trimesh
+    model: ReducedModel
+    handle_indices: np.ndarray
+    targets: np.ndarray
+    bend: float
+    twist: float
+
+    @property
+    def sources(self) -> np.ndarray:
+        """`(L, 3)` the handle vertices in the rest pose."""
+        return np.asarray(self.mesh.vertices)[self.handle_indices]
+
+
+def _rot_x(a):
+    c, s = np.cos(a), np.sin(a)
+    o, i = np.zeros_like(a), np.ones_like(a)
+    rows = [np.stack([i, o, o], -1), np.stack([o, c, -s], -1), np.stack([o, s, c], -1)]
+    return np.stack(rows, -2)
+
+
+def _rot_y(a):
+    c, s = np.cos(a), np.sin(a)
+    o, i = np.zeros_like(a), np.ones_like(a)
+    rows = [np.stack([c, o, s], -1), np.stack([o, i, o], -1), np.stack([-s, o, c], -1)]
+    return np.stack(rows, -2)
+
+
+def bend_twist(points, length: float, x0: float, bend: float, twist: float):
+    """The exact map of a bar along x starting at ``x0``: twist by ``twist * s`` about the
+    axis, then bend the axis upwards into a circular arc (in the x-z plane) turning by
+    ``bend * s``,
+    where ``s`` in [0, 1] is the fraction of the length. Returns the mapped points `(N, 3)`
+    and the local rotations `(N, 3, 3)`; ``s = 0`` is the identity."""
+    p = np.asarray(points, dtype=np.float64)
+    s = np.clip((p[:, 0] - x0) / length, 0.0, 1.0)
+    theta, phi = bend * s, twist * s
+    rot = _rot_y(-theta) @ _rot_x(phi)  # R_y(-theta) turns +x towards +z
+    if abs(bend) > 1e-12:
+        rho = length / bend
+        axis = np.stack([x0 + rho * np.sin(theta), 0 * s, rho * (1 - np.cos(theta))], -1)
+    else:
+        axis = np.stack([p[:, 0], 0 * s, 0 * s], -1)
+    offset = p * np.array([0.0, 1.0, 1.0])
+    # Points beyond the ends (none on the bar itself) continue rigidly with the end.
+    along = (p[:, 0] - x0) - s * length
+    mapped = axis + np.einsum("nij,nj->ni", rot, offset + along[:, None] * np.array([1, 0, 0]))
+    return mapped, rot
+
+
+def bar_scene(
+    *,
+    length: float = 4.0,
+    width: float = 0.6,
+    edge: float = 0.1,
+    num_nodes: int = 60,
+    bend: float = np.pi / 2,
+    twist: float = np.pi / 2,
+    end_fraction: float = 0.04,
+) -> BarScene:
+    """The demo's bar (a subdivided box from `trimesh.creation`), its model and handles."""
+    mesh = trimesh.creation.box(extents=(length, width, width)).subdivide_to_size(edge)
+    v = np.asarray(mesh.vertices)
+    x0 = float(v[:, 0].min())
+    left = np.flatnonzero(v[:, 0] <= x0 + end_fraction * length)
+    right = np.flatnonzero(v[:, 0] >= x0 + (1 - end_fraction) * length)
+    handles = np.concatenate([left, right])
+    targets, _ = bend_twist(v[handles], length, x0, bend, twist)
+    model = ReducedModel.from_points(v, num_nodes=num_nodes, k_support=6, k_neighbors=8)
+    return BarScene(mesh, model, handles, targets, float(bend), float(twist))
+
+
+def prescribed_pose(scene: BarScene) -> RigidTransforms:
+    """Node transforms sampled from the exact bend-and-twist map: node ``j`` rotates by the
+    map's local rotation at ``g_j`` and moves its centre to the map's image of ``g_j``."""
+    nodes = np.asarray(scene.model.nodes, dtype=np.float64)
+    v = np.asarray(scene.mesh.vertices)
+    length = float(np.ptp(v[:, 0]))
+    moved, rot = bend_twist(nodes, length, float(v[:, 0].min()), scene.bend, scene.twist)
+    return RigidTransforms.from_matrices(rot, moved - nodes)
