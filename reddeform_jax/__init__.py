@@ -2,13 +2,26 @@
 Botsch et al. 2007)."""
 
 from ._deform import deform as deform
-from ._model import DisconnectedGraphWarning as DisconnectedGraphWarning
-from ._model import ReducedModel as ReducedModel
-from ._moments import PairMoments as PairMoments
-from ._moments import pair_residuals as pair_residuals
-from ._rigid import RigidTransforms as RigidTransforms
-from ._rigid import project_twist as project_twist
-from ._weights import WEIGHT_FAMILIES as WEIGHT_FAMILIES
-from ._weights import Binding as Binding
+from ._energy import (
+    energy as energy,
+    energy_moments as energy_moments,
+    energy_residuals as energy_residuals,
+    overlap_neighbors as overlap_neighbors,
+    support_table as support_table,
+)
+from ._model import (
+    DisconnectedGraphWarning as DisconnectedGraphWarning,
+    ReducedModel as ReducedModel,
+)
+from ._moments import PairMoments as PairMoments, pair_residuals as pair_residuals
+from ._quadrature import (
+    AbstractQuadrature as AbstractQuadrature,
+    BoxRule as BoxRule,
+    GaussHermite as GaussHermite,
+    MonteCarlo as MonteCarlo,
+    PointSet as PointSet,
+)
+from ._rigid import RigidTransforms as RigidTransforms, project_twist as project_twist
+from ._weights import WEIGHT_FAMILIES as WEIGHT_FAMILIES, Binding as Binding
 
 __version__ = "0.1.0"

@@ -12,9 +12,11 @@ moments are computed (closed form or quadrature): see `reddeform_jax._energy`.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import equinox as eqx
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from ._rigid import RigidTransforms
 
@@ -57,3 +59,86 @@ def pair_residuals(
     first = at(j) - at(k)
     second = jnp.einsum("tab,tbc->tac", r[j] - r[k], moments.chol).reshape(-1, 9)
     return jnp.sqrt(moments.mass)[:, None] * jnp.concatenate([first, second], axis=1)
+
+
+# --- Construction helpers: densities described by (mass, mean, covariance) --------------------
+
+
+class Density(NamedTuple):
+    """Moments of one density per term, before any pair weight is folded in.
+
+    `mass` `(T,)`, `mean` `(T, 3)`, `cov` `(T, 3, 3)` and `chol` `(T, 3, 3)` with
+    ``chol chol^T = cov`` (exact where a closed form gives it, else `safe_cholesky`).
+    """
+
+    mass: Float[Array, " T"]
+    mean: Float[Array, "T 3"]
+    cov: Float[Array, "T 3 3"]
+    chol: Float[Array, "T 3 3"]
+
+
+def isotropic_density(mass, mean, std) -> Density:
+    """A density with covariance ``std^2 I``: the factor is ``std I`` exactly."""
+    eye = jnp.eye(3, dtype=mean.dtype)
+    return Density(mass, mean, (std**2)[:, None, None] * eye, std[:, None, None] * eye)
+
+
+def safe_cholesky(cov: Float[Array, "T 3 3"]) -> Float[Array, "T 3 3"]:
+    """A factor ``L`` of ``cov`` that stays finite (values and gradients) when ``cov`` is
+    singular (planar or single-point samples) or zero (point masses).
+
+    Factors ``cov + eps tr(cov)/3 I`` with ``eps = 1e-13`` (float64) or ``1e-6`` (float32):
+    the energy's rotational part changes by that relative amount at most. Where
+    ``tr(cov) = 0`` the factor is exactly zero; the `where` substitutes the identity before
+    factoring so that the unused branch has no NaN gradient either.
+    """
+    eps = 1e-13 if cov.dtype == jnp.float64 else 1e-6
+    eye = jnp.eye(3, dtype=cov.dtype)
+    scale = jnp.trace(cov, axis1=-2, axis2=-1) / 3.0
+    ok = scale > 0
+    safe = jnp.where(ok[:, None, None], cov + (eps * scale)[:, None, None] * eye, eye)
+    return jnp.where(ok[:, None, None], jnp.linalg.cholesky(safe), 0.0)
+
+
+def _safe_divide(num, den):
+    ok = den > 0
+    return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+
+def moments_from_samples(points: Float[Array, "T S 3"], weights: Float[Array, "T S"]) -> Density:
+    """Moments of the empirical densities ``sum_i weights[t, i] delta(x - points[t, i])``.
+
+    Two passes (mean, then centred covariance) for accuracy. The identity of
+    `pair_residuals` holds exactly for any such measure, so quadrature goes through here.
+    A term of zero mass gets mean 0 and a zero factor (its residual is zero).
+    """
+    mass = jnp.sum(weights, axis=1)
+    mean = _safe_divide(jnp.einsum("ts,tsa->ta", weights, points), mass[:, None])
+    d = points - mean[:, None, :]
+    cov = _safe_divide(jnp.einsum("ts,tsa,tsb->tab", weights, d, d), mass[:, None, None])
+    return Density(mass, mean, cov, safe_cholesky(cov))
+
+
+def combine_densities(parts: Density, mask: Bool[Array, "T B"]) -> Density:
+    """The sum of ``B`` densities per term (``parts`` fields `(T, B, ...)`), those with
+    ``mask`` false left out: masses add, means average, covariances combine by the
+    parallel-axis rule ``Sigma = sum m_b (Sigma_b + (mu_b - mu)(mu_b - mu)^T) / m``."""
+    m = jnp.where(mask, parts.mass, 0.0)
+    mass = jnp.sum(m, axis=1)
+    mean = _safe_divide(jnp.einsum("tb,tba->ta", m, parts.mean), mass[:, None])
+    d = parts.mean - mean[:, None, :]
+    second = parts.cov + d[..., :, None] * d[..., None, :]
+    cov = _safe_divide(jnp.einsum("tb,tbxy->txy", m, second), mass[:, None, None])
+    return Density(mass, mean, cov, safe_cholesky(cov))
+
+
+def make_pair_moments(j, k, mass, density: Density) -> PairMoments:
+    """`PairMoments` for terms ``(j, k)`` with total masses ``mass`` (pair weight folded in)
+    and the mean and factor of ``density``."""
+    return PairMoments(
+        jnp.asarray(j, dtype=jnp.int32),
+        jnp.asarray(k, dtype=jnp.int32),
+        mass,
+        density.mean,
+        density.chol,
+    )
