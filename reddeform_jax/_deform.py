@@ -10,9 +10,9 @@ from ._rigid import RigidTransforms
 from ._weights import Binding
 
 
-def blend(model: ReducedModel, transforms: RigidTransforms, points, binding: Binding):
-    """``D(x)`` for ``points`` `(N, 3)` already bound to their nodes: O(N K)."""
-    m, b = transforms.affine(model.nodes)
+def blend(nodes, transforms: RigidTransforms, points, binding: Binding):
+    """``D(x)`` for ``points`` `(N, 3)` already bound to the ``nodes`` `(n, 3)`: O(N K)."""
+    m, b = transforms.affine(nodes)
     idx, phi = binding.indices, binding.weights
     # sum_k phi_k (M_k x + b_k) = (sum_k phi_k M_k) x + sum_k phi_k b_k
     m_blend = jnp.einsum("nk,nkij->nij", phi, m[idx])
@@ -41,4 +41,4 @@ def deform(
         )
     if binding is None:
         binding = model.bind(points)
-    return blend(model, transforms, points, binding)
+    return blend(model.nodes, transforms, points, binding)

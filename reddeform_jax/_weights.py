@@ -115,25 +115,30 @@ def nearest_nodes(nodes, points, k: int) -> Int[Array, "N k"]:
     return idx.reshape(-1, k)[: points.shape[0]].astype(jnp.int32)
 
 
-def bind(weight: str, nodes, sigma, points, k_support: int) -> Binding:
+def support_size(weight: str, k_support: int, num_nodes: int) -> int:
+    """How many nearest nodes `bind` looks up per point (one more for Sumner's ``d_max``)."""
+    k = min(k_support, num_nodes)
+    return min(k + 1, num_nodes) if weight == "embedded" else k
+
+
+def bind(weight: str, nodes, sigma, points, k_support: int, indices=None) -> Binding:
     """Bind ``points`` `(N, 3)` to their ``k_support`` nearest nodes with normalised weights.
 
-    Cost O(N K) to evaluate (plus the neighbour search); the result is reused by every
-    deformation of the same points.
+    Cost O(N K) to evaluate (plus the neighbour search, skipped when ``indices`` `(N, k)`
+    from `nearest_nodes` with ``k = support_size(...)`` are given); the result is reused by
+    every deformation of the same points.
     """
     n = nodes.shape[0]
     k = min(k_support, n)
+    if indices is None:
+        indices = nearest_nodes(nodes, points, support_size(weight, k_support, n))
+    idx, d_max = indices, None
     if weight == "embedded":
         # Sumner's d_max: distance to the (K+1)-th nearest node (falls back to the K-th,
         # scaled, when the model has exactly K nodes).
-        idx_all = nearest_nodes(nodes, points, min(k + 1, n))
-        idx = idx_all[:, :k]
-        far = nodes[idx_all[:, -1]] - points
-        d_max = _safe_norm(far) * (1.0 if k < n else 1.5)
-        w = raw_weights(weight, nodes, sigma, points, idx, d_max)
-    else:
-        idx = nearest_nodes(nodes, points, k)
-        w = raw_weights(weight, nodes, sigma, points, idx)
+        idx = indices[:, :k]
+        d_max = _safe_norm(nodes[indices[:, -1]] - points) * (1.0 if k < n else 1.5)
+    w = raw_weights(weight, nodes, sigma, points, idx, d_max)
     total = jnp.sum(w, axis=-1)
     safe = jnp.where(total > 0, total, 1.0)
     return Binding(idx, w / safe[:, None], total)

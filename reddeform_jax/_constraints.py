@@ -1,0 +1,87 @@
+"""The handle constraint term (paper eq. 8) and its hand-derived derivatives (DESIGN §4).
+
+``E_con = lambda sum_l |D(u_l) - u'_l|^2`` with residual ``sqrt(lambda) (D(u_l) - u'_l)``,
+three numbers per handle point, touching only the K nodes that support ``u_l``.
+
+Derivatives are written for a *left* increment of every node's transform, in two
+parametrisations of the linearised motion ``A_j`` applied after ``T_j``:
+
+- node-centred (what the solvers use): ``A_j(y) = y + v_j + omega_j x (y - p_j)`` with
+  ``p_j = T_j(g_j)``; then ``dD(u)/d(v_j, omega_j) = phi_j(u) [ I | -[T_j(u) - p_j]x ]``;
+- the paper's world-origin form (§5): ``A_j(y) = y + cbar_j + c_j x y``; then
+  ``dD(u)/d(cbar_j, c_j) = phi_j(u) [ I | -[T_j(u)]x ]``.
+
+At the identity pose the gradients of ``|u' - D(u)|^2`` reduce to the paper's §6
+expressions ``-2 w_j (u' - D(u))`` and ``-2 w_j u x (u' - D(u))``.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from ._deform import blend
+from ._rigid import RigidTransforms, skew
+from ._weights import Binding
+
+
+class Handles(eqx.Module):
+    """Handle points bound to the model.
+
+    **Fields:** `sources` `(L, 3)` rest positions ``u_l``; `targets` `(L, 3)` goals
+    ``u'_l``; `binding` their sparse weights (`(L, K)` indices and ``phi``);
+    `weight` the scalar ``lambda`` of eq. 8.
+    """
+
+    sources: Float[Array, "L 3"]
+    targets: Float[Array, "L 3"]
+    binding: Binding
+    weight: Float[Array, ""]
+
+    @property
+    def indices(self) -> Int[Array, "L K"]:
+        return self.binding.indices
+
+
+def constraint_residuals(handles: Handles, nodes, transforms: RigidTransforms):
+    """``sqrt(lambda) (D(u_l) - u'_l)``: `(L, 3)`."""
+    d = blend(nodes, transforms, handles.sources, handles.binding)
+    return jnp.sqrt(handles.weight) * (d - handles.targets)
+
+
+def constraint_jacobian_blocks(
+    handles: Handles, nodes, transforms: RigidTransforms, *, frame: str = "node"
+) -> Float[Array, "L K 3 6"]:
+    """Blocks ``d r_l / d(increment of node indices[l, k])`` of the residuals.
+
+    ``frame="node"``: increments ``(v, omega)`` about the current node centre ``p_j``;
+    ``frame="world"``: the paper's ``(cbar, c)`` about the world origin.
+    """
+    idx, phi = handles.binding.indices, handles.binding.weights
+    centre = (nodes + transforms.translation)[idx]  # p_j = T_j(g_j)
+    rel = handles.sources[:, None, :] - nodes[idx]
+    moved = jnp.einsum("lkab,lkb->lka", transforms.rotation_matrix[idx], rel) + centre
+    if frame == "node":
+        arm = moved - centre
+    elif frame == "world":
+        arm = moved
+    else:
+        raise ValueError(f"frame must be 'node' or 'world', got {frame!r}")
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=phi.dtype), arm.shape[:-1] + (3, 3))
+    block = jnp.concatenate([eye, -skew(arm)], axis=-1)
+    return jnp.sqrt(handles.weight) * phi[..., None, None] * block
+
+
+def paper_identity_gradients(handles: Handles):
+    """The paper's §6 gradients of ``sum_l |u'_l - D(u_l)|^2`` at the identity pose, per
+    node: ``(d/d cbar_j, d/d c_j)`` `(n_used, 3)` each, as `(L, K, 3)` contributions.
+
+    ``d/d cbar_j = -2 w_j (u' - D(u))`` and ``d/d c_j = -2 w_j u x (u' - D(u))`` with
+    ``D(u) = u`` at the identity.
+    """
+    phi = handles.binding.weights[..., None]
+    miss = (handles.targets - handles.sources)[:, None, :]
+    d_cbar = -2.0 * phi * miss
+    d_c = -2.0 * phi * jnp.cross(handles.sources[:, None, :], miss)
+    return d_cbar, d_c

@@ -1,0 +1,133 @@
+"""Linear algebra for the normal equations: block-Jacobi PCG and a dense Cholesky path.
+
+All systems here are symmetric positive (semi-)definite in the per-node 6-vectors
+`(n, 6)`. The iterative path never forms a matrix: it needs only a matrix-vector product
+and the 6x6 diagonal blocks; the direct path assembles ``(6n, 6n)`` and is meant for small
+``n`` where one factorisation beats many CG iterations.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+from jaxtyping import Array, Bool, Float, Int
+
+
+class CGResult(eqx.Module):
+    value: Float[Array, "n 6"]
+    num_steps: Int[Array, ""]
+    converged: Bool[Array, ""]
+
+
+def block_jacobi(diag_blocks: Float[Array, "n 6 6"], shift=0.0):
+    """``x -> (D + shift I)^-1 x`` for 6x6 diagonal blocks ``D`` (Cholesky per block).
+
+    A tiny relative jitter keeps blocks of unconstrained, isolated nodes invertible.
+    """
+    eye = jnp.eye(6, dtype=diag_blocks.dtype)
+    scale = jnp.trace(diag_blocks, axis1=-2, axis2=-1)[:, None, None] / 6.0
+    tiny = jnp.finfo(diag_blocks.dtype).eps * 1e3
+    blocks = diag_blocks + (shift + tiny * scale + jnp.finfo(diag_blocks.dtype).tiny) * eye
+    factor = jnp.linalg.cholesky(blocks)
+
+    def apply(x):
+        y = jax.scipy.linalg.solve_triangular(factor, x[..., None], lower=True)
+        return jax.scipy.linalg.solve_triangular(jnp.swapaxes(factor, -1, -2), y, lower=False)[
+            ..., 0
+        ]
+
+    return apply
+
+
+def pcg(
+    matvec: Callable,
+    b: Float[Array, "n 6"],
+    precondition: Callable,
+    x0: Float[Array, "n 6"] | None = None,
+    *,
+    rtol: float | Array = 1e-6,
+    max_steps: int = 500,
+) -> CGResult:
+    """Preconditioned conjugate gradients for ``A x = b``, stopping at
+    ``|b - A x| <= rtol |b|`` (Euclidean norms) or after ``max_steps``.
+
+    A `lax.while_loop`: jit-, vmap- and GPU-friendly; reverse-mode differentiation through
+    it is not intended (the implicit gradient solves its own system). Running out of steps
+    is reported in `converged`, never raised: the caller decides.
+    """
+    x = jnp.zeros_like(b) if x0 is None else x0
+    r = b - matvec(x)
+    z = precondition(r)
+    bnorm2 = jnp.sum(b * b)
+    tol2 = (rtol**2) * bnorm2
+
+    def cond(state):
+        _, r, _, _, _, step = state
+        return (jnp.sum(r * r) > tol2) & (step < max_steps)
+
+    def body(state):
+        x, r, z, p, rz, step = state
+        ap = matvec(p)
+        pap = jnp.sum(p * ap)
+        alpha = jnp.where(pap > 0, rz / jnp.where(pap > 0, pap, 1.0), 0.0)
+        x = x + alpha * p
+        r = r - alpha * ap
+        z = precondition(r)
+        rz_new = jnp.sum(r * z)
+        beta = jnp.where(rz > 0, rz_new / jnp.where(rz > 0, rz, 1.0), 0.0)
+        return x, r, z, z + beta * p, rz_new, step + 1
+
+    rz = jnp.sum(r * z)
+    x, r, _, _, _, steps = jax.lax.while_loop(cond, body, (x, r, z, z, rz, jnp.array(0)))
+    return CGResult(x, steps, jnp.sum(r * r) <= tol2)
+
+
+def cholesky_solve(matrix: Float[Array, "m m"], b: Float[Array, "n 6"]) -> CGResult:
+    """Dense direct solve through lineax's Cholesky (``matrix`` symmetric positive definite)."""
+    op = lx.MatrixLinearOperator(matrix, lx.positive_semidefinite_tag)
+    sol = lx.linear_solve(op, b.reshape(-1), lx.Cholesky(), throw=False)
+    ok = (sol.result == lx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
+    return CGResult(sol.value.reshape(b.shape), jnp.array(1), ok)
+
+
+class LinearSolverConfig(eqx.Module):
+    """How the normal equations are solved (static configuration).
+
+    - `method`: `"cg"` (block-Jacobi PCG, matrix-free), `"cholesky"` (dense, assembled) or
+      `"auto"` (Cholesky up to `dense_max_nodes` nodes, PCG above).
+    - `cg_rtol`, `cg_max_steps`: PCG stopping rule ``|r| <= cg_rtol |b|``. The outer
+      solvers tighten `cg_rtol` as the gradient shrinks (an inexact-Newton schedule).
+    """
+
+    method: str = eqx.field(static=True, default="auto")
+    cg_rtol: float = eqx.field(static=True, default=1e-3)
+    cg_max_steps: int = eqx.field(static=True, default=300)
+    dense_max_nodes: int = eqx.field(static=True, default=64)
+
+    def use_dense(self, num_nodes: int) -> bool:
+        if self.method == "auto":
+            return num_nodes <= self.dense_max_nodes
+        return self.method == "cholesky"
+
+
+def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=None):
+    """Solve ``(J^T J + damping I) x = rhs`` for the block Jacobian ``jac``: `(n, 6)`."""
+    n = jac.num_nodes
+    if config.use_dense(n):
+        h = jac.dense_normal()
+        h = h + damping * jnp.eye(6 * n, dtype=h.dtype)
+        return cholesky_solve(h, rhs)
+    precondition = block_jacobi(jac.block_diagonal(), shift=damping)
+    matvec = lambda x: jac.normal_mv(x) + damping * x
+    return pcg(
+        matvec,
+        rhs,
+        precondition,
+        x0,
+        rtol=config.cg_rtol if rtol is None else rtol,
+        max_steps=config.cg_max_steps,
+    )

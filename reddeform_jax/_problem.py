@@ -1,0 +1,84 @@
+"""The least-squares problem every solver works on: energy terms plus handle terms.
+
+Solvers see the problem in *normalised* coordinates (``x -> (x - c) / s`` with ``c`` the
+node centroid and ``s`` the node bounding-box diagonal), so that their tolerances mean the
+same thing at every scale. Every term is quadratic in lengths, so the objective is divided
+by ``s^2`` and the minimiser is unchanged; rotations are unchanged and translations scale
+by ``1 / s``.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jaxlie
+from jaxtyping import Array, Float
+
+from ._constraints import Handles, constraint_residuals
+from ._jacobian import BlockJacobian
+from ._moments import PairMoments, pair_residuals
+from ._rigid import RigidTransforms, quat_wxyz_multiply, so3_left_jacobian_inverse
+
+
+class Problem(eqx.Module):
+    """Pair moments and handles in normalised coordinates, with the normalisation."""
+
+    moments: PairMoments
+    handles: Handles
+    nodes: Float[Array, "n 3"]
+    centre: Float[Array, 3]
+    scale: Float[Array, ""]
+
+    @classmethod
+    def build(cls, nodes, moments: PairMoments, handles: Handles) -> Problem:
+        # The normalisation does not change the minimiser, so it carries no gradient.
+        centre = jax.lax.stop_gradient(jnp.mean(nodes, axis=0))
+        extent = jax.lax.stop_gradient(jnp.max(nodes, axis=0) - jnp.min(nodes, axis=0))
+        scale = jnp.maximum(jnp.linalg.norm(extent), jnp.finfo(nodes.dtype).tiny)
+        to = lambda x: (x - centre) / scale
+        moments = eqx.tree_at(
+            lambda m: (m.mean, m.chol), moments, (to(moments.mean), moments.chol / scale)
+        )
+        handles = eqx.tree_at(
+            lambda h: (h.sources, h.targets), handles, (to(handles.sources), to(handles.targets))
+        )
+        return cls(moments, handles, to(nodes), centre, scale)
+
+    def to_local(self, t: RigidTransforms) -> RigidTransforms:
+        return RigidTransforms(t.quat_wxyz, t.translation / self.scale)
+
+    def to_world(self, t: RigidTransforms) -> RigidTransforms:
+        return RigidTransforms(t.quat_wxyz, t.translation * self.scale)
+
+    def residuals(self, t: RigidTransforms):
+        """``(pair residuals (T, 12), handle residuals (L, 3))`` in normalised units."""
+        return (
+            pair_residuals(self.moments, self.nodes, t),
+            constraint_residuals(self.handles, self.nodes, t),
+        )
+
+    def jacobian(self, t: RigidTransforms) -> BlockJacobian:
+        return BlockJacobian.build(self.moments, self.handles, self.nodes, t)
+
+
+def sum_squares(res) -> Float[Array, ""]:
+    return sum(jnp.sum(r**2) for r in jax.tree_util.tree_leaves(res))
+
+
+# A flat chart of the rigid transforms about a base pose, for solvers that add steps to
+# `y` (optimistix, jaxopt): per node y = (v, phi), with
+#   R(y) = exp(phi) R_base,   t(y) = t_base + v.
+# A chart increment dy and a node-centred left increment (v, omega) are related by
+# v = dv, omega = J_l(phi) dphi, with J_l the left Jacobian of SO(3)'s exponential.
+
+
+def chart(base: RigidTransforms, y: Float[Array, "n 6"]) -> RigidTransforms:
+    q = quat_wxyz_multiply(jaxlie.SO3.exp(y[:, 3:]).wxyz, base.quat_wxyz)
+    return RigidTransforms(q, base.translation + y[:, :3])
+
+
+def tangent_to_chart(y: Float[Array, "n 6"], increment: Float[Array, "n 6"]):
+    """The chart step ``dy`` equivalent (to first order) to a left increment at ``chart(y)``."""
+    dphi = jnp.einsum("nab,nb->na", so3_left_jacobian_inverse(y[:, 3:]), increment[:, 3:])
+    return jnp.concatenate([increment[:, :3], dphi], axis=1)

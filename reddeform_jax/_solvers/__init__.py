@@ -1,0 +1,1 @@
+"""One module per solver; each maps (problem, initial pose, options) to a raw result."""

@@ -1,0 +1,44 @@
+"""jaxopt's Levenberg–Marquardt as a second backend (jaxopt is unmaintained upstream, so it
+is confined to this module and imported only when this solver is asked for).
+
+jaxopt works on a flat vector, so the chart ``y`` (`reddeform_jax._problem.chart`) is
+flattened; its normal equations are solved matrix-free by its own CG (``J^T J v`` through
+``jvp``/``vjp``, no materialised Jacobian), without our structured preconditioner.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .._problem import Problem, chart
+from .._rigid import RigidTransforms
+from ._common import RawResult, SolverOptions
+
+
+def jaxopt_lm(problem: Problem, init: RigidTransforms, options: SolverOptions) -> RawResult:
+    try:
+        import jaxopt
+    except ImportError as e:  # pragma: no cover - jaxopt is a declared dependency
+        raise ImportError("solver='jaxopt_lm' needs the jaxopt package") from e
+    n = init.translation.shape[0]
+
+    def residual(flat):
+        res = problem.residuals(chart(init, flat.reshape(n, 6)))
+        return jnp.concatenate([r.reshape(-1) for r in jax.tree_util.tree_leaves(res)])
+
+    lm = jaxopt.LevenbergMarquardt(
+        residual_fun=residual,
+        maxiter=options.max_steps,
+        tol=options.rtol,
+        xtol=options.xtol,
+        gtol=options.rtol,
+        stop_criterion="madsen-nielsen",
+        implicit_diff=False,
+        jit=True,
+    )
+    y0 = jnp.zeros(6 * n, init.translation.dtype)
+    out = lm.run(y0)
+    steps = out.state.iter_num
+    converged = steps < options.max_steps
+    return RawResult(chart(init, out.params.reshape(n, 6)), converged, steps)

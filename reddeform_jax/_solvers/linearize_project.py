@@ -1,0 +1,61 @@
+"""The paper's solver (§5): linearise, solve the exact quadratic, project to rigid.
+
+Each iteration linearises every ``T_j`` by a left increment ``(v_j, omega_j)``, which makes
+the whole objective exactly quadratic (DESIGN §4); solves its normal equations (with
+Levenberg–Marquardt damping when a step would raise the objective); and projects
+``A_j`` back to a rigid motion with Horn's quaternion (`RigidTransforms.retract_twist`).
+A step is kept only if it does not increase the objective, so the objective never rises.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .._linalg import solve_normal
+from .._problem import Problem, sum_squares
+from .._rigid import RigidTransforms
+from ._common import RawResult, SolverOptions, report_progress
+
+
+def linearize_project(problem: Problem, init: RigidTransforms, options: SolverOptions):
+    res0 = problem.residuals(init)
+    f0 = sum_squares(res0)
+    g0 = jnp.linalg.norm(problem.jacobian(init).rmv(res0))
+    dtype = f0.dtype
+
+    def cond(state):
+        *_, step, done = state
+        return (~done) & (step < options.max_steps)
+
+    def body(state):
+        t, res, f, lam, warm, step, _ = state
+        jac = problem.jacobian(t)
+        g = jac.rmv(res)
+        gnorm = jnp.linalg.norm(g)
+        # Inexact Newton: solve more accurately as the gradient shrinks.
+        eta = jnp.clip(
+            gnorm / jnp.maximum(g0, jnp.finfo(dtype).tiny), 1e-10, options.linear.cg_rtol
+        )
+        sol = solve_normal(jac, -g, lam, options.linear, x0=warm, rtol=eta)
+        t_new = t.retract_twist(sol.value)
+        res_new = problem.residuals(t_new)
+        f_new = sum_squares(res_new)
+        accept = jnp.isfinite(f_new) & (f_new <= f)
+        diag = jnp.mean(jnp.trace(jac.block_diagonal(), axis1=-2, axis2=-1)) / 6.0
+        lam_new = jnp.where(accept, lam * 0.1, jnp.maximum(lam * 10.0, 1e-6 * diag))
+        small = (jnp.max(jnp.abs(sol.value)) <= options.xtol) | (f - f_new <= options.rtol * f)
+        done = (accept & small) | (gnorm <= jnp.finfo(dtype).eps * (1.0 + g0))
+        keep = lambda new, old: jax.tree_util.tree_map(
+            lambda a, b: jnp.where(accept, a, b), new, old
+        )
+        t, res, f = keep((t_new, res_new, f_new), (t, res, f))
+        report_progress(options, problem, step + 1, f, res)
+        warm = jnp.where(accept, jnp.zeros_like(sol.value), sol.value)
+        return t, res, f, lam_new, warm, step + 1, done
+
+    lam0 = jnp.asarray(options.damping, dtype)
+    warm0 = jnp.zeros(init.translation.shape[:-1] + (6,), dtype)
+    state = (init, res0, f0, lam0, warm0, jnp.array(0), jnp.array(False))
+    t, _, _, _, _, steps, done = jax.lax.while_loop(cond, body, state)
+    return RawResult(t, done, steps)

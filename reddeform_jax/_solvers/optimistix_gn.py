@@ -1,0 +1,126 @@
+"""Gauss–Newton and Levenberg–Marquardt through optimistix, with structured linear algebra.
+
+optimistix drives the iteration (`optx.least_squares`, its trust region, its termination)
+on a flat chart ``y`` of the rigid transforms (`reddeform_jax._problem.chart`). What it
+would normally do with a generic Jacobian operator — QR of a materialised matrix — is
+replaced by a *descent* that knows the structure: at the current ``y`` it builds the
+block-sparse Jacobian from hand-derived blocks, solves the normal equations with block-
+Jacobi PCG (or dense Cholesky for small n), and maps the node-centred increment back to a
+chart step. This is where optimistix lets a solver choose its linear algebra; a lineax
+solver would receive only a matrix-free operator and no preconditioner (lineax #236).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax.numpy as jnp
+import optimistix as optx
+from jaxtyping import Array, Float
+
+from .._jacobian import BlockJacobian
+from .._linalg import solve_normal
+from .._problem import Problem, chart, sum_squares, tangent_to_chart
+from .._rigid import RigidTransforms
+from ._common import RawResult, SolverOptions, report_progress
+
+
+class _State(eqx.Module):
+    y: Float[Array, "n 6"]
+    grad0: Float[Array, ""]
+    jac: BlockJacobian
+    grad: Float[Array, "n 6"]
+    newton: Float[Array, "n 6"]
+    result: optx.RESULTS
+
+
+class StructuredNewtonDescent(optx.AbstractDescent):
+    """Newton step (``damped=False``) or damped Newton step ``(J^T J + I / step_size)``
+    (``damped=True``, for a trust region) from the problem's block Jacobian."""
+
+    problem: Problem
+    base: RigidTransforms
+    options: SolverOptions
+    damped: bool = eqx.field(static=True)
+
+    def _linearise(self, y, residual):
+        t = chart(self.base, y)
+        jac = self.problem.jacobian(t)
+        return jac, jac.rmv(residual)
+
+    def init(self, y, f_info_struct):
+        del f_info_struct
+        zero = jnp.zeros_like(y)
+        jac, grad = self._linearise(y, self.problem.residuals(chart(self.base, y)))
+        return _State(y, jnp.linalg.norm(grad), jac, zero, zero, optx.RESULTS.successful)
+
+    def _cg_rtol(self, state, grad):
+        # Inexact Newton: solve more accurately as the gradient shrinks.
+        rel = jnp.linalg.norm(grad) / jnp.maximum(state.grad0, jnp.finfo(grad.dtype).tiny)
+        return jnp.clip(rel, 1e-10, self.options.linear.cg_rtol)
+
+    def query(self, y, f_info, state):
+        jac, grad = self._linearise(y, f_info.residual)
+        report_progress(
+            self.options, self.problem, 0, sum_squares(f_info.residual), f_info.residual
+        )
+        newton = state.newton
+        if not self.damped:  # an inexact Newton step is still a descent step: no failure
+            rtol = self._cg_rtol(state, grad)
+            newton = solve_normal(jac, -grad, 0.0, self.options.linear, rtol=rtol).value
+        return _State(y, state.grad0, jac, grad, newton, optx.RESULTS.successful)
+
+    def step(self, step_size, state):
+        if self.damped:
+            lam = jnp.where(step_size > 0, 1.0 / jnp.where(step_size > 0, step_size, 1.0), jnp.inf)
+            lam = jnp.minimum(lam, jnp.finfo(state.grad.dtype).max / 1e8)
+            rtol = self._cg_rtol(state, state.grad)
+            increment = solve_normal(
+                state.jac, -state.grad, lam, self.options.linear, rtol=rtol
+            ).value
+        else:
+            increment = step_size * state.newton
+        return tangent_to_chart(state.y, increment), state.result
+
+
+def _run(problem: Problem, init: RigidTransforms, options: SolverOptions, damped: bool):
+    descent = StructuredNewtonDescent(problem, init, options, damped)
+    search = optx.ClassicalTrustRegion() if damped else optx.LearningRate(1.0)
+    solver = _StructuredGaussNewton(options.rtol, options.xtol, optx.max_norm, descent, search)
+    fn = lambda y, problem: problem.residuals(chart(init, y))
+    y0 = jnp.zeros(init.translation.shape[:-1] + (6,), init.translation.dtype)
+    sol = optx.least_squares(
+        fn,
+        solver,
+        y0,
+        args=problem,
+        max_steps=options.max_steps,
+        throw=False,
+        adjoint=optx.RecursiveCheckpointAdjoint(),
+    )
+    converged = sol.result == optx.RESULTS.successful
+    return RawResult(chart(init, sol.value), converged, sol.stats["num_steps"])
+
+
+def _quiet(**kwargs) -> None:
+    del kwargs
+
+
+class _StructuredGaussNewton(optx.AbstractGaussNewton):
+    rtol: float
+    atol: float
+    norm: Callable
+    descent: StructuredNewtonDescent
+    search: optx.AbstractSearch
+    verbose: Callable = eqx.field(static=True, default=_quiet)
+
+
+def gauss_newton(problem: Problem, init: RigidTransforms, options: SolverOptions) -> RawResult:
+    """Undamped Gauss–Newton: every step is the full structured Newton step."""
+    return _run(problem, init, options, damped=False)
+
+
+def levenberg_marquardt(problem, init, options) -> RawResult:
+    """Levenberg–Marquardt: optimistix's classical trust region sets the damping."""
+    return _run(problem, init, options, damped=True)
