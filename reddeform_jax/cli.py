@@ -55,7 +55,10 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     """Entry point of ``reddeform`` and ``python -m reddeform_jax``; returns the exit status."""
-    args = _parser().parse_args(argv)
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as e:  # --help, or a usage error already reported on one line
+        return e.code if isinstance(e.code, int) else EXIT_BAD_INPUT
     import jax
 
     jax.config.update("jax_enable_x64", True)  # mesh coordinates in float64

@@ -1,0 +1,147 @@
+"""The blend D(x) = sum_j phi_j(x) T_j(x): rest pose, rigid motions, jit/vmap/grad."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import reddeform_jax as rd
+
+
+def _cloud(n=150, seed=0):
+    return np.random.default_rng(seed).uniform(-1.0, 1.0, size=(n, 3))
+
+
+def _rotation(seed):
+    a = np.random.default_rng(seed).normal(size=(3, 3))
+    u, _, vt = np.linalg.svd(a)
+    r = u @ vt
+    return r if np.linalg.det(r) > 0 else -r
+
+
+def _random_transforms(n, seed, scale=0.3):
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=(n, 4)) * np.array([1, scale, scale, scale])
+    q[:, 0] = np.abs(q[:, 0]) + 1.0
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return rd.RigidTransforms(jnp.asarray(q), jnp.asarray(scale * rng.normal(size=(n, 3))))
+
+
+@pytest.fixture(scope="module")
+def setup():
+    pts = _cloud()
+    return rd.ReducedModel.from_points(pts, num_nodes=20, k_support=6), jnp.asarray(pts)
+
+
+@pytest.mark.parametrize("weight", rd.WEIGHT_FAMILIES)
+def test_identity_is_the_rest_pose(weight):
+    pts = _cloud()
+    model = rd.ReducedModel.from_points(pts, num_nodes=20, weight=weight)
+    out = np.asarray(rd.deform(model, rd.RigidTransforms.identity(model.num_nodes), pts))
+    rel = np.max(np.abs(out - pts)) / np.max(np.abs(pts))
+    assert rel <= 1e-12
+
+
+@pytest.mark.parametrize("weight", rd.WEIGHT_FAMILIES)
+def test_one_global_rigid_motion_moves_everything_rigidly(weight):
+    pts = _cloud()
+    model = rd.ReducedModel.from_points(pts, num_nodes=20, weight=weight)
+    r, t = _rotation(1), np.array([0.3, -1.2, 2.0])
+    T = rd.RigidTransforms.identity(model.num_nodes).left_compose_global(model.nodes, r, t)
+    out = np.asarray(rd.deform(model, T, pts))
+    np.testing.assert_allclose(out, pts @ r.T + t, rtol=0, atol=1e-10)
+
+
+def test_left_composition_commutes_with_the_blend(setup):
+    model, pts = setup
+    T = _random_transforms(model.num_nodes, 2)
+    r, t = _rotation(3), jnp.array([1.0, 2.0, 3.0])
+    moved = rd.deform(model, T.left_compose_global(model.nodes, r, t), pts)
+    np.testing.assert_allclose(moved, rd.deform(model, T, pts) @ r.T + t, atol=1e-10)
+
+
+def test_matches_the_formula(setup):
+    model, pts = setup
+    T = _random_transforms(model.num_nodes, 4)
+    b = model.bind(pts)
+    r = np.asarray(T.rotation_matrix)
+    g, tr = np.asarray(model.nodes), np.asarray(T.translation)
+    idx, phi = np.asarray(b.indices), np.asarray(b.weights)
+    x = np.asarray(pts)
+    each = np.einsum("nkij,nkj->nki", r[idx], x[:, None] - g[idx]) + g[idx] + tr[idx]
+    expected = np.einsum("nk,nki->ni", phi, each)
+    np.testing.assert_allclose(np.asarray(rd.deform(model, T, pts)), expected, atol=1e-13)
+
+
+def test_jit_matches_eager(setup):
+    model, pts = setup
+    T = _random_transforms(model.num_nodes, 5)
+    np.testing.assert_allclose(
+        jax.jit(rd.deform)(model, T, pts), rd.deform(model, T, pts), rtol=0, atol=1e-12
+    )
+
+
+def test_vmap_over_transform_sets(setup):
+    model, pts = setup
+    sets = [_random_transforms(model.num_nodes, s) for s in range(3)]
+    batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *sets)
+    b = model.bind(pts)
+    out = jax.vmap(lambda T: rd.deform(model, T, pts, binding=b))(batch)
+    assert out.shape == (3,) + pts.shape
+    for i, T in enumerate(sets):
+        np.testing.assert_allclose(out[i], rd.deform(model, T, pts), atol=1e-12)
+
+
+def test_grad_matches_central_differences(setup):
+    model, pts = setup
+    T = _random_transforms(model.num_nodes, 6)
+    goal = pts + 0.1
+    b = model.bind(pts)
+
+    def loss(translation, nodes):
+        m = rd.ReducedModel(nodes, model.sigma, model._pairs, model.weight, model.k_support,
+                            model.k_neighbors, model.num_components)
+        moved = rd.RigidTransforms(T.quat_wxyz, translation)
+        return jnp.sum((rd.deform(m, moved, pts, binding=m.bind(pts)) - goal) ** 2)
+
+    g_t, g_n = jax.grad(loss, argnums=(0, 1))(T.translation, model.nodes)
+    assert np.all(np.isfinite(g_t)) and np.all(np.isfinite(g_n))
+    rng = np.random.default_rng(0)
+    for arg, grad in ((0, g_t), (1, g_n)):
+        base = [T.translation, model.nodes]
+        direction = jnp.asarray(rng.normal(size=base[arg].shape))
+        h = 1e-6
+
+        def shifted(s, arg=arg, base=base, direction=direction):
+            args = list(base)
+            args[arg] = args[arg] + s * direction
+            return loss(*args)
+
+        fd = (shifted(h) - shifted(-h)) / (2 * h)
+        assert float(jnp.sum(grad * direction)) == pytest.approx(float(fd), rel=1e-6)
+    del b
+
+
+def test_grad_through_quaternions_and_points(setup):
+    model, pts = setup
+    T = _random_transforms(model.num_nodes, 7)
+    b = model.bind(pts)
+    f = lambda q: jnp.sum(jnp.sin(rd.deform(model, rd.RigidTransforms(q, T.translation), pts, b)))
+    g = jax.grad(f)(T.quat_wxyz)
+    d = jnp.asarray(np.random.default_rng(1).normal(size=g.shape))
+    h = 1e-6
+    fd = (f(T.quat_wxyz + h * d) - f(T.quat_wxyz - h * d)) / (2 * h)
+    assert float(jnp.sum(g * d)) == pytest.approx(float(fd), rel=1e-6)
+
+
+def test_wrong_number_of_transforms_is_refused(setup):
+    model, pts = setup
+    with pytest.raises(ValueError, match="transforms are for 3 nodes"):
+        rd.deform(model, rd.RigidTransforms.identity(3), pts)
+
+
+@pytest.mark.parametrize("bad", [np.zeros((4, 2)), np.full((4, 3), np.nan)])
+def test_bad_points_are_refused(setup, bad):
+    model, _ = setup
+    with pytest.raises(ValueError, match="points"):
+        rd.deform(model, rd.RigidTransforms.identity(model.num_nodes), bad)

@@ -1,0 +1,26 @@
+"""The README's Python example runs as written, and its set-up commands stay as documented."""
+
+import re
+from pathlib import Path
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _blocks(lang):
+    return re.findall(rf"```{lang}\n(.*?)```", README.read_text(), flags=re.S)
+
+
+def test_readme_python_example_runs(capsys):
+    blocks = _blocks("python")
+    assert blocks, "README has no python example"
+    exec(compile(blocks[0], str(README), "exec"), {"__name__": "readme"})
+    assert "(20, 3) (20,)" in capsys.readouterr().out
+
+
+def test_readme_first_screen_has_the_two_commands():
+    first_screen = "\n".join(README.read_text().splitlines()[:30])
+    commands = [b.strip() for b in re.findall(r"```bash\n(.*?)```", first_screen, flags=re.S)]
+    assert len(commands) == 2
+    assert all("\n" not in c for c in commands), "each command is one copy-pasteable line"
+    assert commands[0].startswith("python3 -m venv") and commands[0].endswith("reddeform demo")
+    assert commands[1].startswith("python3 -m venv") and commands[1].endswith("pytest")
