@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from ._model import ReducedModel
 from ._rigid import RigidTransforms
+from ._validate import check_points, is_traced
 from ._weights import Binding
 
 
@@ -39,6 +41,11 @@ def deform(
             f"transforms are for {transforms.quat_wxyz.shape[-2]} nodes, the model has "
             f"{model.num_nodes}"
         )
+    points = check_points(points, "points")
+    if not (is_traced(transforms.quat_wxyz) or is_traced(transforms.translation)):
+        if not (np.all(np.isfinite(transforms.quat_wxyz))
+                and np.all(np.isfinite(transforms.translation))):
+            raise ValueError("transforms contain NaN or inf")
     if binding is None:
         binding = model.bind(points)
     return blend(model.nodes, transforms, points, binding)

@@ -129,6 +129,8 @@ class ReducedModel(eqx.Module):
         check_positive_int(num_nodes, "num_nodes", upper=distinct, what="the number of distinct points")
         check_positive_int(k_support, "k_support")
         check_positive_int(k_neighbors, "k_neighbors")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         if not (np.isfinite(width_scale) and width_scale > 0):
             raise ValueError(f"width_scale must be a positive number, got {width_scale!r}")
 
@@ -147,7 +149,17 @@ class ReducedModel(eqx.Module):
             widths = spacing * (2.5 if weight == "wendland" else 1.0) * width_scale
 
         if sigma is not None:
-            widths = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (len(nodes),)).copy()
+            try:
+                given = np.asarray(sigma, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise TypeError(
+                    f"sigma must be a number or an array of numbers, got {sigma!r}"
+                ) from None
+            if given.shape not in ((), (len(nodes),)):
+                raise ValueError(
+                    f"sigma must be a scalar or have shape ({len(nodes)},), got {given.shape}"
+                )
+            widths = np.broadcast_to(given, (len(nodes),)).copy()
         if not np.all(np.isfinite(widths)) or np.any(widths <= 0):
             raise ValueError(f"widths (sigma) must be positive and finite; min is {widths.min():.3g}")
 

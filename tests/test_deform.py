@@ -145,3 +145,17 @@ def test_bad_points_are_refused(setup, bad):
     model, _ = setup
     with pytest.raises(ValueError, match="points"):
         rd.deform(model, rd.RigidTransforms.identity(model.num_nodes), bad)
+
+
+def test_non_finite_transforms_are_refused(setup):
+    model, pts = setup
+    bad = rd.RigidTransforms(jnp.full((model.num_nodes, 4), jnp.nan),
+                             jnp.zeros((model.num_nodes, 3)))
+    with pytest.raises(ValueError, match="NaN or inf"):
+        rd.deform(model, bad, pts)
+
+
+def test_points_may_be_a_list(setup):
+    model, pts = setup
+    T = rd.RigidTransforms.identity(model.num_nodes)
+    np.testing.assert_allclose(rd.deform(model, T, np.asarray(pts).tolist()), pts, atol=1e-12)

@@ -125,3 +125,16 @@ def test_outside_support_at_construction():
     pts = _cloud()
     with pytest.raises(ValueError, match="outside every node's support"):
         rd.ReducedModel.from_points(pts, num_nodes=10, weight="wendland", sigma=1e-3)
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, message",
+    [(dict(sigma=np.ones(3)), ValueError, r"sigma must be a scalar or have shape \(10,\)"),
+     (dict(sigma=np.ones((10, 2))), ValueError, "sigma must be a scalar"),
+     (dict(sigma="wide"), TypeError, "sigma must be a number"),
+     (dict(seed=-1), ValueError, "seed must be a non-negative integer"),
+     (dict(seed=1.5), ValueError, "seed must be a non-negative integer")],
+)
+def test_bad_sigma_and_seed(kwargs, error, message):
+    with pytest.raises(error, match=message):
+        rd.ReducedModel.from_points(_cloud(), num_nodes=10, **kwargs)
