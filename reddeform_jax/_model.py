@@ -126,7 +126,9 @@ class ReducedModel(eqx.Module):
         checked = check_points(points, "points")
         pts = np.asarray(checked, dtype=np.float64)
         distinct = len(np.unique(pts, axis=0))
-        check_positive_int(num_nodes, "num_nodes", upper=distinct, what="the number of distinct points")
+        check_positive_int(
+            num_nodes, "num_nodes", upper=distinct, what="the number of distinct points"
+        )
         check_positive_int(k_support, "k_support")
         check_positive_int(k_neighbors, "k_neighbors")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -161,7 +163,9 @@ class ReducedModel(eqx.Module):
                 )
             widths = np.broadcast_to(given, (len(nodes),)).copy()
         if not np.all(np.isfinite(widths)) or np.any(widths <= 0):
-            raise ValueError(f"widths (sigma) must be positive and finite; min is {widths.min():.3g}")
+            raise ValueError(
+                f"widths (sigma) must be positive and finite; min is {widths.min():.3g}"
+            )
 
         dtype = checked.dtype
         components = _graph.connected_components(len(nodes), pairs)
