@@ -129,7 +129,8 @@ def render_before_after(
     span = np.maximum(hi - lo, 1e-3 * max(float(np.max(hi - lo)), 1e-12))
     lo, hi = lo - 0.02 * span, hi + 0.02 * span
 
-    lines = summary.count("\n") + 1 if summary else 0
+    has_note = handles is not None and len(handles) > 0
+    lines = (summary.count("\n") + 1 if summary else 0) + has_note
     fig = plt.figure(figsize=(11.0, 5.0 + 0.16 * lines), dpi=dpi)
     fig.patch.set_facecolor("white")
     bottom = 0.02 + 0.032 * lines
@@ -156,12 +157,13 @@ def render_before_after(
                   fontsize=11)
     if title:
         fig.suptitle(title, fontsize=13, y=0.985)
-    if summary:
-        fig.text(0.03, 0.02, summary, family="monospace", fontsize=8.5, va="bottom")
-    if handles is not None and len(handles):
+    if has_note:
         note = "red: handle region" + ("   black dots: handle targets" if targets is not None
                                          else "")
-        fig.text(0.97, 0.02, note, fontsize=8, ha="right", va="bottom", color="#444444")
+        fig.text(0.03, 0.015, note, fontsize=8, va="bottom", color="#555555")
+    if summary:
+        y = 0.015 + (0.032 if has_note else 0.0)
+        fig.text(0.03, y, summary, family="monospace", fontsize=8.5, va="bottom")
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, facecolor="white")
     plt.close(fig)
