@@ -130,8 +130,12 @@ def support_table() -> str:
                 text = "all pair weights" if len(pw) >= 3 else ", ".join(pw)
                 if method == "quadrature":
                     rule = default_quadrature(f)
-                    exact = "exact" if rule.exact_for(f) or kind == "sumner" else "MC"
-                    text = f"{exact} ({type(rule).__name__}); {text}"
+                    if rule is None:
+                        text = f"PointSet only; {text}"
+                    elif kind == "sumner" or rule.exact_for(f):
+                        text = f"exact ({type(rule).__name__}); {text}"
+                    else:
+                        text = f"{type(rule).__name__}; {text}"
                 cells.append(text)
             lines.append(f"| `{kind}` | {method} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -171,6 +175,11 @@ def _check(model, kind, method, pair_weight, quadrature, botsch_form):
     rule = None
     if method == "quadrature":
         rule = default_quadrature(model.weight) if quadrature is None else quadrature
+        if rule is None:
+            raise ValueError(
+                f"weight={model.weight!r} has no default quadrature rule: pass "
+                "quadrature=PointSet(points, weights) with samples of the shape"
+            )
         if not isinstance(rule, AbstractQuadrature):
             raise TypeError(f"quadrature must be a quadrature rule, got {type(rule).__name__}")
         rule.check_family(model.weight)

@@ -18,12 +18,12 @@ Rules:
 
 The Gaussian proposal of a node uses a per-family scale ``r_j`` (the weight's own standard
 deviation: ``sigma`` for `gaussian`, ``h/sqrt(15)`` for `wendland`, ``h/sqrt(3)`` for `cells`,
-``0.6 sigma`` for `embedded`), and that of a product the Gaussian-product formula of
+``0.31 (K+1)^{1/3} sigma`` for `embedded`), and that of a product the Gaussian-product formula of
 `reddeform_jax._gaussian_moments` applied to these scales.
 
-Cost: O(terms x points per term). `embedded` weights need ``d_max(x)`` (the distance to the
-(K+1)-th nearest node), a nearest-node search per sample: a KD-tree outside jit, O(samples x n)
-inside a trace.
+Cost: O(terms x points per term). `embedded` weights (Sumner's ``d_max(x)``, the distance to
+the (K+1)-th nearest node) are not integrable over R^3 (on the outer nodes they decay only like
+``|x|^-2``), so only `PointSet` integrates them.
 """
 
 from __future__ import annotations
@@ -65,7 +65,15 @@ def family_weight(model, x: Float[Array, "T S 3"], idx) -> Float[Array, "T S"]:
 
 
 def _proposal_scale(model) -> Float[Array, " n"]:
-    factor = {"gaussian": 1.0, "wendland": 15.0**-0.5, "cells": 3.0**-0.5, "embedded": 0.6}
+    # embedded: d_max ~ sigma (K+1)^{1/3} (node spacing times the radius holding K+1 nodes)
+    # and the kernel (1 - r/d)^2 has standard deviation sqrt(2/21) d ~ 0.31 d per axis.
+    k = min(model.k_support, model.num_nodes)
+    factor = {
+        "gaussian": 1.0,
+        "wendland": 15.0**-0.5,
+        "cells": 3.0**-0.5,
+        "embedded": 0.31 * (k + 1) ** (1.0 / 3.0),
+    }
     return model.sigma * factor[model.weight]
 
 
@@ -134,6 +142,7 @@ class _GaussianProposalRule(AbstractQuadrature):
                 f"{type(self).__name__} does not integrate 'cells' weights (indicator "
                 "functions); use BoxRule, MonteCarlo or PointSet"
             )
+        _check_embedded(self, weight)
 
 
 class GaussHermite(_GaussianProposalRule):
@@ -188,7 +197,16 @@ class MonteCarlo(_GaussianProposalRule):
         return z, jnp.full((self.num_samples,), 1.0 / self.num_samples, dtype)
 
     def check_family(self, weight):
-        return None
+        _check_embedded(self, weight)
+
+
+def _check_embedded(rule, weight):
+    if weight == "embedded":
+        raise ValueError(
+            f"{type(rule).__name__} integrates over all of R^3, where 'embedded' weights are "
+            "not integrable (beyond the outermost nodes d_max grows with |x| and w_j decays "
+            "only like |x|^-2); use PointSet with samples of the shape"
+        )
 
 
 class BoxRule(AbstractQuadrature):
@@ -303,11 +321,15 @@ def _segment_moments(val, x, seg, num) -> Density:
     return Density(mass, mean, cov, safe_cholesky(cov))
 
 
-def default_quadrature(weight: str) -> AbstractQuadrature:
+def default_quadrature(weight: str) -> AbstractQuadrature | None:
     """The default rule per family: exact for the quadratic integrand where one exists
-    (`gaussian`: `GaussHermite(3)`, `cells`: `BoxRule(2)`), else `MonteCarlo(512, seed=0)`."""
+    (`gaussian`: `GaussHermite(3)`, `cells`: `BoxRule(2)`), `MonteCarlo(512, seed=0)` for
+    `wendland`, and none for `embedded` (its weights are integrable only over a shape: pass
+    a `PointSet`)."""
     if weight == "gaussian":
         return GaussHermite(3)
     if weight == "cells":
         return BoxRule(2)
-    return MonteCarlo(512, 0)
+    if weight == "wendland":
+        return MonteCarlo(512, 0)
+    return None
