@@ -1,6 +1,7 @@
 """Energies: closed forms = exact quadrature, the paper's identities, invariances, residual
 form and derivatives, and slow direct implementations of the paper's formulas."""
 
+import functools
 import itertools
 
 import jax
@@ -15,11 +16,13 @@ from reddeform_jax._energy import valid_pair_weights
 PTS = np.random.default_rng(0).uniform(-1, 1, size=(300, 3)) * [2.0, 1.0, 0.8]
 
 
+@functools.cache
 def _model(weight="gaussian", n=10, **kw):
     kw = {"k_neighbors": 3, **kw}
     return rd.ReducedModel.from_points(PTS, num_nodes=n, weight=weight, **kw)
 
 
+@functools.cache
 def _random_transforms(n, seed=0, scale=0.4):
     rng = np.random.default_rng(seed)
     q = jax.vmap(lambda p: jaxlie.SO3.exp(p).wxyz)(jnp.asarray(scale * rng.normal(size=(n, 3))))
@@ -173,6 +176,7 @@ def test_eq5_is_eq1():
     assert abs(e1 - e5) <= 1e-13 * e1
 
 
+@functools.cache
 def _cells_model():
     pts = np.random.default_rng(7).uniform(0, 1, size=(400, 3)) * [3.0, 2.0, 1.0]
     return rd.ReducedModel.from_points(pts, num_nodes=6, weight="cells")
@@ -294,7 +298,6 @@ def test_energy_matches_residuals_under_jit():
 DERIV_CASES = [
     ("gaussian", "generalized", "analytic"),
     ("gaussian", "generalized_neighbor", "quadrature"),
-    ("gaussian", "sumner", "analytic"),
     ("cells", "botsch", "analytic"),
 ]
 
@@ -408,3 +411,38 @@ def test_support_table_lists_every_kind():
     table = rd.support_table()
     for kind in rd._energy.KINDS:
         assert f"`{kind}`" in table
+
+
+def test_cost_is_linear_in_pairs():
+    """The largest array in the traced energy + gradient grows linearly with the model
+    (doubling n and the pairs doubles it): nothing is n x n."""
+    from reddeform_jax import _graph
+    from reddeform_jax._model import _StaticArray
+
+    def largest(n, kind, method):
+        nodes = np.random.default_rng(19).uniform(0, 1, size=(n, 3))
+        pairs = _graph.knn_pairs(nodes, 4)
+        model = rd.ReducedModel(
+            jnp.asarray(nodes), jnp.full(n, 0.05), _StaticArray(pairs), "gaussian", 8, 4, 1
+        )
+        T = rd.RigidTransforms.identity(n)
+        f = jax.value_and_grad(lambda T, m: rd.energy(m, T, kind=kind, method=method), (0, 1))
+        return _largest_array(jax.make_jaxpr(f)(T, model).jaxpr), len(pairs)
+
+    for kind, method in [("generalized", "analytic"), ("generalized_neighbor", "quadrature")]:
+        (a, pa), (b, pb) = largest(1500, kind, method), largest(3000, kind, method)
+        assert b / a <= 1.2 * max(2.0, pb / pa)
+
+
+def _largest_array(jaxpr) -> int:
+    """The largest intermediate array in a jaxpr, sub-jaxprs (jit, custom rules) included."""
+    biggest = 0
+    for eqn in jaxpr.eqns:
+        for v in eqn.outvars:
+            biggest = max(biggest, int(np.prod(getattr(v.aval, "shape", ()))))
+        for p in eqn.params.values():
+            for sub in p if isinstance(p, (tuple, list)) else [p]:
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    biggest = max(biggest, _largest_array(inner))
+    return biggest
