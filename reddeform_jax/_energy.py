@@ -130,12 +130,13 @@ def support_table() -> str:
                 text = "all pair weights" if len(pw) >= 3 else ", ".join(pw)
                 if method == "quadrature":
                     rule = default_quadrature(f)
-                    if rule is None:
-                        text = f"PointSet only; {text}"
-                    elif kind == "sumner" or rule.exact_for(f):
-                        text = f"exact ({type(rule).__name__}); {text}"
+                    name = "PointSet only" if rule is None else type(rule).__name__
+                    if kind == "sumner":
+                        text = f"point deltas exact, overlaps by {name}; {text}"
+                    elif rule is not None and rule.exact_for(f):
+                        text = f"exact ({name}); {text}"
                     else:
-                        text = f"{type(rule).__name__}; {text}"
+                        text = f"{name}; {text}"
                 cells.append(text)
             lines.append(f"| `{kind}` | {method} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

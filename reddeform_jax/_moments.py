@@ -58,7 +58,11 @@ def pair_residuals(
 
     first = at(j) - at(k)
     second = jnp.einsum("tab,tbc->tac", r[j] - r[k], moments.chol).reshape(-1, 9)
-    return jnp.sqrt(moments.mass)[:, None] * jnp.concatenate([first, second], axis=1)
+    # NaN-safe sqrt: a zero-mass term (no material, an underflowed overlap) has a zero
+    # residual and zero gradient, not inf * 0 = NaN.
+    pos = moments.mass > 0
+    root = jnp.where(pos, jnp.sqrt(jnp.where(pos, moments.mass, 1.0)), 0.0)
+    return root[:, None] * jnp.concatenate([first, second], axis=1)
 
 
 # --- Construction helpers: densities described by (mass, mean, covariance) --------------------

@@ -354,6 +354,33 @@ def test_derivatives(weight, kind, method):
     assert abs(float(an - fd)) <= 1e-6 * (1 + abs(float(fd)))
 
 
+def test_shape_aware_gradients_finite_with_empty_terms():
+    """A point set covering half the shape leaves some pairs without material: their terms
+    vanish, and gradients stay finite (no sqrt(0) NaN)."""
+    model = _model(n=10, k_support=3)
+    x = PTS[PTS[:, 0] < 0][::2]
+    rule = rd.PointSet(x, jnp.full(len(x), 0.01))
+    T = _random_transforms(model.num_nodes, 20)
+    m = rd.energy_moments(model, "generalized", "quadrature", quadrature=rule)
+    assert np.any(np.asarray(m.mass) == 0) and np.any(np.asarray(m.mass) > 0)
+
+    def e(nodes, t):
+        mod = rd.ReducedModel(
+            nodes,
+            model.sigma,
+            model._pairs,
+            model.weight,
+            model.k_support,
+            model.k_neighbors,
+            model.num_components,
+        )
+        tr = rd.RigidTransforms(T.quat_wxyz, t)
+        return rd.energy(mod, tr, kind="generalized", method="quadrature", quadrature=rule)
+
+    gn, gt = jax.grad(e, argnums=(0, 1))(model.nodes, T.translation)
+    assert np.all(np.isfinite(gn)) and np.all(np.isfinite(gt))
+
+
 def test_moments_traceable_with_model_as_jit_argument():
     model = _model()
     T = _random_transforms(model.num_nodes, 17)

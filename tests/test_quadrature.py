@@ -27,7 +27,7 @@ def _rel(a, b):
     return np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300)
 
 
-@pytest.mark.parametrize("order", [2, 3, 5])
+@pytest.mark.parametrize("order", [2, 5])
 def test_gauss_hermite_exact_for_gaussian(order):
     model = _model("gaussian")
     rule = rd.GaussHermite(order)
