@@ -21,6 +21,12 @@ from ._quadrature import (
     MonteCarlo as MonteCarlo,
     PointSet as PointSet,
 )
+from ._solve import (
+    SOLVERS as SOLVERS,
+    Solution as Solution,
+    default_constraint_weight as default_constraint_weight,
+    solve as solve,
+)
 from ._rigid import RigidTransforms as RigidTransforms, project_twist as project_twist
 from ._weights import WEIGHT_FAMILIES as WEIGHT_FAMILIES, Binding as Binding
 

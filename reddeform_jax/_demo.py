@@ -1,10 +1,8 @@
 """The built-in demo: a bar bent by 90 degrees and twisted by 90 degrees.
 
-`bar_scene` builds everything the demo needs (mesh, reduced model, handles and their
-targets) and `prescribed_pose` poses the nodes. For now the node transforms are
-*prescribed* (sampled from the exact bend-and-twist map) rather than solved for; once
-`rd.solve` exists the demo swaps `prescribed_pose` for
-``rd.solve(scene.model, scene.sources, scene.targets).transforms`` and nothing else.
+`bar_scene` builds everything the demo needs: the mesh, the reduced model, and handles at
+both end caps whose targets come from an exact bend-and-twist map (`bend_twist`); the demo
+then solves for the node transforms with `rd.solve`.
 """
 
 from __future__ import annotations
@@ -15,7 +13,6 @@ import numpy as np
 import trimesh
 
 from ._model import ReducedModel
-from ._rigid import RigidTransforms
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,7 +83,7 @@ def bar_scene(
     num_nodes: int = 60,
     bend: float = np.pi / 2,
     twist: float = np.pi / 2,
-    end_fraction: float = 0.04,
+    end_fraction: float = 0.005,
 ) -> BarScene:
     """The demo's bar (a subdivided box from `trimesh.creation`), its model and handles."""
     mesh = trimesh.creation.box(extents=(length, width, width)).subdivide_to_size(edge)
@@ -99,12 +96,3 @@ def bar_scene(
     model = ReducedModel.from_points(v, num_nodes=num_nodes, k_support=6, k_neighbors=8)
     return BarScene(mesh, model, handles, targets, float(bend), float(twist))
 
-
-def prescribed_pose(scene: BarScene) -> RigidTransforms:
-    """Node transforms sampled from the exact bend-and-twist map: node ``j`` rotates by the
-    map's local rotation at ``g_j`` and moves its centre to the map's image of ``g_j``."""
-    nodes = np.asarray(scene.model.nodes, dtype=np.float64)
-    v = np.asarray(scene.mesh.vertices)
-    length = float(np.ptp(v[:, 0]))
-    moved, rot = bend_twist(nodes, length, float(v[:, 0].min()), scene.bend, scene.twist)
-    return RigidTransforms.from_matrices(rot, moved - nodes)

@@ -18,7 +18,12 @@ from jaxtyping import Array, Float
 from ._constraints import Handles, constraint_residuals
 from ._jacobian import BlockJacobian
 from ._moments import PairMoments, pair_residuals
-from ._rigid import RigidTransforms, quat_wxyz_multiply, so3_left_jacobian_inverse
+from ._rigid import (
+    RigidTransforms,
+    quat_wxyz_multiply,
+    so3_left_jacobian_inverse,
+    twist_rotation_vector,
+)
 
 
 class Problem(eqx.Module):
@@ -79,6 +84,12 @@ def chart(base: RigidTransforms, y: Float[Array, "n 6"]) -> RigidTransforms:
 
 
 def tangent_to_chart(y: Float[Array, "n 6"], increment: Float[Array, "n 6"]):
-    """The chart step ``dy`` equivalent (to first order) to a left increment at ``chart(y)``."""
-    dphi = jnp.einsum("nab,nb->na", so3_left_jacobian_inverse(y[:, 3:]), increment[:, 3:])
+    """The chart step ``dy`` for a left increment ``(v, omega)`` at ``chart(y)``.
+
+    The rotation is first saturated as the paper's projection does (`twist_rotation_vector`:
+    angle ``atan |omega|``), so that a linearised step asking for a huge rotation turns by
+    at most 90 degrees; to first order in ``omega`` nothing changes, so Newton's local
+    convergence is kept."""
+    omega = twist_rotation_vector(increment[:, 3:])
+    dphi = jnp.einsum("nab,nb->na", so3_left_jacobian_inverse(y[:, 3:]), omega)
     return jnp.concatenate([increment[:, :3], dphi], axis=1)

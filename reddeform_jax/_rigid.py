@@ -59,6 +59,18 @@ def project_twist(omega: Float[Array, "*batch 3"]) -> Float[Array, "*batch 4"]:
     return q / jnp.linalg.norm(q, axis=-1, keepdims=True)
 
 
+def twist_rotation_vector(omega: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3"]:
+    """Rotation vector of `project_twist(omega)`: axis ``omega / |omega|``, angle
+    ``atan(|omega|)`` (the half-angle identity turns Horn's quaternion into this), so the
+    projected step never turns by more than 90 degrees."""
+    x2 = jnp.sum(omega**2, axis=-1, keepdims=True)
+    small = x2 < 1e-8
+    # NaN-safe atan(x)/x: series near 0, where sqrt would have an infinite gradient.
+    x = jnp.sqrt(jnp.where(small, 1.0, x2))
+    factor = jnp.where(small, 1.0 - x2 / 3.0, jnp.arctan(x) / x)
+    return factor * omega
+
+
 def so3_left_jacobian_inverse(phi: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
     """Inverse left Jacobian of SO(3)'s exponential at the rotation vector ``phi``.
 
@@ -143,7 +155,7 @@ class RigidTransforms(eqx.Module):
         return quat_wxyz_to_matrix(self.quat_wxyz)
 
     def affine(self, nodes: Float[Array, "n 3"]):
-        """``(M, b)`` with ``T_j(x) = M_j x + b_j``: ``M_j = R_j``, ``b_j = g_j + t_j - R_j g_j``."""
+        """Affine form ``T_j(x) = M_j x + b_j``: ``M_j = R_j``, ``b_j = g_j + t_j - R_j g_j``."""
         m = self.rotation_matrix
         b = nodes + self.translation - jnp.einsum("...ij,...j->...i", m, nodes)
         return m, b

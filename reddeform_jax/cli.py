@@ -92,14 +92,6 @@ def _check_output(path, suffixes, what: str) -> Path:
     return path
 
 
-def _energy_or_none(model, transforms):
-    import reddeform_jax as rd
-
-    if not hasattr(rd, "energy"):
-        return None
-    return float(rd.energy(model, transforms, kind="generalized"))
-
-
 def demo(out_dir="out", *, quiet: bool = False) -> int:
     """``reddeform demo``: bend a generated bar by 90 degrees and twist it by 90 degrees.
 
@@ -109,7 +101,7 @@ def demo(out_dir="out", *, quiet: bool = False) -> int:
 
     import reddeform_jax as rd
 
-    from ._demo import bar_scene, prescribed_pose
+    from ._demo import bar_scene
     from ._mesh import save_mesh
     from ._render import render_before_after
 
@@ -121,35 +113,34 @@ def demo(out_dir="out", *, quiet: bool = False) -> int:
 
     scene = bar_scene()
     model, mesh = scene.model, scene.mesh
-    # The one place that changes when rd.solve lands:
-    #   transforms = rd.solve(model, scene.sources, scene.targets).transforms
-    transforms = prescribed_pose(scene)
-    how = "PRESCRIBED node transforms (sampled from the exact bend/twist map; no solve yet)"
-
+    solve_start = time.perf_counter()
+    sol = rd.solve(model, scene.sources, scene.targets)
+    transforms = sol.transforms
     rest = np.asarray(mesh.vertices)
     after = np.asarray(rd.deform(model, transforms, rest))
-    handle_err = float(np.max(np.linalg.norm(after[scene.handle_indices] - scene.targets, axis=1)))
+    solve_time = time.perf_counter() - solve_start
     diag = float(np.linalg.norm(np.ptp(rest, axis=0)))
-    energy = _energy_or_none(model, transforms)
+    handle_err = float(sol.max_handle_error)
     deformed = trimesh.Trimesh(after, mesh.faces, process=False)
     obj = save_mesh(deformed, out / "deformed.obj")
-    elapsed = time.perf_counter() - start
 
     summary = "\n".join([
         f"bar: {len(rest)} vertices, {len(mesh.faces)} faces; "
         f"model: {model.num_nodes} Gaussian nodes, {model.num_pairs} pairs, K = {model.k_support}",
-        f"pose: bend {np.degrees(scene.bend):.0f} deg + twist {np.degrees(scene.twist):.0f} deg, "
-        f"{how}",
-        "energy (generalized): " + ("n/a (rd.energy not available)" if energy is None
-                                    else f"{energy:.4g}"),
-        f"max handle error: {handle_err:.3g} ({handle_err / diag:.2%} of the bounding-box "
-        f"diagonal) over {len(scene.handle_indices)} handle vertices",
+        f"handles: {len(scene.handle_indices)} vertices at the two ends; the right end is bent "
+        f"{np.degrees(scene.bend):.0f} deg and twisted {np.degrees(scene.twist):.0f} deg",
+        f"solve: gauss_newton, {int(sol.num_steps)} iterations, "
+        f"{'converged' if bool(sol.converged) else 'NOT converged'}, "
+        f"{solve_time:.2f} s (including compilation)",
+        f"energy: {float(sol.energy):.4g} (deformation {float(sol.energy_terms['deformation']):.4g}"
+        f" + constraint {float(sol.energy_terms['constraint']):.4g})",
+        f"max handle error: {handle_err:.3g} ({handle_err / diag:.3%} of the bounding-box "
+        f"diagonal)",
     ])
     png = out / "before_after.png"
     render_before_after(
         png, mesh.faces, rest, after, handles=scene.handle_indices, targets=scene.targets,
-        title="reddeform demo: a bar bent 90\u00b0 and twisted 90\u00b0 "
-        "(prescribed node transforms)",
+        title="reddeform demo: a bar bent 90\u00b0 and twisted 90\u00b0 from handles at its ends",
         summary=summary,
     )
     elapsed = time.perf_counter() - start

@@ -86,7 +86,9 @@ class StructuredNewtonDescent(optx.AbstractDescent):
 
 def _run(problem: Problem, init: RigidTransforms, options: SolverOptions, damped: bool):
     descent = StructuredNewtonDescent(problem, init, options, damped)
-    search = optx.ClassicalTrustRegion() if damped else optx.LearningRate(1.0)
+    # Gauss–Newton keeps its full Newton direction and backtracks along it (Armijo), which
+    # is what makes it converge from a far start (large rotations); LM adapts its damping.
+    search = optx.ClassicalTrustRegion() if damped else optx.BacktrackingArmijo()
     solver = _StructuredGaussNewton(options.rtol, options.xtol, optx.max_norm, descent, search)
     fn = lambda y, problem: problem.residuals(chart(init, y))
     y0 = jnp.zeros(init.translation.shape[:-1] + (6,), init.translation.dtype)
@@ -117,7 +119,7 @@ class _StructuredGaussNewton(optx.AbstractGaussNewton):
 
 
 def gauss_newton(problem: Problem, init: RigidTransforms, options: SolverOptions) -> RawResult:
-    """Undamped Gauss–Newton: every step is the full structured Newton step."""
+    """Gauss–Newton: the structured Newton direction with an Armijo backtracking search."""
     return _run(problem, init, options, damped=False)
 
 

@@ -1,0 +1,250 @@
+"""rd.solve: correctness of every solver, exact gradients through the solve, jit/vmap."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+import reddeform_jax as rd
+
+SOLVERS = ["gauss_newton", "levenberg_marquardt", "linearize_project", "jaxopt_lm"]
+
+
+def bar_points(extent=4.0, subdivisions=2, jitter=0.0, seed=0):
+    mesh = trimesh.creation.box(extents=[extent, 1.0, 1.0])
+    for _ in range(subdivisions):
+        mesh = mesh.subdivide()
+    pts = np.asarray(mesh.vertices)
+    if jitter:
+        pts = pts + jitter * np.random.default_rng(seed).normal(size=pts.shape)
+    return pts
+
+
+def diag(points):
+    return float(np.linalg.norm(points.max(0) - points.min(0)))
+
+
+def end_handles(points, frac=0.05):
+    x = points[:, 0]
+    lo, hi = x.min(), x.max()
+    width = frac * (hi - lo)
+    return np.flatnonzero(x < lo + width), np.flatnonzero(x > hi - width)
+
+
+def rot(axis, angle):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+@pytest.fixture(scope="module")
+def bar():
+    pts = bar_points()
+    model = rd.ReducedModel.from_points(pts, num_nodes=16, k_neighbors=6)
+    cells = rd.ReducedModel.from_points(pts, num_nodes=16, weight="cells")
+    return pts, model, cells
+
+
+ENERGIES = [
+    ("generalized", "model"),
+    ("generalized_neighbor", "model"),
+    ("sumner", "model"),
+    ("botsch", "cells"),
+]
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+@pytest.mark.parametrize("energy,which", ENERGIES)
+def test_rigid_consistent_handles_give_that_motion(bar, solver, energy, which):
+    pts, model, cells = bar
+    model = model if which == "model" else cells
+    left, right = end_handles(pts)
+    idx = np.r_[left, right]
+    r, t = rot([1, 2, 3], 1.1), np.array([0.3, -0.2, 0.5])
+    sources = pts[idx]
+    sol = rd.solve(model, sources, sources @ r.T + t, energy=energy, solver=solver)
+    assert bool(sol.converged)
+    moved = np.asarray(rd.deform(model, sol.transforms, pts))
+    assert np.abs(moved - (pts @ r.T + t)).max() <= 1e-6 * diag(pts)
+    np.testing.assert_allclose(np.asarray(sol.transforms.rotation_matrix), np.broadcast_to(r, (model.num_nodes, 3, 3)), atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def bend_twist():
+    """A bar bent by 90 degrees and twisted by 170 degrees: one end fixed, one end moved."""
+    pts = bar_points(subdivisions=3)
+    model = rd.ReducedModel.from_points(pts, num_nodes=40)
+    left, right = end_handles(pts)
+    r = rot([0, 0, 1], np.pi / 2) @ rot([1, 0, 0], np.radians(170))
+    end = pts[right] - [2.0, 0, 0]
+    targets = np.r_[pts[left], end @ r.T + [0.0, 2.0, 0.0]]
+    return pts, model, pts[np.r_[left, right]], targets
+
+
+def test_bend_and_twist_all_solvers_agree(bend_twist):
+    pts, model, sources, targets = bend_twist
+    results = {}
+    for solver in SOLVERS:
+        history = []
+        sol = rd.solve(
+            model, sources, targets, solver=solver, max_steps=200,
+            progress=lambda step, e, h: history.append(e),
+        )
+        assert bool(sol.converged), solver
+        assert float(sol.max_handle_error) <= 1e-2 * diag(pts)
+        results[solver] = np.asarray(rd.deform(model, sol.transforms, pts))
+        if solver in ("levenberg_marquardt", "linearize_project"):
+            assert np.all(np.diff(history) <= 1e-12 * history[0]), solver
+    for solver in SOLVERS[1:]:
+        err = np.abs(results[solver] - results["gauss_newton"]).max()
+        assert err <= 1e-5 * diag(pts), (solver, err)
+
+
+def test_default_constraint_weight_lands_the_demo_bend():
+    pts = bar_points(subdivisions=3)
+    model = rd.ReducedModel.from_points(pts, num_nodes=40)
+    left, right = end_handles(pts)
+    targets = np.r_[pts[left], (pts[right] - [2.0, 0, 0]) @ rot([0, 0, 1], np.pi / 2).T + [0, 2.0, 0]]
+    sol = rd.solve(model, pts[np.r_[left, right]], targets)
+    assert bool(sol.converged)
+    assert float(sol.max_handle_error) <= 1e-3 * diag(pts)
+
+
+def test_cg_and_cholesky_paths_agree(bend_twist):
+    pts, model, sources, targets = bend_twist
+    a = rd.solve(model, sources, targets, linear_solver="cholesky")
+    b = rd.solve(model, sources, targets, linear_solver="cg")
+    da = np.asarray(rd.deform(model, a.transforms, pts))
+    db = np.asarray(rd.deform(model, b.transforms, pts))
+    assert np.abs(da - db).max() <= 1e-6 * diag(pts)
+
+
+def test_warm_start_from_solution_takes_few_steps(bend_twist):
+    _, model, sources, targets = bend_twist
+    sol = rd.solve(model, sources, targets)
+    again = rd.solve(model, sources, targets, init=sol.transforms)
+    assert int(again.num_steps) <= 2
+
+
+def test_energy_split_adds_up(bend_twist):
+    _, model, sources, targets = bend_twist
+    sol = rd.solve(model, sources, targets)
+    terms = sol.energy_terms
+    np.testing.assert_allclose(float(sol.energy), float(terms["deformation"] + terms["constraint"]))
+    np.testing.assert_allclose(
+        float(terms["deformation"]), float(rd.energy(model, sol.transforms)), rtol=1e-12
+    )
+
+
+# Gradients through the solve: a smooth problem (K = n, so no support set can change)
+# with a regulariser that is far from zero at the optimum.
+
+
+@pytest.fixture(scope="module")
+def smooth():
+    pts = bar_points(subdivisions=1, jitter=0.02)
+    model = rd.ReducedModel.from_points(pts, num_nodes=10, k_support=10)
+    left, right = end_handles(pts, 0.1)
+    idx = np.r_[left, right]
+    sources = jnp.asarray(pts[idx])
+    targets = sources.at[len(left):].add(jnp.array([0.3, 0.6, -0.2]))
+    goal = jnp.asarray(pts) * 1.1
+    return pts, model, sources, targets, goal
+
+
+def _loss(model, sources, targets, pts, goal, solver="gauss_newton"):
+    sol = rd.solve(model, sources, targets, solver=solver, constraint_weight=10.0,
+                   rtol=1e-15, xtol=1e-13, max_steps=200)
+    return jnp.sum((rd.deform(model, sol.transforms, pts) - goal) ** 2)
+
+
+def _central(f, x, d, eps=1e-5):
+    return (f(x + eps * d) - f(x - eps * d)) / (2 * eps)
+
+
+@pytest.mark.parametrize("solver", ["gauss_newton", "linearize_project"])
+def test_gradient_through_solve_targets_and_sources(smooth, solver):
+    pts, model, sources, targets, goal = smooth
+    rng = np.random.default_rng(0)
+    d = jnp.asarray(rng.normal(size=targets.shape))
+    sol = rd.solve(model, sources, targets, constraint_weight=10.0)
+    assert float(sol.energy_terms["deformation"]) > 1e-2  # not a zero-residual optimum
+    f = lambda tg: _loss(model, sources, tg, pts, goal, solver)
+    g = jax.grad(f)(targets)
+    np.testing.assert_allclose(float(jnp.sum(g * d)), float(_central(f, targets, d)), rtol=1e-5)
+    f = lambda s: _loss(model, s, targets, pts, goal, solver)
+    g = jax.grad(f)(sources)
+    np.testing.assert_allclose(float(jnp.sum(g * d)), float(_central(f, sources, d)), rtol=1e-5)
+
+
+def test_gradient_through_solve_nodes_and_sigma(smooth):
+    pts, model, sources, targets, goal = smooth
+    rng = np.random.default_rng(1)
+    dn = jnp.asarray(rng.normal(size=model.nodes.shape))
+    ds = jnp.asarray(rng.normal(size=model.sigma.shape))
+    grads = jax.grad(lambda m: _loss(m, sources, targets, pts, goal))(model)
+    for field, d in (("nodes", dn), ("sigma", ds)):
+        def f(e, field=field, d=d):
+            m = eqx.tree_at(lambda m: getattr(m, field), model, getattr(model, field) + e * d)
+            return _loss(m, sources, targets, pts, goal)
+
+        fd = float(_central(f, 0.0, 1.0))
+        np.testing.assert_allclose(float(jnp.sum(getattr(grads, field) * d)), fd, rtol=1e-5)
+
+
+def test_jit_does_not_retrace_for_new_targets(smooth):
+    pts, model, sources, targets, _ = smooth
+
+    @jax.jit
+    @eqx.debug.assert_max_traces(max_traces=1)
+    def solve_for(tg):
+        return rd.solve(model, sources, tg).transforms.translation
+
+    for shift in (0.0, 0.1, 0.2, -0.3):
+        jax.block_until_ready(solve_for(targets + shift))
+
+
+def test_vmap_over_targets_equals_single_solves(smooth):
+    _, model, sources, targets, _ = smooth
+    batch = jnp.stack([targets, targets + 0.1, targets - jnp.array([0.0, 0.2, 0.1])])
+    batched = jax.vmap(lambda tg: rd.solve(model, sources, tg).transforms.translation)(batch)
+    for i in range(3):
+        single = rd.solve(model, sources, batch[i]).transforms.translation
+        np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(single), atol=1e-9)
+
+
+def test_grad_under_vmap(smooth):
+    pts, model, sources, targets, goal = smooth
+    batch = jnp.stack([targets, targets + 0.05])
+    grads = jax.vmap(jax.grad(lambda tg: _loss(model, sources, tg, pts, goal)))(batch)
+    single = jax.grad(lambda tg: _loss(model, sources, tg, pts, goal))(batch[1])
+    np.testing.assert_allclose(np.asarray(grads[1]), np.asarray(single), rtol=1e-8, atol=1e-10)
+
+
+def test_non_convergence_is_a_value(bend_twist):
+    _, model, sources, targets = bend_twist
+    sol = rd.solve(model, sources, targets, max_steps=1)
+    assert not bool(sol.converged)
+    assert np.all(np.isfinite(np.asarray(sol.transforms.translation)))
+
+
+@pytest.mark.parametrize(
+    "change,message",
+    [
+        (dict(targets=np.full((3, 3), np.nan)), "NaN"),
+        (dict(targets=np.zeros((4, 3))), "must match"),
+        (dict(sources=np.zeros((3, 2)), targets=np.zeros((3, 2))), "shape"),
+        (dict(sources=np.zeros((0, 3)), targets=np.zeros((0, 3))), "empty"),
+        (dict(solver="newton"), "solver"),
+        (dict(constraint_weight=-1.0), "constraint_weight"),
+        (dict(init=rd.RigidTransforms.identity(3)), "init"),
+    ],
+)
+def test_bad_input_is_refused(bar, change, message):
+    pts, model, _ = bar
+    args = dict(sources=pts[:3], targets=pts[:3] + 0.1)
+    args.update(change)
+    with pytest.raises((ValueError, TypeError), match=message):
+        rd.solve(model, **args)
