@@ -1,0 +1,183 @@
+"""reddeform_jax vs libigl ARAP (``igl.arap_precomputation`` / ``igl.arap_solve``).
+
+Same meshes, same handle index sets (fixed base, rotated + moved top), same targets. For
+each side: set-up, cold solve (reddeform_jax: with compilation), full solve from the rest
+pose, warm interactive re-solve (targets nudged, warm start from the previous result, all
+vertices deformed), handle error, and quality of the full-solve output by one shared
+function (ARAP spokes energy, RMS edge strain; `benchmarks._common`).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from . import _common as C
+
+TITLE = "reddeform_jax vs libigl ARAP"
+COLUMNS = [
+    "mesh", "vertices", "handles", "side", "config", "setup_median_s", "cold_solve_s",
+    "full_solve_median_s", "interactive_median_s", "interactive_min_s", "interactive_max_s",
+    "interactive_ratio_vs_igl", "full_ratio_vs_igl", "handle_error_rel", "arap_energy",
+    "edge_strain_rms", "iterations",
+]
+MESHES = ("bunny.off", "armadillo.obj", "skull.obj")
+
+
+def run(ctx: C.Context):
+    try:
+        import igl
+    except ImportError:
+        return [], [C.target("libigl present", "import igl", "libigl not installed", None)], (
+            "libigl is not installed (pip install -e '.[bench]'): suite skipped.")
+    num_nodes = ctx.pick(300, 60, 30)
+    scenes = [C.bar_scene(edge=ctx.pick(0.1, 0.2, 0.3))]
+    if not ctx.quick:
+        for name in MESHES:
+            s = C.mesh_scene(name)
+            if s is None:
+                ctx.log(f"libigl suite: {name} not found under {C.MESH_DIR}, skipped")
+            else:
+                scenes.append(s)
+    configs = [("defaults", {})]
+    if not ctx.smoke:
+        configs.append(("rtol=1e-6, xtol=1e-5", {"rtol": 1e-6, "xtol": 1e-5}))
+    rows, targets = [], []
+    for scene in scenes:
+        ctx.advance(scene.name)
+        igl_row = _igl(ctx, igl, scene)
+        rows.append(igl_row)
+        for label, kw in configs:
+            ctx.advance(f"{scene.name} reddeform_jax {label}")
+            row = _rd(ctx, scene, num_nodes, kw, label, full=(label == "defaults"))
+            row["interactive_ratio_vs_igl"] = (
+                row["interactive_median_s"] / igl_row["interactive_median_s"])
+            if row.get("full_solve_median_s") is not None:
+                row["full_ratio_vs_igl"] = row["full_solve_median_s"] / igl_row[
+                    "full_solve_median_s"]
+            rows.append(row)
+            if scene.name == "armadillo.obj":
+                r = row["interactive_ratio_vs_igl"]
+                targets.append(C.target(
+                    f"interactive re-solve, {num_nodes} nodes, armadillo ({label})",
+                    "<= 0.05 x libigl arap_solve",
+                    f"{r:.3g} x ({C.fmt_t(row['interactive_median_s'])} vs "
+                    f"{C.fmt_t(igl_row['interactive_median_s'])})", r <= 0.05))
+    if not any(r["mesh"] == "armadillo.obj" for r in rows):
+        targets.append(C.target(f"interactive re-solve, {num_nodes} nodes, armadillo",
+                                "<= 0.05 x libigl arap_solve",
+                                "not measured (quick run or mesh absent)", None))
+    notes = (f"libigl arap_solve with its default max_iter={igl.ARAPData().max_iter} "
+             "(ARAP_ENERGY_TYPE_DEFAULT); reddeform_jax with the library defaults "
+             "(energy='generalized', solver='gauss_newton', linear_solver='auto') and a looser "
+             "tolerance row. handle_error_rel = max handle miss / bounding-box diagonal. "
+             "Interactive: each timed call moves the top handles by 1% of the diagonal from "
+             "the previous call's targets, warm-started from the previous result, and deforms "
+             "all vertices.")
+    return rows, targets, notes
+
+
+def _quality(scene, out):
+    idx = scene.handle_indices
+    return {
+        "handle_error_rel": float(np.max(np.linalg.norm(out[idx] - scene.targets, axis=1))
+                                  / scene.extent),
+        "arap_energy": C.arap_spokes_energy(scene.vertices, out, scene.faces),
+        "edge_strain_rms": C.rms_edge_strain(scene.vertices, out, scene.faces),
+    }
+
+
+def _timed_np(fn, repeats):
+    times, out = [], None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return {"median": float(np.median(times)), "min": min(times), "max": max(times),
+            "n": len(times), "out": out}
+
+
+def _igl(ctx, igl, scene):
+    v, f = scene.vertices, scene.faces
+    b = scene.handle_indices.astype(np.int32)
+
+    def setup():
+        data = igl.ARAPData()
+        igl.arap_precomputation(v, f, 3, b, data)
+        return data
+
+    setup_t = _timed_np(setup, ctx.repeats)
+    data = setup_t["out"]
+    t = time.perf_counter()
+    out = igl.arap_solve(scene.targets, data, v.copy())
+    cold = time.perf_counter() - t
+    full = _timed_np(lambda: igl.arap_solve(scene.targets, data, v.copy()), ctx.repeats)
+    out = full["out"]
+    state = {"u": out, "step": 0}
+
+    def interactive():
+        state["step"] += 1
+        state["u"] = igl.arap_solve(scene.nudged(state["step"]), data, state["u"])
+        return state["u"]
+
+    interactive()  # warm-up, as for the other side
+    inter = _timed_np(interactive, ctx.repeats)
+    return {
+        "mesh": scene.name, "vertices": len(v), "handles": len(b), "side": "libigl",
+        "config": f"arap, max_iter={data.max_iter}",
+        **C.stats_row("setup", setup_t), "cold_solve_s": cold,
+        **C.stats_row("full_solve", full), **C.stats_row("interactive", inter),
+        **_quality(scene, out), "iterations": data.max_iter,
+    }
+
+
+def _rd(ctx, scene, num_nodes, kw, label, full=True):
+    import jax
+    import jax.numpy as jnp
+
+    import reddeform_jax as rd
+
+    v = jnp.asarray(scene.vertices)
+    src = jnp.asarray(scene.sources)
+
+    def setup():
+        model = rd.ReducedModel.from_points(scene.vertices, num_nodes=num_nodes, seed=0)
+        return model, model.bind(v)
+
+    setup_t = C.timed(setup, repeats=ctx.repeats if full else 1, warmup=1)
+    model, binding = setup_t["out"]
+
+    @jax.jit
+    def solve_and_deform(targets, init):
+        sol = rd.solve(model, src, targets, init=init, **kw)
+        return sol, rd.deform(model, sol.transforms, v, binding=binding)
+
+    ident = rd.RigidTransforms.identity(model.num_nodes, v.dtype)
+    tg = jnp.asarray(scene.targets)
+    t = time.perf_counter()
+    sol, out = jax.block_until_ready(solve_and_deform(tg, ident))
+    cold = time.perf_counter() - t
+    row = {"mesh": scene.name, "vertices": len(scene.vertices), "handles": len(src),
+           "side": "reddeform_jax", "config": f"{num_nodes} nodes, {label}"}
+    if full:
+        full_t = C.timed(lambda: solve_and_deform(tg, ident), repeats=ctx.repeats, warmup=0)
+        sol, out = full_t["out"]
+        row.update(**C.stats_row("setup", setup_t), cold_solve_s=cold,
+                   **C.stats_row("full_solve", full_t))
+    row.update(_quality(scene, np.asarray(out)))
+    row.update(iterations=int(sol.num_steps), converged=bool(sol.converged),
+               solution_energy=float(sol.energy))
+    state = {"t": sol.transforms, "step": 0, "steps": []}
+
+    def interactive():
+        state["step"] += 1
+        s, o = solve_and_deform(jnp.asarray(scene.nudged(state["step"])), state["t"])
+        state["t"] = s.transforms
+        state["steps"].append(s.num_steps)
+        return s, o
+
+    inter = C.timed(interactive, repeats=ctx.repeats, warmup=1)
+    row.update(**C.stats_row("interactive", inter))
+    row["interactive_iterations_median"] = float(np.median([int(s) for s in state["steps"]]))
+    return row
