@@ -191,6 +191,7 @@ def figure_before_after(
     title: str | None = None,
     summary: str | None = None,
     labels: tuple[str, str] = ("before (rest pose)", "after"),
+    target_label: str = "handle targets",
     elev: float = 24.0,
     azim: float = -58.0,
     dpi: int = 110,
@@ -198,7 +199,8 @@ def figure_before_after(
 ):
     """The before/after picture of `render_before_after` as a matplotlib `Figure` (for a
     notebook, or to add to before saving); same arguments, plus `labels` for the two
-    panels and the figure `width` in inches. Close it with ``plt.close(fig)`` when done."""
+    panels, `target_label` for what the black dots are, and the figure `width` in inches.
+    Close it with ``plt.close(fig)`` when done."""
     faces = np.asarray(faces, dtype=np.int64)
     before = np.asarray(before, dtype=np.float64)
     after = np.asarray(after, dtype=np.float64)
@@ -219,7 +221,7 @@ def figure_before_after(
     if title:
         fig.suptitle(title, fontsize=13, y=0.985)
     if has_note:
-        note = "red: handle region" + ("   black dots: handle targets" if targets is not None
+        note = "red: handle region" + (f"   black dots: {target_label}" if targets is not None
                                          else "")
         fig.text(0.03, 0.015, note, fontsize=8, va="bottom", color="#555555")
     if summary:
