@@ -76,10 +76,12 @@ class ReducedModel(eqx.Module):
 
     @property
     def num_nodes(self) -> int:
+        """n, the number of nodes (rows of `nodes`)."""
         return self.nodes.shape[0]
 
     @property
     def num_pairs(self) -> int:
+        """P, the number of unique pairs ``j < k`` of the energy graph (rows of `pairs`)."""
         return self._pairs.array.shape[0]
 
     @classmethod

@@ -39,6 +39,7 @@ class PairMoments(eqx.Module):
 
     @property
     def num_terms(self) -> int:
+        """T, the number of energy terms (2P for per-ordered-neighbour kinds, else P)."""
         return self.mass.shape[0]
 
 

@@ -148,10 +148,13 @@ class RigidTransforms(eqx.Module):
 
     @property
     def num_nodes(self) -> int:
+        """n, the number of transforms (the axis before the last of `quat_wxyz`)."""
         return self.quat_wxyz.shape[-2]
 
     @property
     def rotation_matrix(self) -> Float[Array, "*batch n 3 3"]:
+        """`(*batch, n, 3, 3)` rotation matrices ``R_j`` (acting on column vectors: a row
+        of points ``p`` `(N, 3)` rotates as ``p @ R_j.T``)."""
         return quat_wxyz_to_matrix(self.quat_wxyz)
 
     def affine(self, nodes: Float[Array, "n 3"]):
