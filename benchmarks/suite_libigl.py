@@ -41,7 +41,7 @@ def run(ctx: C.Context):
             else:
                 scenes.append(s)
     configs = [("defaults", {})]
-    if not ctx.smoke:
+    if not ctx.quick:
         configs.append(("rtol=1e-6, xtol=1e-5", {"rtol": 1e-6, "xtol": 1e-5}))
     rows, targets = [], []
     for scene in scenes:
