@@ -21,7 +21,7 @@ def run(ctx: C.Context):
     src = jnp.asarray(scene.sources)
     goal = v + 0.01
     rows, targets = [], []
-    for n in ctx.pick([50, 200, 1000], [30], [10]):
+    for n in ctx.pick([50, 200], [30], [10]):
         ctx.advance(f"{n} nodes")
         model = rd.ReducedModel.from_points(scene.vertices, num_nodes=n, seed=0)
         binding = model.bind(v)

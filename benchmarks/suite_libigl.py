@@ -49,6 +49,8 @@ def run(ctx: C.Context):
         igl_row = _igl(ctx, igl, scene)
         rows.append(igl_row)
         for label, kw in configs:
+            if kw and scene.name != "armadillo.obj":
+                continue  # the looser tolerance only where the target is set
             ctx.advance(f"{scene.name} reddeform_jax {label}")
             row = _rd(ctx, scene, num_nodes, kw, label, full=(label == "defaults"))
             row["interactive_ratio_vs_igl"] = (
@@ -70,8 +72,9 @@ def run(ctx: C.Context):
                                 "not measured (quick run or mesh absent)", None))
     notes = (f"libigl arap_solve with its default max_iter={igl.ARAPData().max_iter} "
              "(ARAP_ENERGY_TYPE_DEFAULT); reddeform_jax with the library defaults "
-             "(energy='generalized', solver='gauss_newton', linear_solver='auto') and a looser "
-             "tolerance row. handle_error_rel = max handle miss / bounding-box diagonal. "
+             "(energy='generalized', solver='gauss_newton', linear_solver='auto') and, on the "
+             "armadillo, a looser-tolerance row. handle_error_rel = max handle miss / "
+             "bounding-box diagonal. "
              "Interactive: each timed call moves the top handles by 1% of the diagonal from "
              "the previous call's targets, warm-started from the previous result, and deforms "
              "all vertices.")

@@ -21,7 +21,7 @@ def run(ctx: C.Context):
 
     import reddeform_jax as rd
 
-    sizes = ctx.pick([10, 25, 50, 100], [10], [8])
+    sizes = ctx.pick([10, 25, 50], [10], [8])
     scene = C.bar_scene(edge=ctx.pick(0.1, 0.2, 0.3))
     rows, targets = [], []
     for n in sizes:

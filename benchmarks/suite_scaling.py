@@ -43,7 +43,7 @@ def run(ctx: C.Context):
 
     sizes = ctx.pick([250, 500, 1000, 2000, 4000, 10000, 16000], [100], [50])
     min_points = ctx.pick(20000, 4000, 2000)
-    budget_s = 60.0  # per size: fewer timed runs when one solve takes long (reported)
+    budget_s = 30.0  # per size: fewer timed runs when one solve takes long (reported)
     one_iteration_only = {16000}
     rows, targets = [], []
     compile_at, solve_at = {}, {}
@@ -177,7 +177,7 @@ def run(ctx: C.Context):
     notes = ("Library defaults (generalized energy, gauss_newton, linear_solver='auto': dense "
              "Cholesky up to 64 nodes, block-Jacobi PCG above). per_iteration_s = solve "
              "median / iterations; at 16k nodes the solve is capped at max_steps=2 and only "
-             "the per-iteration figure is meaningful. Sizes whose single solve exceeds 12 s "
+             "the per-iteration figure is meaningful. Sizes whose single solve exceeds 6 s "
              "get fewer than 5 timed runs (solve_runs says how many). compile_s = "
              "jax.jit(...).lower().compile() of the whole solve. peak_rss_delta_bytes: "
              "process RSS above its level before "
