@@ -10,7 +10,8 @@ def _blocks(lang):
     return re.findall(rf"```{lang}\n(.*?)```", README.read_text(), flags=re.S)
 
 
-def test_readme_python_example_runs(capsys):
+def test_readme_python_example_runs(capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the example writes its mesh to the working directory
     blocks = _blocks("python")
     assert blocks, "README has no python example"
     exec(compile(blocks[0], str(README), "exec"), {"__name__": "readme"})
