@@ -47,8 +47,9 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
     try:
         jax.devices()
-    except RuntimeError as e:
-        print(f"--device {args.device}: no such device here ({e})", file=sys.stderr)
+    except Exception as e:  # noqa: BLE001 - jax raises RuntimeError or AssertionError
+        print(f"--device {args.device}: no such device here ({type(e).__name__}: {e})",
+              file=sys.stderr)
         return 2
 
     from rich.console import Console
