@@ -21,13 +21,13 @@ from ._quadrature import (
     MonteCarlo as MonteCarlo,
     PointSet as PointSet,
 )
+from ._rigid import RigidTransforms as RigidTransforms, project_twist as project_twist
 from ._solve import (
     SOLVERS as SOLVERS,
     Solution as Solution,
     default_constraint_weight as default_constraint_weight,
     solve as solve,
 )
-from ._rigid import RigidTransforms as RigidTransforms, project_twist as project_twist
 from ._weights import WEIGHT_FAMILIES as WEIGHT_FAMILIES, Binding as Binding
 
 __version__ = "0.1.0"

@@ -18,7 +18,9 @@ expressions ``-2 w_j (u' - D(u))`` and ``-2 w_j u x (u' - D(u))``.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._deform import blend
@@ -26,18 +28,44 @@ from ._rigid import RigidTransforms, skew
 from ._weights import Binding
 
 
+class CliquePairs(eqx.Module):
+    """The distinct ordered node pairs ``(a, b)`` that share a handle, found once.
+
+    Handles couple their K nodes pairwise (a K-clique each), but many handles share the
+    same pairs; the handle part of ``J^T J`` is summed per distinct pair (`handle_gram`),
+    which costs O(Q) per product instead of O(L K^2).
+
+    **Fields:** `pairs` `(Q, 2)` int; `index` `(L, K, K)` int, the pair of ``(l, p, q)``.
+    """
+
+    pairs: Int[Array, "Q 2"]
+    index: Int[Array, "L K K"]
+
+    @classmethod
+    def from_indices(cls, indices) -> CliquePairs:
+        """From concrete `(L, K)` handle indices (numpy work, at the Python boundary)."""
+        idx = np.asarray(indices, dtype=np.int64)
+        n = int(idx.max(initial=0)) + 1
+        code = (idx[:, :, None] * n + idx[:, None, :]).reshape(-1)  # (a, b) as one integer
+        codes, inverse = np.unique(code, return_inverse=True)
+        pairs = np.stack([codes // n, codes % n], axis=1)
+        index = inverse.reshape(idx.shape + idx.shape[-1:])
+        return cls(jnp.asarray(pairs, jnp.int32), jnp.asarray(index, jnp.int32))
+
+
 class Handles(eqx.Module):
     """Handle points bound to the model.
 
     **Fields:** `sources` `(L, 3)` rest positions ``u_l``; `targets` `(L, 3)` goals
     ``u'_l``; `binding` their sparse weights (`(L, K)` indices and ``phi``);
-    `weight` the scalar ``lambda`` of eq. 8.
+    `weight` the scalar ``lambda`` of eq. 8; `cliques` (optional) their `CliquePairs`.
     """
 
     sources: Float[Array, "L 3"]
     targets: Float[Array, "L 3"]
     binding: Binding
     weight: Float[Array, ""]
+    cliques: CliquePairs | None = None
 
     @property
     def indices(self) -> Int[Array, "L K"]:
@@ -85,3 +113,33 @@ def paper_identity_gradients(handles: Handles):
     d_cbar = -2.0 * phi * miss
     d_c = -2.0 * phi * jnp.cross(handles.sources[:, None, :], miss)
     return d_cbar, d_c
+
+
+class HandleGram(eqx.Module):
+    """Per distinct pair ``q = (a, b)`` of `CliquePairs`, the sums over the handles that
+    share it, with ``c_l = sqrt(lambda) phi_l`` and ``d_lk = u_l - g_k`` (rest frame):
+    ``w = sum c_la c_lb``, ``da = sum c_la c_lb d_la``, ``db = sum c_la c_lb d_lb`` and
+    ``m = sum c_la c_lb d_la d_lb^T``. With the arms ``R_k d_lk`` every handle block of
+    ``J^T J`` is bilinear in them, so these sums give it exactly (see `BlockJacobian`).
+    """
+
+    a: Int[Array, " Q"]
+    b: Int[Array, " Q"]
+    w: Float[Array, " Q"]
+    da: Float[Array, "Q 3"]
+    db: Float[Array, "Q 3"]
+    m: Float[Array, "Q 3 3"]
+
+    @classmethod
+    def build(cls, handles: Handles, nodes) -> HandleGram:
+        cl, idx = handles.cliques, handles.indices
+        c = jnp.sqrt(handles.weight) * handles.binding.weights
+        d = handles.sources[:, None, :] - nodes[idx]
+        cc = (c[:, :, None] * c[:, None, :]).reshape(-1)
+        da = jnp.broadcast_to(d[:, :, None, :], idx.shape + idx.shape[-1:] + (3,)).reshape(-1, 3)
+        db = jnp.broadcast_to(d[:, None, :, :], idx.shape + idx.shape[-1:] + (3,)).reshape(-1, 3)
+        q, num = cl.index.reshape(-1), cl.pairs.shape[0]
+        seg = lambda x: jax.ops.segment_sum(x, q, num)
+        m = seg(cc[:, None, None] * da[:, :, None] * db[:, None, :])
+        return cls(cl.pairs[:, 0], cl.pairs[:, 1], seg(cc), seg(cc[:, None] * da),
+                   seg(cc[:, None] * db), m)  # fmt: skip

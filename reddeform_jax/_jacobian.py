@@ -1,13 +1,20 @@
 """The block-sparse Jacobian of all residuals w.r.t. per-node left increments (DESIGN §6).
 
 Every residual term touches few nodes: a pair term (12 numbers) touches ``j`` and ``k``,
-a handle (3 numbers) its K supporting nodes. The Jacobian is kept as those small blocks;
-products with it and with the normal matrix ``J^T J`` are gathers and `segment_sum`s,
-O(terms) work and memory. Nothing of size ``n x n`` exists unless asked for
-(`dense_normal`, used only by the small-``n`` Cholesky path).
+a handle (3 numbers) its K supporting nodes. Increments are node-centred: ``(v_i,
+omega_i)`` moves ``T_i`` to ``y -> T_i(y) + v_i + omega_i x (T_i(y) - p_i)``, with
+``p_i = T_i(g_i)``. Every block then has the form ``c [ I | -[a]x ]`` (a point moved by the
+increment) or ``c [ 0 | -[f]x ]`` (a direction turned by it), so the Jacobian is stored
+as those *arms* ``a, f`` and scales ``c``, and products with ``J``, ``J^T`` and ``J^T J``
+are cross products, gathers and `segment_sum`s: O(terms) work, no small matrix
+products, nothing of size ``n x n`` (except `dense_normal`, for the small-n direct path).
 
-Increments are node-centred: ``(v_j, omega_j)`` moves ``T_j`` to
-``y -> T_j(y) + v_j + omega_j x (T_j(y) - p_j)``, ``p_j = T_j(g_j)``.
+Pair term ``t`` (hand-derived, checked against autodiff in the tests), with
+``e = T_j(mu) - T_k(mu)``, ``F = (R_j - R_k) L`` and ``s = sqrt(m0)``:
+``de = s (v_j + omega_j x a_j - v_k - omega_k x a_k)`` with ``a_i = T_i(mu) - p_i``;
+``dF[:, c] = s (omega_j x f_jc - omega_k x f_kc)`` with ``f_ic = R_i L[:, c]``.
+Handle ``l``: ``dr_l = sqrt(lambda) sum_k phi_lk (v_k + omega_k x a_lk)``,
+``a_lk = T_k(u_l) - p_k`` (see `reddeform_jax._constraints`).
 """
 
 from __future__ import annotations
@@ -17,97 +24,214 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from ._constraints import Handles, constraint_jacobian_blocks
+from ._constraints import HandleGram, Handles
 from ._moments import PairMoments
 from ._rigid import RigidTransforms, skew
 
+_seg = jax.ops.segment_sum
 
-def pair_jacobian_blocks(moments: PairMoments, nodes, transforms: RigidTransforms):
-    """``(d r / d inc_j, d r / d inc_k)`` `(T, 12, 6)` each, for `pair_residuals`.
 
-    With ``e = T_j(mu) - T_k(mu)`` and ``F = (R_j - R_k) L``:
-    ``de/dv_j = I``, ``de/domega_j = -[T_j(mu) - p_j]x``, ``dF_c/domega_j = -[R_j L_c]x``;
-    node ``k`` enters with the opposite sign, all scaled by ``sqrt(m0)``.
+def _point_gram(c2, a):
+    """``c^2 [I, -[a]x; [a]x, |a|^2 I - a a^T]``: the Gram block of ``c [I | -[a]x]``."""
+    eye = jnp.eye(3, dtype=a.dtype)
+    k = skew(a)
+    rr = jnp.sum(a * a, -1)[..., None, None] * eye - a[..., :, None] * a[..., None, :]
+    top = jnp.concatenate([jnp.broadcast_to(eye, k.shape), -k], -1)
+    return c2[..., None, None] * jnp.concatenate([top, jnp.concatenate([k, rr], -1)], -2)
+
+
+def _direction_gram(c2, f):
+    """Gram block of ``c [0 | -[f_c]x]`` summed over the columns ``f[..., :, c]``."""
+    ff = jnp.sum(f * f, axis=(-2, -1))[..., None, None] * jnp.eye(3, dtype=f.dtype)
+    rr = ff - jnp.einsum("...ac,...bc->...ab", f, f)
+    out = jnp.zeros(f.shape[:-2] + (6, 6), f.dtype)
+    return out.at[..., 3:, 3:].set(c2[..., None, None] * rr)
+
+
+class RotatedGram(eqx.Module):
+    """`HandleGram` sums turned into the current pose: ``ra = R_a da``, ``rb = R_b db``,
+    ``mr = R_a m R_b^T``. Then the handle part of ``J^T J`` maps node ``b``'s increment
+    ``(v, omega)`` to node ``a`` as ``(w v + omega x rb, ra x v + tr(mr) omega - mr^T omega)``.
     """
-    r = transforms.rotation_matrix
-    j, k, mu, chol = moments.j, moments.k, moments.mean, moments.chol
-    scale = jnp.sqrt(moments.mass)[:, None, None]
-    eye = jnp.broadcast_to(jnp.eye(3, dtype=mu.dtype), mu.shape[:-1] + (3, 3))
 
-    def block(i):
-        arm = jnp.einsum("tab,tb->ta", r[i], mu - nodes[i])  # T_i(mu) - p_i
-        top = jnp.concatenate([eye, -skew(arm)], axis=-1)  # (T, 3, 6)
-        cols = jnp.einsum("tab,tbc->tca", r[i], chol)  # column c of R_i L: (T, 3, 3)
-        # vec((R_i L)) is row-major: entry (a, c) sits at 3a + c.
-        rot = -skew(cols)  # (T, c, a, 3): d (R_i L)[:, c] / d omega
-        rot = jnp.transpose(rot, (0, 2, 1, 3)).reshape(-1, 9, 3)
-        bottom = jnp.concatenate([jnp.zeros((mu.shape[0], 9, 3), mu.dtype), rot], axis=-1)
-        return jnp.concatenate([top, bottom], axis=1)
+    a: Int[Array, " Q"]
+    b: Int[Array, " Q"]
+    w: Float[Array, " Q"]
+    ra: Float[Array, "Q 3"]
+    rb: Float[Array, "Q 3"]
+    mr: Float[Array, "Q 3 3"]
 
-    return scale * block(j), -scale * block(k)
+    @classmethod
+    def build(cls, g: HandleGram, r) -> RotatedGram:
+        ra = jnp.einsum("qij,qj->qi", r[g.a], g.da)
+        rb = jnp.einsum("qij,qj->qi", r[g.b], g.db)
+        mr = jnp.einsum("qij,qjk,qlk->qil", r[g.a], g.m, r[g.b])
+        return cls(g.a, g.b, g.w, ra, rb, mr)
+
+    def mv(self, x, num_nodes: int):
+        v, w = x[self.b, :3], x[self.b, 3:]
+        tr = jnp.trace(self.mr, axis1=-2, axis2=-1)[:, None]
+        out_v = self.w[:, None] * v + jnp.cross(w, self.rb)
+        out_w = jnp.cross(self.ra, v) + tr * w - jnp.einsum("qji,qj->qi", self.mr, w)
+        return _seg(jnp.concatenate([out_v, out_w], -1), self.a, num_nodes)
+
+    def block_diagonal(self, num_nodes: int):
+        eye = jnp.eye(3, dtype=self.w.dtype)
+        tr = jnp.trace(self.mr, axis1=-2, axis2=-1)[:, None, None]
+        top = jnp.concatenate([self.w[:, None, None] * eye, -skew(self.rb)], -1)
+        bottom = jnp.concatenate([skew(self.ra), tr * eye - jnp.swapaxes(self.mr, -1, -2)], -1)
+        blocks = jnp.concatenate([top, bottom], -2) * (self.a == self.b)[:, None, None]
+        return _seg(blocks, self.a, num_nodes)
 
 
 class BlockJacobian(eqx.Module):
-    """The Jacobian ``J`` as blocks; residual order is (pair terms `(T, 12)`, handles `(L, 3)`)."""
+    """``J`` as arms and scales; residual order is (pair terms `(T, 12)`, handles `(L, 3)`)."""
 
     pair_j: Int[Array, " T"]
     pair_k: Int[Array, " T"]
-    block_j: Float[Array, "T 12 6"]
-    block_k: Float[Array, "T 12 6"]
+    pair_scale: Float[Array, " T"]
+    arm_j: Float[Array, "T 3"]
+    arm_k: Float[Array, "T 3"]
+    dir_j: Float[Array, "T 3 3"]  # columns f_jc = R_j L[:, c]
+    dir_k: Float[Array, "T 3 3"]
     handle_nodes: Int[Array, "L K"]
-    handle_blocks: Float[Array, "L K 3 6"]
+    handle_scale: Float[Array, "L K"]  # sqrt(lambda) phi_lk
+    handle_arm: Float[Array, "L K 3"]
+    gram: RotatedGram | None
     num_nodes: int = eqx.field(static=True)
 
     @classmethod
-    def build(cls, moments: PairMoments, handles: Handles, nodes, transforms):
-        bj, bk = pair_jacobian_blocks(moments, nodes, transforms)
-        hb = constraint_jacobian_blocks(handles, nodes, transforms)
-        return cls(moments.j, moments.k, bj, bk, handles.indices, hb, nodes.shape[0])
+    def build(
+        cls, moments: PairMoments, handles: Handles, nodes, transforms: RigidTransforms,
+        gram: HandleGram | None = None,
+    ):  # fmt: skip
+        """The blocks at ``transforms``; pass the pose-independent `HandleGram` of the
+        handles (built once per problem) to get the O(Q) handle products."""
+        r = transforms.rotation_matrix
+        j, k, mu = moments.j, moments.k, moments.mean
+        arm = lambda i: jnp.einsum("tab,tb->ta", r[i], mu - nodes[i])
+        cols = lambda i: jnp.einsum("tab,tbc->tac", r[i], moments.chol)
+        idx = handles.indices
+        rel = handles.sources[:, None, :] - nodes[idx]
+        handle_arm = jnp.einsum("lkab,lkb->lka", r[idx], rel)
+        handle_scale = jnp.sqrt(handles.weight) * handles.binding.weights
+        scale = jnp.sqrt(jnp.maximum(moments.mass, 0.0))
+        rotated = None if gram is None else RotatedGram.build(gram, r)
+        return cls(
+            j, k, scale, arm(j), arm(k), cols(j), cols(k),
+            idx, handle_scale, handle_arm, rotated, nodes.shape[0],
+        )  # fmt: skip
 
     def mv(self, x: Float[Array, "n 6"]):
         """``J x`` as ``(pair residuals (T, 12), handle residuals (L, 3))``."""
-        rp = jnp.einsum("tab,tb->ta", self.block_j, x[self.pair_j]) + jnp.einsum(
-            "tab,tb->ta", self.block_k, x[self.pair_k]
-        )
-        rh = jnp.einsum("lkab,lkb->la", self.handle_blocks, x[self.handle_nodes])
-        return rp, rh
+        return self._pairs_mv(x), self._handles_mv(x)
 
     def rmv(self, res) -> Float[Array, "n 6"]:
-        """``J^T r`` for ``r = (pair (T, 12), handle (L, 3))``: scatter by `segment_sum`."""
+        """``J^T r`` for ``r = (pair (T, 12), handle (L, 3))``, scattered by `segment_sum`."""
         rp, rh = res
-        n = self.num_nodes
-        seg = jax.ops.segment_sum
-        out = seg(jnp.einsum("tab,ta->tb", self.block_j, rp), self.pair_j, n)
-        out = out + seg(jnp.einsum("tab,ta->tb", self.block_k, rp), self.pair_k, n)
-        hv = jnp.einsum("lkab,la->lkb", self.handle_blocks, rh)
-        return out + seg(hv.reshape(-1, 6), self.handle_nodes.reshape(-1), n)
+        return self._pairs_rmv(rp) + self._handles_rmv(rh)
 
     def normal_mv(self, x: Float[Array, "n 6"]) -> Float[Array, "n 6"]:
-        """``J^T J x`` without forming ``J^T J``."""
-        return self.rmv(self.mv(x))
+        """``J^T J x`` without forming ``J^T J``; the handle part per clique pair when the
+        handles came with `CliquePairs` (O(Q) instead of O(L K))."""
+        handles = (
+            self._handles_rmv(self._handles_mv(x))
+            if self.gram is None
+            else self.gram.mv(x, self.num_nodes)
+        )
+        return self._pairs_rmv(self._pairs_mv(x)) + handles
+
+    def _pairs_mv(self, x):
+        v, w = x[:, :3], x[:, 3:]
+        j, k = self.pair_j, self.pair_k
+        top = v[j] - v[k] + jnp.cross(w[j], self.arm_j) - jnp.cross(w[k], self.arm_k)
+        turn = lambda wi, f: jnp.cross(wi[:, None, :], jnp.swapaxes(f, -1, -2))  # (T, c, a)
+        dfc = turn(w[j], self.dir_j) - turn(w[k], self.dir_k)
+        bottom = jnp.swapaxes(dfc, -1, -2).reshape(-1, 9)  # row-major (a, c)
+        return self.pair_scale[:, None] * jnp.concatenate([top, bottom], -1)
+
+    def _handles_mv(self, x):
+        h = self.handle_nodes
+        moved = x[h, :3] + jnp.cross(x[h, 3:], self.handle_arm)
+        return jnp.sum(self.handle_scale[..., None] * moved, axis=1)
+
+    def _pairs_rmv(self, rp):
+        n = self.num_nodes
+        rp = self.pair_scale[:, None] * rp
+        rho = rp[:, :3]
+        cols = jnp.swapaxes(rp[:, 3:].reshape(-1, 3, 3), -1, -2)  # (T, c, a): columns
+        torque = lambda arm, f: jnp.cross(arm, rho) + jnp.sum(
+            jnp.cross(jnp.swapaxes(f, -1, -2), cols), axis=1
+        )
+        gj = jnp.concatenate([rho, torque(self.arm_j, self.dir_j)], -1)
+        gk = -jnp.concatenate([rho, torque(self.arm_k, self.dir_k)], -1)
+        return _seg(gj, self.pair_j, n) + _seg(gk, self.pair_k, n)
+
+    def _handles_rmv(self, rh):
+        hr = self.handle_scale[..., None] * rh[:, None, :]
+        gh = jnp.concatenate([hr, jnp.cross(self.handle_arm, hr)], -1)
+        return _seg(gh.reshape(-1, 6), self.handle_nodes.reshape(-1), self.num_nodes)
 
     def block_diagonal(self) -> Float[Array, "n 6 6"]:
         """The 6x6 diagonal blocks of ``J^T J`` (the block-Jacobi preconditioner)."""
         n = self.num_nodes
-        seg = jax.ops.segment_sum
-        gram = lambda b: jnp.einsum("...ab,...ac->...bc", b, b)
-        d = seg(gram(self.block_j), self.pair_j, n) + seg(gram(self.block_k), self.pair_k, n)
-        hb = gram(self.handle_blocks).reshape(-1, 6, 6)
-        return d + seg(hb, self.handle_nodes.reshape(-1), n)
+        s2 = self.pair_scale**2
+        dj = _point_gram(s2, self.arm_j) + _direction_gram(s2, self.dir_j)
+        dk = _point_gram(s2, self.arm_k) + _direction_gram(s2, self.dir_k)
+        out = _seg(dj, self.pair_j, n) + _seg(dk, self.pair_k, n)
+        if self.gram is not None:
+            return out + self.gram.block_diagonal(n)
+        dh = _point_gram(self.handle_scale**2, self.handle_arm).reshape(-1, 6, 6)
+        return out + _seg(dh, self.handle_nodes.reshape(-1), n)
+
+    def dense_blocks(self):
+        """Explicit blocks ``(d r_t / d inc_j, d r_t / d inc_k)`` `(T, 12, 6)` and the handle
+        blocks `(L, K, 3, 6)` (for `dense_normal` and the tests)."""
+        dtype = self.arm_j.dtype
+        eye = jnp.eye(3, dtype=dtype)
+
+        def pair_block(arm, f):
+            top = jnp.concatenate([jnp.broadcast_to(eye, arm.shape + (3,)), -skew(arm)], -1)
+            rot = -skew(jnp.swapaxes(f, -1, -2))  # (T, c, a, 3)
+            rot = jnp.swapaxes(rot, 1, 2).reshape(-1, 9, 3)
+            bottom = jnp.concatenate([jnp.zeros_like(rot), rot], -1)
+            return self.pair_scale[:, None, None] * jnp.concatenate([top, bottom], 1)
+
+        h = self.handle_scale[..., None, None] * jnp.concatenate(
+            [jnp.broadcast_to(eye, self.handle_arm.shape + (3,)), -skew(self.handle_arm)], -1
+        )
+        return pair_block(self.arm_j, self.dir_j), -pair_block(self.arm_k, self.dir_k), h
 
     def dense_normal(self) -> Float[Array, "6n 6n"]:
         """``J^T J`` as a dense `(6n, 6n)` matrix, assembled from blocks (small ``n`` only)."""
         n = self.num_nodes
-        h = jnp.zeros((n, n, 6, 6), self.block_j.dtype)
-        bj, bk = self.block_j, self.block_k
+        bj, bk, hb = self.dense_blocks()
         cross = lambda a, b: jnp.einsum("...ab,...ac->...bc", a, b)
+        h = jnp.zeros((n, n, 6, 6), bj.dtype)
         h = h.at[self.pair_j, self.pair_j].add(cross(bj, bj))
         h = h.at[self.pair_k, self.pair_k].add(cross(bk, bk))
         h = h.at[self.pair_j, self.pair_k].add(cross(bj, bk))
         h = h.at[self.pair_k, self.pair_j].add(cross(bk, bj))
-        hb, hn = self.handle_blocks, self.handle_nodes
-        pair_blocks = jnp.einsum("lpab,lqac->lpqbc", hb, hb)
-        rows = jnp.broadcast_to(hn[:, :, None], pair_blocks.shape[:3])
-        cols = jnp.broadcast_to(hn[:, None, :], pair_blocks.shape[:3])
-        h = h.at[rows, cols].add(pair_blocks)
+        hn = self.handle_nodes
+        blocks = jnp.einsum("lpab,lqac->lpqbc", hb, hb)
+        rows = jnp.broadcast_to(hn[:, :, None], blocks.shape[:3])
+        cols = jnp.broadcast_to(hn[:, None, :], blocks.shape[:3])
+        h = h.at[rows, cols].add(blocks)
         return jnp.transpose(h, (0, 2, 1, 3)).reshape(6 * n, 6 * n)
+
+
+def pair_jacobian_blocks(moments: PairMoments, nodes, transforms: RigidTransforms):
+    """``(d r / d inc_j, d r / d inc_k)`` `(T, 12, 6)` each, for `pair_residuals`."""
+    empty = Handles(
+        jnp.zeros((0, 3), nodes.dtype), jnp.zeros((0, 3), nodes.dtype),
+        _empty_binding(nodes.dtype), jnp.asarray(1.0, nodes.dtype),
+    )  # fmt: skip
+    bj, bk, _ = BlockJacobian.build(moments, empty, nodes, transforms).dense_blocks()
+    return bj, bk
+
+
+def _empty_binding(dtype):
+    from ._weights import Binding
+
+    return Binding(jnp.zeros((0, 1), jnp.int32), jnp.zeros((0, 1), dtype), jnp.zeros(0, dtype))
+

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import jaxlie
 from jaxtyping import Array, Float
 
-from ._constraints import Handles, constraint_residuals
+from ._constraints import HandleGram, Handles, constraint_residuals
 from ._jacobian import BlockJacobian
 from ._moments import PairMoments, pair_residuals
 from ._rigid import (
@@ -32,8 +32,9 @@ class Problem(eqx.Module):
     moments: PairMoments
     handles: Handles
     nodes: Float[Array, "n 3"]
-    centre: Float[Array, 3]
+    centre: Float[Array, " 3"]
     scale: Float[Array, ""]
+    gram: HandleGram | None
 
     @classmethod
     def build(cls, nodes, moments: PairMoments, handles: Handles) -> Problem:
@@ -48,7 +49,9 @@ class Problem(eqx.Module):
         handles = eqx.tree_at(
             lambda h: (h.sources, h.targets), handles, (to(handles.sources), to(handles.targets))
         )
-        return cls(moments, handles, to(nodes), centre, scale)
+        nodes = to(nodes)
+        gram = None if handles.cliques is None else HandleGram.build(handles, nodes)
+        return cls(moments, handles, nodes, centre, scale, gram)
 
     def to_local(self, t: RigidTransforms) -> RigidTransforms:
         return RigidTransforms(t.quat_wxyz, t.translation / self.scale)
@@ -64,7 +67,7 @@ class Problem(eqx.Module):
         )
 
     def jacobian(self, t: RigidTransforms) -> BlockJacobian:
-        return BlockJacobian.build(self.moments, self.handles, self.nodes, t)
+        return BlockJacobian.build(self.moments, self.handles, self.nodes, t, self.gram)
 
 
 def sum_squares(res) -> Float[Array, ""]:

@@ -25,11 +25,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._constraints import Handles
+from ._constraints import CliquePairs, Handles
 from ._linalg import LinearSolverConfig, block_jacobi, pcg
 from ._model import ReducedModel
 from ._problem import Problem, chart, sum_squares
 from ._rigid import RigidTransforms
+from ._solvers import _common
 from ._solvers._common import RawResult, SolverOptions
 from ._validate import check_choice, check_points, is_traced
 from ._weights import bind, nearest_nodes, support_size
@@ -92,7 +93,7 @@ class _Params(eqx.Module):
     quadrature: object
 
 
-def _problem(params: _Params, indices, spec: _Spec) -> Problem:
+def _problem(params: _Params, support, spec: _Spec) -> Problem:
     from ._energy import energy_moments
 
     m = params.model
@@ -103,14 +104,15 @@ def _problem(params: _Params, indices, spec: _Spec) -> Problem:
         pair_weight=spec.pair_weight,
         quadrature=params.quadrature,
     )
+    indices, cliques = support
     binding = bind(m.weight, m.nodes, m.sigma, params.sources, m.k_support, indices)
-    handles = Handles(params.sources, params.targets, binding, params.weight)
+    handles = Handles(params.sources, params.targets, binding, params.weight, cliques)
     return Problem.build(m.nodes, moments, handles)
 
 
 @eqx.filter_custom_vjp
-def _argmin(params: _Params, indices, init: RigidTransforms, spec: _Spec) -> RawResult:
-    problem = _problem(jax.lax.stop_gradient(params), indices, spec)
+def _argmin(params: _Params, support, init: RigidTransforms, spec: _Spec) -> RawResult:
+    problem = _problem(jax.lax.stop_gradient(params), support, spec)
     raw = _solver_fn(spec.solver)(problem, problem.to_local(init), spec.options)
     t = problem.to_world(raw.transforms)
     finite = jnp.all(jnp.isfinite(t.quat_wxyz)) & jnp.all(jnp.isfinite(t.translation))
@@ -118,14 +120,14 @@ def _argmin(params: _Params, indices, init: RigidTransforms, spec: _Spec) -> Raw
 
 
 @_argmin.def_fwd
-def _argmin_fwd(perturbed, params, indices, init, spec):
+def _argmin_fwd(perturbed, params, support, init, spec):
     del perturbed
-    out = _argmin.fn(params, indices, init, spec)
+    out = _argmin.fn(params, support, init, spec)
     return out, out.transforms
 
 
 @_argmin.def_bwd
-def _argmin_bwd(solution, grad_out, perturbed, params, indices, init, spec):
+def _argmin_bwd(solution, grad_out, perturbed, params, support, init, spec):
     del init
     ct = grad_out.transforms
     zeros_like = lambda a, g: jnp.zeros_like(a) if g is None else g
@@ -133,7 +135,7 @@ def _argmin_bwd(solution, grad_out, perturbed, params, indices, init, spec):
         zeros_like(solution.quat_wxyz, ct.quat_wxyz),
         zeros_like(solution.translation, ct.translation),
     )
-    fixed = _problem(jax.lax.stop_gradient(params), indices, spec)
+    fixed = _problem(jax.lax.stop_gradient(params), support, spec)
     base = fixed.to_local(solution)
     y0 = jnp.zeros(base.translation.shape[:-1] + (6,), base.translation.dtype)
 
@@ -142,7 +144,7 @@ def _argmin_bwd(solution, grad_out, perturbed, params, indices, init, spec):
     (y_bar,) = pull(ct)
 
     def grad_y(p: _Params):
-        problem = _problem(p, indices, spec)
+        problem = _problem(p, support, spec)
         return jax.grad(lambda y: sum_squares(problem.residuals(chart(base, y))))(y0)
 
     hvp = lambda z: jax.jvp(
@@ -200,8 +202,10 @@ def solve(
     - `linear_solver`: `"auto" | "cg" | "cholesky"` for the normal equations
       (`cg_rtol`, `cg_max_steps` for PCG); `damping`: initial LM damping of
       `linearize_project`.
-    - `progress`: optional ``progress(step, energy, max_handle_error)`` called from inside
-      the compiled loop (host callback).
+    - `progress`: optional ``progress(step, energy, max_handle_error)`` called on the host
+      at every accepted iteration (world units), while `solve` waits for the result; one
+      compilation serves every callback. Under an enclosing `jax.jit` it is not called.
+      `jaxopt_lm` reports nothing (jaxopt's loop has no hook).
 
     **Returns:** a `Solution`. Non-convergence is a value (`converged`), never an error.
 
@@ -222,15 +226,8 @@ def solve(
             f"init has transforms of shape {init.quat_wxyz.shape[:-1]}, the model has "
             f"{model.num_nodes} nodes"
         )
-    from ._energy import energy_moments
-
-    num_terms = jax.eval_shape(
-        lambda m: energy_moments(
-            m, kind=energy, method=method, pair_weight=pair_weight, quadrature=quadrature
-        ),
-        model,
-    ).mass.shape[0]
     if constraint_weight is None:
+        num_terms = _num_terms(model, energy, method, pair_weight, quadrature)
         constraint_weight = default_constraint_weight(num_terms, sources.shape[0])
     if not is_traced(constraint_weight) and not (
         np.isfinite(constraint_weight) and constraint_weight > 0
@@ -241,8 +238,9 @@ def solve(
 
     k = support_size(model.weight, model.k_support, model.num_nodes)
     indices = nearest_nodes(model.nodes, sources, k)
-    if not is_traced(sources) and not is_traced(model.nodes):
-        model.bind(sources)  # refuses handles outside every node's support
+    cliques = None
+    if not is_traced(indices):  # handles sharing node pairs are summed per pair
+        cliques = _clique_pairs(np.asarray(indices)[:, : min(model.k_support, k)])
 
     options = SolverOptions(
         max_steps=max_steps,
@@ -250,26 +248,77 @@ def solve(
         xtol=xtol,
         damping=damping,
         linear=LinearSolverConfig(linear_solver, cg_rtol, cg_max_steps),
-        progress=None if progress is None else _as_python(progress),
+        progress=progress is not None,
     )
     spec = _Spec(energy, method, pair_weight, solver, options)
     params = _Params(
         model, sources, targets, jnp.asarray(constraint_weight, model.nodes.dtype), quadrature
     )
-    return _solve_jit(params, indices, init, spec)
+    if progress is None:
+        sol, support_min = _solve_jit(params, (indices, cliques), init, spec)
+    else:
+        _common.PROGRESS[0] = progress
+        try:
+            sol, support_min = jax.block_until_ready(
+                _solve_jit(params, (indices, cliques), init, spec)
+            )
+        finally:
+            _common.PROGRESS[0] = None
+    if not is_traced(support_min) and not float(support_min) > 0:
+        # Checked on the compiled solve's own binding, so it costs no extra pass.
+        raise ValueError(
+            "some handle points (sources) lie outside every node's support; add nodes or "
+            "widen sigma"
+        )
+    return sol
+
+
+def _num_terms(model, energy, method, pair_weight, quadrature) -> int:
+    """Number of energy terms (for the default constraint weight), traced once per setting."""
+    from ._energy import energy_moments
+
+    spec = (energy, method, pair_weight)
+    if quadrature is None:
+        key = (model.num_nodes, model.weight, model._pairs, spec)
+        if key in _NUM_TERMS:
+            return _NUM_TERMS[key]
+    fn = lambda m: energy_moments(
+        m, kind=energy, method=method, pair_weight=pair_weight, quadrature=quadrature
+    )
+    num = jax.eval_shape(fn, model).mass.shape[0]
+    if quadrature is None:
+        _NUM_TERMS[key] = num
+    return num
+
+
+_NUM_TERMS: dict = {}
+
+
+def _clique_pairs(indices: np.ndarray) -> CliquePairs:
+    """`CliquePairs.from_indices`, remembered for the last few handle sets (interactive use
+    re-solves with the same sources many times)."""
+    key = (indices.shape, indices.tobytes())
+    if key not in _CLIQUES:
+        if len(_CLIQUES) >= 8:
+            _CLIQUES.pop(next(iter(_CLIQUES)))
+        _CLIQUES[key] = CliquePairs.from_indices(indices)
+    return _CLIQUES[key]
+
+
+_CLIQUES: dict = {}
 
 
 @eqx.filter_jit
-def _solve_jit(params: _Params, indices, init: RigidTransforms, spec: _Spec) -> Solution:
-    raw = _argmin(params, indices, jax.lax.stop_gradient(init), spec)
-    problem = _problem(params, indices, spec)
+def _solve_jit(params: _Params, support, init: RigidTransforms, spec: _Spec) -> Solution:
+    raw = _argmin(params, support, jax.lax.stop_gradient(init), spec)
+    problem = _problem(params, support, spec)
     pair_res, handle_res = problem.residuals(problem.to_local(raw.transforms))
     s2 = problem.scale**2
     terms = {"deformation": s2 * jnp.sum(pair_res**2), "constraint": s2 * jnp.sum(handle_res**2)}
     handle_error = (
         jnp.max(jnp.linalg.norm(handle_res, axis=-1)) * problem.scale / jnp.sqrt(params.weight)
     )
-    return Solution(
+    sol = Solution(
         raw.transforms,
         raw.converged,
         raw.num_steps,
@@ -277,10 +326,4 @@ def _solve_jit(params: _Params, indices, init: RigidTransforms, spec: _Spec) -> 
         terms,
         handle_error,
     )
-
-
-def _as_python(progress: Callable) -> Callable:
-    def call(step, energy, handle_error):
-        progress(int(step), float(energy), float(handle_error))
-
-    return call
+    return sol, jnp.min(problem.handles.binding.raw_sum)

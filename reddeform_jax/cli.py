@@ -114,7 +114,7 @@ def demo(out_dir="out", *, quiet: bool = False) -> int:
     scene = bar_scene()
     model, mesh = scene.model, scene.mesh
     solve_start = time.perf_counter()
-    sol = rd.solve(model, scene.sources, scene.targets)
+    sol = _solve_with_progress(quiet, model, scene.sources, scene.targets)
     transforms = sol.transforms
     rest = np.asarray(mesh.vertices)
     after = np.asarray(rd.deform(model, transforms, rest))
@@ -149,6 +149,26 @@ def demo(out_dir="out", *, quiet: bool = False) -> int:
     return EXIT_OK
 
 
+def _solve_with_progress(quiet: bool, *args, **kwargs):
+    """`rd.solve`, showing the iteration, energy and handle error while it runs (a live
+    status line on a terminal; nothing when quiet or not a terminal)."""
+    import reddeform_jax as rd
+
+    if quiet:
+        return rd.solve(*args, **kwargs)
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    with console.status("compiling the solver ...") as status:
+
+        def progress(step, energy, handle_error):
+            status.update(
+                f"iteration {step}: energy {energy:.6g}, max handle error {handle_error:.3g}"
+            )
+
+        return rd.solve(*args, progress=progress, **kwargs)
+
+
 def deform_command(args) -> int:
     """``reddeform deform``: solve for node transforms from handles and deform the mesh."""
     import trimesh
@@ -175,10 +195,9 @@ def deform_command(args) -> int:
     _say(args.quiet, f"model: {model.num_nodes} {args.weight} nodes, {model.num_pairs} pairs; "
          f"solving ({args.energy} energy, {args.solver}) ...")
 
-    if not hasattr(rd, "solve"):
-        print("reddeform: error: this build has no solver (rd.solve)", file=sys.stderr)
-        return 1
-    sol = rd.solve(model, rest[indices], targets, energy=args.energy, solver=args.solver)
+    sol = _solve_with_progress(
+        args.quiet, model, rest[indices], targets, energy=args.energy, solver=args.solver
+    )
     converged = bool(np.all(np.asarray(sol.converged)))
     steps = int(np.max(np.asarray(sol.num_steps)))
     err = float(sol.max_handle_error)

@@ -12,8 +12,6 @@ import trimesh
 import reddeform_jax as rd
 from reddeform_jax import cli
 
-HAS_SOLVE = hasattr(rd, "solve")
-needs_solve = pytest.mark.skipif(not HAS_SOLVE, reason="rd.solve has not landed yet")
 
 
 @pytest.fixture
@@ -42,7 +40,7 @@ def test_demo_writes_both_files(tmp_path, capsys):
     for name in ("deformed.obj", "before_after.png"):
         assert (tmp_path / "demo" / name).stat().st_size > 1000
     assert "nodes" in out and "handle error" in out and "time" in out
-    assert "PRESCRIBED" in out or HAS_SOLVE
+    assert "converged" in out and "iterations" in out and "energy" in out
     deformed = trimesh.load(tmp_path / "demo" / "deformed.obj", process=False)
     assert len(deformed.vertices) > 1000
     assert (tmp_path / "demo" / "before_after.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -211,7 +209,6 @@ def test_deform_wiring_with_a_stand_in_solver(tmp_path, mesh_path, capsys, monke
                                atol=1e-6)  # identity transforms: the rest shape
 
 
-@needs_solve
 def test_deform_solves_and_writes(tmp_path, capsys):
     bar = trimesh.creation.box(extents=(2.0, 0.5, 0.5)).subdivide_to_size(0.25)
     mesh_path = tmp_path / "bar.obj"

@@ -68,7 +68,11 @@ def test_rigid_consistent_handles_give_that_motion(bar, solver, energy, which):
     assert bool(sol.converged)
     moved = np.asarray(rd.deform(model, sol.transforms, pts))
     assert np.abs(moved - (pts @ r.T + t)).max() <= 1e-6 * diag(pts)
-    np.testing.assert_allclose(np.asarray(sol.transforms.rotation_matrix), np.broadcast_to(r, (model.num_nodes, 3, 3)), atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(sol.transforms.rotation_matrix),
+        np.broadcast_to(r, (model.num_nodes, 3, 3)),
+        atol=1e-6,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -89,7 +93,11 @@ def test_bend_and_twist_all_solvers_agree(bend_twist):
     for solver in SOLVERS:
         history = []
         sol = rd.solve(
-            model, sources, targets, solver=solver, max_steps=200,
+            model,
+            sources,
+            targets,
+            solver=solver,
+            max_steps=200,
             progress=lambda step, e, h: history.append(e),
         )
         assert bool(sol.converged), solver
@@ -106,7 +114,9 @@ def test_default_constraint_weight_lands_the_demo_bend():
     pts = bar_points(subdivisions=3)
     model = rd.ReducedModel.from_points(pts, num_nodes=40)
     left, right = end_handles(pts)
-    targets = np.r_[pts[left], (pts[right] - [2.0, 0, 0]) @ rot([0, 0, 1], np.pi / 2).T + [0, 2.0, 0]]
+    targets = np.r_[
+        pts[left], (pts[right] - [2.0, 0, 0]) @ rot([0, 0, 1], np.pi / 2).T + [0, 2.0, 0]
+    ]
     sol = rd.solve(model, pts[np.r_[left, right]], targets)
     assert bool(sol.converged)
     assert float(sol.max_handle_error) <= 1e-3 * diag(pts)
@@ -149,14 +159,22 @@ def smooth():
     left, right = end_handles(pts, 0.1)
     idx = np.r_[left, right]
     sources = jnp.asarray(pts[idx])
-    targets = sources.at[len(left):].add(jnp.array([0.3, 0.6, -0.2]))
+    targets = sources.at[len(left) :].add(jnp.array([0.3, 0.6, -0.2]))
     goal = jnp.asarray(pts) * 1.1
     return pts, model, sources, targets, goal
 
 
 def _loss(model, sources, targets, pts, goal, solver="gauss_newton"):
-    sol = rd.solve(model, sources, targets, solver=solver, constraint_weight=10.0,
-                   rtol=1e-15, xtol=1e-13, max_steps=200)
+    sol = rd.solve(
+        model,
+        sources,
+        targets,
+        solver=solver,
+        constraint_weight=10.0,
+        rtol=1e-15,
+        xtol=1e-13,
+        max_steps=200,
+    )
     return jnp.sum((rd.deform(model, sol.transforms, pts) - goal) ** 2)
 
 
@@ -186,6 +204,7 @@ def test_gradient_through_solve_nodes_and_sigma(smooth):
     ds = jnp.asarray(rng.normal(size=model.sigma.shape))
     grads = jax.grad(lambda m: _loss(m, sources, targets, pts, goal))(model)
     for field, d in (("nodes", dn), ("sigma", ds)):
+
         def f(e, field=field, d=d):
             m = eqx.tree_at(lambda m: getattr(m, field), model, getattr(model, field) + e * d)
             return _loss(m, sources, targets, pts, goal)

@@ -19,7 +19,7 @@ class SolverOptions(eqx.Module):
     xtol: float = eqx.field(static=True, default=1e-9)
     damping: float = eqx.field(static=True, default=0.0)
     linear: LinearSolverConfig = LinearSolverConfig()
-    progress: object = eqx.field(static=True, default=None)
+    progress: bool = eqx.field(static=True, default=False)
 
 
 class RawResult(eqx.Module):
@@ -28,11 +28,23 @@ class RawResult(eqx.Module):
     num_steps: Int[Array, ""]
 
 
+# The user's progress callback lives here, not in the compiled program, so that any callback
+# reuses one compilation; `reddeform_jax.solve` sets it around a call and waits for the
+# result before clearing it.
+PROGRESS: list = [None]
+
+
+def _dispatch(step, energy, handle_error):
+    fn = PROGRESS[0]
+    if fn is not None:
+        fn(int(step), float(energy), float(handle_error))
+
+
 def report_progress(options: SolverOptions, problem, step, objective, residuals):
-    """Call ``options.progress(step, energy, max handle error)`` (world units) from inside
-    the compiled loop: a host callback, only when a callback is set."""
-    if options.progress is None:
+    """Report ``(step, energy, max handle error)`` (world units) to the host from inside the
+    compiled loop, when the solve was asked for progress."""
+    if not options.progress:
         return
     s = problem.scale
     handle = jnp.max(jnp.linalg.norm(residuals[1], axis=-1)) * s / jnp.sqrt(problem.handles.weight)
-    jax.debug.callback(options.progress, step, objective * s**2, handle)
+    jax.debug.callback(_dispatch, step, objective * s**2, handle, ordered=True)

@@ -41,17 +41,22 @@ def linearize_project(problem: Problem, init: RigidTransforms, options: SolverOp
         t_new = t.retract_twist(sol.value)
         res_new = problem.residuals(t_new)
         f_new = sum_squares(res_new)
-        # Accept ties up to round-off, or the iteration would stall at the minimum.
-        accept = jnp.isfinite(f_new) & (f_new <= f * (1.0 + 8 * jnp.finfo(dtype).eps))
+        # Accept ties up to round-off, or the iteration would stall at the minimum; values
+        # below eps * f0 count as zero (a zero-residual optimum).
+        eps = jnp.finfo(dtype).eps
+        floor = jnp.maximum(f, eps * f0)
+        accept = jnp.isfinite(f_new) & (f_new <= f + 8 * eps * floor)
         diag = jnp.mean(jnp.trace(jac.block_diagonal(), axis1=-2, axis2=-1)) / 6.0
         # Damping only rescues a failed step and decays once steps succeed; convergence is
         # judged on undamped steps alone, since a damped step is small for another reason.
         lam_new = jnp.where(accept, lam / 3.0, jnp.maximum(lam * 4.0, 1e-6 * diag))
         lam_new = jnp.where(lam_new < 1e-7 * diag, 0.0, lam_new)
-        small = (jnp.max(jnp.abs(sol.value)) <= options.xtol) | (
-            jnp.abs(f - f_new) <= options.rtol * f
-        )
-        done = (small & (lam == 0)) | (gnorm <= jnp.finfo(dtype).eps * (1.0 + g0))
+        # Converged when an undamped step is both short and changes the objective no more
+        # than its tolerance (or round-off): the objective alone cannot resolve positions
+        # below sqrt(eps), the step length can.
+        ftol = jnp.maximum(options.rtol, 8 * eps) * floor
+        small = (jnp.max(jnp.abs(sol.value)) <= options.xtol) & (jnp.abs(f - f_new) <= ftol)
+        done = small & (lam == 0)
         keep = lambda new, old: jax.tree_util.tree_map(
             lambda a, b: jnp.where(accept, a, b), new, old
         )

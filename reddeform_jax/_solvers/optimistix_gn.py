@@ -17,7 +17,8 @@ from collections.abc import Callable
 import equinox as eqx
 import jax.numpy as jnp
 import optimistix as optx
-from jaxtyping import Array, Float
+from equinox.internal import ω
+from jaxtyping import Array, Bool, Float, Int
 
 from .._jacobian import BlockJacobian
 from .._linalg import solve_normal
@@ -32,6 +33,8 @@ class _State(eqx.Module):
     jac: BlockJacobian
     grad: Float[Array, "n 6"]
     newton: Float[Array, "n 6"]
+    stationary: Bool[Array, ""]
+    step: Int[Array, ""]
     result: optx.RESULTS
 
 
@@ -53,7 +56,10 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         del f_info_struct
         zero = jnp.zeros_like(y)
         jac, grad = self._linearise(y, self.problem.residuals(chart(self.base, y)))
-        return _State(y, jnp.linalg.norm(grad), jac, zero, zero, optx.RESULTS.successful)
+        norm0 = jnp.linalg.norm(grad)
+        return _State(
+            y, norm0, jac, zero, zero, jnp.array(False), jnp.array(0), optx.RESULTS.successful
+        )
 
     def _cg_rtol(self, state, grad):
         # Inexact Newton: solve more accurately as the gradient shrinks.
@@ -62,14 +68,18 @@ class StructuredNewtonDescent(optx.AbstractDescent):
 
     def query(self, y, f_info, state):
         jac, grad = self._linearise(y, f_info.residual)
-        report_progress(
-            self.options, self.problem, 0, sum_squares(f_info.residual), f_info.residual
-        )
-        newton = state.newton
-        if not self.damped:  # an inexact Newton step is still a descent step: no failure
-            rtol = self._cg_rtol(state, grad)
-            newton = solve_normal(jac, -grad, 0.0, self.options.linear, rtol=rtol).value
-        return _State(y, state.grad0, jac, grad, newton, optx.RESULTS.successful)
+        objective = sum_squares(f_info.residual)
+        report_progress(self.options, self.problem, state.step, objective, f_info.residual)
+        # An inexact Newton step is still a descent step, so CG running out is no failure.
+        rtol = self._cg_rtol(state, grad)
+        newton = solve_normal(jac, -grad, 0.0, self.options.linear, rtol=rtol).value
+        # A Newton step below `xtol` is the answer: stop there (a zero step is accepted
+        # and meets optimistix's Cauchy termination), rather than let a search shrink it.
+        stationary = jnp.max(jnp.abs(newton)) <= self.options.xtol
+        return _State(
+            y, state.grad0, jac, grad, newton, stationary, state.step + 1,
+            optx.RESULTS.successful,
+        )  # fmt: skip
 
     def step(self, step_size, state):
         if self.damped:
@@ -81,6 +91,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
             ).value
         else:
             increment = step_size * state.newton
+        increment = jnp.where(state.stationary, 0.0, increment)
         return tangent_to_chart(state.y, increment), state.result
 
 
@@ -88,7 +99,10 @@ def _run(problem: Problem, init: RigidTransforms, options: SolverOptions, damped
     descent = StructuredNewtonDescent(problem, init, options, damped)
     # Gauss–Newton keeps its full Newton direction and backtracks along it (Armijo), which
     # is what makes it converge from a far start (large rotations); LM adapts its damping.
-    search = optx.ClassicalTrustRegion() if damped else optx.BacktrackingArmijo()
+    if damped:
+        search = _UntilRoundoff(optx.ClassicalTrustRegion(), reset=False)
+    else:
+        search = _UntilRoundoff(optx.BacktrackingArmijo(), reset=True)
     solver = _StructuredGaussNewton(options.rtol, options.xtol, optx.max_norm, descent, search)
     fn = lambda y, problem: problem.residuals(chart(init, y))
     y0 = jnp.zeros(init.translation.shape[:-1] + (6,), init.translation.dtype)
@@ -103,6 +117,36 @@ def _run(problem: Problem, init: RigidTransforms, options: SolverOptions, damped
     )
     converged = sol.result == optx.RESULTS.successful
     return RawResult(chart(init, sol.value), converged, sol.stats["num_steps"])
+
+
+class _UntilRoundoff(optx.AbstractSearch):
+    """An optimistix search (Armijo backtracking, or the classical trust region), except
+    that a step whose predicted decrease is at the round-off level of the objective is
+    always accepted.
+
+    Near a minimiser both tests compare two numbers below the objective's round-off and
+    reject good Newton steps at random, so the search would stall about ``sqrt(eps)`` away
+    from the solution; there Gauss–Newton's local convergence needs no safeguard.
+    `reset`: restart the backtracking from a full step after such an acceptance.
+    """
+
+    inner: optx.AbstractSearch
+    reset: bool = eqx.field(static=True)
+
+    def init(self, y, f_info_struct):
+        return self.inner.init(y, f_info_struct)
+
+    def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
+        step_size, accept, result, state = self.inner.step(
+            first_step, y, y_eval, f_info, f_eval_info, state
+        )
+        predicted = f_info.compute_grad_dot((y_eval**ω - y**ω).ω)
+        f = f_info.as_min()
+        roundoff = jnp.abs(predicted) <= 100 * jnp.finfo(f.dtype).eps * jnp.abs(f)
+        if self.reset:
+            step_size = jnp.where(roundoff & ~accept, self.inner.step_init, step_size)
+            state = eqx.tree_at(lambda s: s.step_size, state, step_size)
+        return step_size, accept | roundoff, result, state
 
 
 def _quiet(**kwargs) -> None:

@@ -1,0 +1,185 @@
+"""Hand-derived derivatives (constraint term, pair terms, normal equations) vs autodiff."""
+
+import jax
+import jax.numpy as jnp
+import jaxlie
+import numpy as np
+import pytest
+import trimesh
+
+import reddeform_jax as rd
+from reddeform_jax._constraints import (
+    CliquePairs,
+    Handles,
+    constraint_jacobian_blocks,
+    constraint_residuals,
+    paper_identity_gradients,
+)
+from reddeform_jax._jacobian import BlockJacobian, pair_jacobian_blocks
+from reddeform_jax._linalg import LinearSolverConfig, block_jacobi, pcg, solve_normal
+from reddeform_jax._weights import bind
+
+
+@pytest.fixture(scope="module")
+def setup():
+    mesh = trimesh.creation.box(extents=[3.0, 1.0, 1.0]).subdivide().subdivide()
+    pts = np.asarray(mesh.vertices)
+    model = rd.ReducedModel.from_points(pts, num_nodes=12, k_support=5, k_neighbors=5)
+    rng = np.random.default_rng(0)
+    sources = jnp.asarray(pts[rng.choice(len(pts), 25, replace=False)] + 0.01)
+    targets = sources + jnp.asarray(rng.normal(size=sources.shape) * 0.1)
+    binding = bind(model.weight, model.nodes, model.sigma, sources, model.k_support)
+    handles = Handles(
+        sources, targets, binding, jnp.asarray(7.0), CliquePairs.from_indices(binding.indices)
+    )
+    pose = rd.RigidTransforms.identity(model.num_nodes).retract_exp(
+        jnp.asarray(rng.normal(size=(model.num_nodes, 6)) * 0.6)
+    )
+    return model, handles, pose
+
+
+def _node_increment(pose, nodes, d, frame):
+    """Exact rigid left increment: node-centred about p_j, or about the world origin."""
+    inc = d.reshape(-1, 6)
+    if frame == "node":
+        return pose.retract_exp(inc)
+    # world frame: T -> (x -> exp(c) T(x) + cbar): R <- exp(c) R, p <- exp(c) p + cbar
+    rot = jaxlie.SO3.exp(inc[:, 3:])
+    p = nodes + pose.translation
+    new_p = jax.vmap(lambda r, x: r @ x)(rot, p) + inc[:, :3]
+    q = jax.vmap(lambda r, q: (r @ jaxlie.SO3(q)).wxyz)(rot, pose.quat_wxyz)
+    return rd.RigidTransforms(q, new_p - nodes)
+
+
+@pytest.mark.parametrize("frame", ["node", "world"])
+def test_constraint_jacobian_equals_autodiff(setup, frame):
+    model, handles, pose = setup
+    n = model.num_nodes
+    f = lambda d: constraint_residuals(
+        handles, model.nodes, _node_increment(pose, model.nodes, d, frame)
+    ).reshape(-1)
+    auto = jax.jacfwd(f)(jnp.zeros(6 * n)).reshape(-1, 3, n, 6)
+    blocks = constraint_jacobian_blocks(handles, model.nodes, pose, frame=frame)
+    dense = jnp.zeros_like(auto)
+    idx = handles.indices
+    for kk in range(idx.shape[1]):
+        dense = dense.at[jnp.arange(idx.shape[0]), :, idx[:, kk]].add(blocks[:, kk])
+    np.testing.assert_allclose(np.asarray(dense), np.asarray(auto), atol=1e-12)
+
+
+def test_constraint_gradient_reduces_to_the_paper_at_identity(setup):
+    """At the identity, d/dcbar_j = -2 w_j (u' - D(u)) and d/dc_j = -2 w_j u x (u' - D(u))."""
+    model, handles, _ = setup
+    n = model.num_nodes
+    ident = rd.RigidTransforms.identity(n)
+    lam = handles.weight
+
+    def objective(d):
+        t = _node_increment(ident, model.nodes, d, "world")
+        return jnp.sum(constraint_residuals(handles, model.nodes, t) ** 2) / lam
+
+    grad = jax.grad(objective)(jnp.zeros(6 * n)).reshape(n, 6)
+    d_cbar, d_c = paper_identity_gradients(handles)
+    idx = handles.indices.reshape(-1)
+    expect = jnp.zeros((n, 6))
+    expect = expect.at[idx, :3].add(d_cbar.reshape(-1, 3)).at[idx, 3:].add(d_c.reshape(-1, 3))
+    np.testing.assert_allclose(np.asarray(grad), np.asarray(expect), atol=1e-12)
+    # and the hand-derived world-frame blocks give the same gradient: 2 J^T r / lambda
+    blocks = constraint_jacobian_blocks(handles, model.nodes, ident, frame="world")
+    r = constraint_residuals(handles, model.nodes, ident)
+    via_blocks = (
+        jnp.zeros((n, 6)).at[handles.indices].add(2 * jnp.einsum("lkab,la->lkb", blocks, r) / lam)
+    )
+    np.testing.assert_allclose(np.asarray(via_blocks), np.asarray(expect), atol=1e-12)
+
+
+def test_pair_jacobian_equals_autodiff(setup):
+    model, _, pose = setup
+    moments = rd.energy_moments(model)
+    n = model.num_nodes
+    f = lambda d: rd.pair_residuals(moments, model.nodes, pose.retract_exp(d.reshape(-1, 6)))
+    auto = jax.jacfwd(f)(jnp.zeros(6 * n)).reshape(-1, 12, n, 6)
+    bj, bk = pair_jacobian_blocks(moments, model.nodes, pose)
+    t = jnp.arange(moments.num_terms)
+    dense = jnp.zeros_like(auto).at[t, :, moments.j].add(bj).at[t, :, moments.k].add(bk)
+    np.testing.assert_allclose(np.asarray(dense), np.asarray(auto), atol=1e-12)
+
+
+@pytest.mark.parametrize("with_cliques", [True, False])
+def test_block_jacobian_products(setup, with_cliques):
+    model, handles, pose = setup
+    if not with_cliques:
+        handles = Handles(handles.sources, handles.targets, handles.binding, handles.weight)
+    from reddeform_jax._constraints import HandleGram
+
+    gram = HandleGram.build(handles, model.nodes) if with_cliques else None
+    moments = rd.energy_moments(model)
+    jac = BlockJacobian.build(moments, handles, model.nodes, pose, gram)
+    n = model.num_nodes
+
+    def residual(d):
+        t = pose.retract_exp(d.reshape(-1, 6))
+        return jnp.concatenate(
+            [
+                rd.pair_residuals(moments, model.nodes, t).reshape(-1),
+                constraint_residuals(handles, model.nodes, t).reshape(-1),
+            ]
+        )
+
+    full = jax.jacfwd(residual)(jnp.zeros(6 * n))
+    normal = full.T @ full
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.normal(size=(n, 6)))
+    np.testing.assert_allclose(
+        np.asarray(jac.normal_mv(x)).reshape(-1), np.asarray(normal @ x.reshape(-1)), atol=1e-11
+    )
+    r = jnp.asarray(rng.normal(size=full.shape[0]))
+    split = (
+        r[: moments.num_terms * 12].reshape(-1, 12),
+        r[moments.num_terms * 12 :].reshape(-1, 3),
+    )
+    np.testing.assert_allclose(
+        np.asarray(jac.rmv(split)).reshape(-1), np.asarray(full.T @ r), atol=1e-11
+    )
+    diag = np.stack([normal[6 * i : 6 * i + 6, 6 * i : 6 * i + 6] for i in range(n)])
+    np.testing.assert_allclose(np.asarray(jac.block_diagonal()), diag, atol=1e-11)
+    np.testing.assert_allclose(np.asarray(jac.dense_normal()), np.asarray(normal), atol=1e-11)
+
+
+def test_pcg_and_cholesky_solve_the_normal_equations(setup):
+    model, handles, pose = setup
+    jac = BlockJacobian.build(rd.energy_moments(model), handles, model.nodes, pose)
+    b = jnp.asarray(np.random.default_rng(2).normal(size=(model.num_nodes, 6)))
+    exact = np.linalg.solve(np.asarray(jac.dense_normal()) + 1e-3 * np.eye(b.size), b.reshape(-1))
+    for method in ("cg", "cholesky"):
+        sol = solve_normal(jac, b, 1e-3, LinearSolverConfig(method, 1e-12, 5000))
+        assert bool(sol.converged)
+        np.testing.assert_allclose(np.asarray(sol.value).reshape(-1), exact, rtol=1e-8, atol=1e-9)
+    # an unreachable tolerance within few steps is reported, not raised
+    out = pcg(jac.normal_mv, b, block_jacobi(jac.block_diagonal()), rtol=1e-14, max_steps=2)
+    assert not bool(out.converged) and int(out.num_steps) == 2
+
+
+def test_projection_angle_is_atan(setup):
+    omega = jnp.asarray(np.random.default_rng(3).normal(size=(50, 3)) * 5)
+    q = rd.project_twist(omega)
+    angle = 2 * jnp.arctan2(jnp.linalg.norm(q[:, 1:], axis=-1), q[:, 0])
+    np.testing.assert_allclose(
+        np.asarray(angle), np.arctan(np.linalg.norm(omega, axis=-1)), rtol=1e-12
+    )
+
+
+@pytest.mark.parametrize(
+    "phi", [[0.0, 0.0, 0.0], [1e-5, -2e-5, 1e-5], [0.7, -1.2, 0.4], [2.5, 1.0, -1.5]]
+)
+def test_chart_left_jacobian_inverse(phi):
+    from reddeform_jax._rigid import so3_left_jacobian_inverse
+
+    phi = jnp.asarray(phi)
+    f = lambda d: (jaxlie.SO3.exp(phi + d) @ jaxlie.SO3.exp(phi).inverse()).log()
+    left = jax.jacfwd(f)(jnp.zeros(3))
+    np.testing.assert_allclose(
+        np.asarray(so3_left_jacobian_inverse(phi) @ left), np.eye(3), atol=1e-9
+    )
+    grad = jax.grad(lambda p: jnp.sum(so3_left_jacobian_inverse(p)))(phi)
+    assert np.all(np.isfinite(np.asarray(grad)))
