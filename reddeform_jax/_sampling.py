@@ -27,8 +27,9 @@ def voxel_cells(points: np.ndarray, num: int) -> tuple[np.ndarray, np.ndarray, f
     """Cubic cells of one edge length covering ``points``, about ``num`` of them occupied.
 
     Returns the integer grid coordinates `(n, 3)` of the occupied cells (sorted, unique),
-    their centres `(n, 3)` and the edge length. The edge is found by bisection on the occupied-cell count, so
-    ``n`` is as close to ``num`` as the grid allows (it is not exactly ``num``).
+    their centres `(n, 3)` and the edge length. The edge is found by bisection on the
+    occupied-cell count, so ``n`` is as close to ``num`` as the grid allows (not exactly
+    ``num``).
     """
     points = np.asarray(points, dtype=np.float64)
     lo = points.min(axis=0)

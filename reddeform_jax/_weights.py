@@ -4,12 +4,13 @@ Every family is written as a function of the per-node width ``sigma_j`` and of t
 offset from the node, so that it is differentiable in the points, the node positions and
 the widths. What ``sigma`` means depends on the family:
 
-| family       | w_j(x)                                   | ``sigma_j`` is                       |
-| ------------ | ---------------------------------------- | ------------------------------------ |
-| `gaussian`   | ``exp(-|x-g_j|^2 / 2 sigma_j^2)``         | the standard deviation               |
-| `wendland`   | ``(1-r)^4 (4r+1)``, ``r = |x-g_j|/sigma_j`` | the support radius ``h_j``        |
-| `embedded`   | ``(1 - |x-g_j|/d_max(x))^2`` (Sumner)    | unused by w; ``d_max(x)`` is the distance from x to its (K+1)-th nearest node |
-| `cells`      | ``1`` inside the box ``|x-g_j|_inf <= sigma_j``, else 0 | the half edge of the cubic cell |
+- `gaussian`: ``exp(-|x-g_j|^2 / 2 sigma_j^2)``; ``sigma_j`` is the standard deviation.
+- `wendland`: ``(1-r)^4 (4r+1)`` with ``r = |x-g_j| / sigma_j``; ``sigma_j`` is the
+  support radius ``h_j``.
+- `embedded`: ``(1 - |x-g_j| / d_max(x))^2`` (Sumner et al.), ``d_max(x)`` the distance
+  from x to its (K+1)-th nearest node; ``sigma_j`` is not used by the weight.
+- `cells`: ``1`` inside the cube ``|x-g_j|_inf <= sigma_j``, else 0; ``sigma_j`` is the
+  half edge of the cell.
 """
 
 from __future__ import annotations

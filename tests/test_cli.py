@@ -13,7 +13,6 @@ import reddeform_jax as rd
 from reddeform_jax import cli
 
 
-
 @pytest.fixture
 def mesh_path(tmp_path):
     path = tmp_path / "sphere.off"
