@@ -147,10 +147,11 @@ def _argmin_bwd(solution, grad_out, perturbed, params, support, init, spec):
         problem = _problem(p, support, spec)
         return jax.grad(lambda y: sum_squares(problem.residuals(chart(base, y))))(y0)
 
-    hvp = lambda z: jax.jvp(
-        lambda y: jax.grad(lambda yy: sum_squares(fixed.residuals(chart(base, yy))))(y), (y0,), (z,)
-    )[1]
+    objective = lambda y: sum_squares(fixed.residuals(chart(base, y)))
+    hvp = lambda z: jax.jvp(jax.grad(objective), (y0,), (z,))[1]  # forward-over-reverse
     precondition = block_jacobi(2.0 * fixed.jacobian(base).block_diagonal())
+    # The true Hessian is positive definite at a strict minimiser; where handles leave a
+    # motion free (null space) CG returns the minimum-norm-like solution in the range.
     z = pcg(hvp, y_bar, precondition, rtol=1e-12, max_steps=20 * y0.size).value
 
     _, pull_theta = jax.vjp(grad_y, params)
