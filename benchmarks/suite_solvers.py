@@ -20,11 +20,11 @@ def run(ctx: C.Context):
     import reddeform_jax as rd
 
     problems = [("bar", C.bar_scene(edge=ctx.pick(0.1, 0.2, 0.3)), n)
-                for n in ctx.pick([50, 200], [30], [10])]
+                for n in ctx.pick([50], [30], [10])]
     if not ctx.quick:
         s = C.mesh_scene("bunny.off")
         if s is not None:
-            problems.append(("bunny.off", s, 200))
+            problems.append(("bunny.off", s, 100))
     rows = []
     for label, scene, n in problems:
         model = rd.ReducedModel.from_points(scene.vertices, num_nodes=n, seed=0)
