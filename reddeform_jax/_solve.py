@@ -199,7 +199,8 @@ def solve(
     - `constraint_weight`: ``lambda`` of eq. 8; default `default_constraint_weight`.
     - `init`: transforms to start from (a warm start); identity by default.
     - `max_steps`, `rtol`, `xtol`: outer iterations and tolerances (relative objective
-      decrease; step size in units of the node bounding-box diagonal).
+      decrease; step size in units of the node bounding-box diagonal), each at least
+      ``100 eps`` of the model's dtype.
     - `linear_solver`: `"auto" | "cg" | "cholesky"` for the normal equations
       (`cg_rtol`, `cg_max_steps` for PCG); `damping`: initial LM damping of
       `linearize_project`.
@@ -243,10 +244,12 @@ def solve(
     if not is_traced(indices):  # handles sharing node pairs are summed per pair
         cliques = _clique_pairs(np.asarray(indices)[:, : min(model.k_support, k)])
 
+    # Tolerances below the working precision cannot be met (float32 has eps ~ 1e-7).
+    floor = 100 * float(jnp.finfo(model.nodes.dtype).eps)
     options = SolverOptions(
         max_steps=max_steps,
-        rtol=rtol,
-        xtol=xtol,
+        rtol=max(rtol, floor),
+        xtol=max(xtol, floor),
         damping=damping,
         linear=LinearSolverConfig(linear_solver, cg_rtol, cg_max_steps),
         progress=progress is not None,

@@ -32,7 +32,9 @@ def check_points(x, name: str, *, allow_empty: bool = False) -> jax.Array:
     if not np.all(np.isfinite(arr)):
         bad = int(np.sum(~np.all(np.isfinite(arr), axis=1)))
         raise ValueError(f"{name} contains NaN or inf ({bad} of {arr.shape[0]} rows)")
-    dtype = arr.dtype if np.issubdtype(arr.dtype, np.floating) else jnp.zeros(()).dtype
+    # The widest float JAX allows here (float64 arrays become float32 without x64).
+    kind = arr.dtype if np.issubdtype(arr.dtype, np.floating) else np.dtype(float)
+    dtype = jax.dtypes.canonicalize_dtype(kind)
     return jnp.asarray(x, dtype=dtype)
 
 
