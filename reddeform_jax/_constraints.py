@@ -35,11 +35,13 @@ class CliquePairs(eqx.Module):
     same pairs; the handle part of ``J^T J`` is summed per distinct pair (`handle_gram`),
     which costs O(Q) per product instead of O(L K^2).
 
-    **Fields:** `pairs` `(Q, 2)` int; `index` `(L, K, K)` int, the pair of ``(l, p, q)``.
+    **Fields:** `pairs` `(Q, 2)` int; `index` `(L, K, K)` int, the pair of ``(l, p, q)``;
+    `nodes` `(h,)` int, the distinct nodes under some handle.
     """
 
     pairs: Int[Array, "Q 2"]
     index: Int[Array, "L K K"]
+    nodes: Int[Array, " h"]  # the distinct nodes that support some handle
 
     @classmethod
     def from_indices(cls, indices) -> CliquePairs:
@@ -50,7 +52,11 @@ class CliquePairs(eqx.Module):
         codes, inverse = np.unique(code, return_inverse=True)
         pairs = np.stack([codes // n, codes % n], axis=1)
         index = inverse.reshape(idx.shape + idx.shape[-1:])
-        return cls(jnp.asarray(pairs, jnp.int32), jnp.asarray(index, jnp.int32))
+        nodes = np.unique(idx)
+        return cls(
+            jnp.asarray(pairs, jnp.int32), jnp.asarray(index, jnp.int32),
+            jnp.asarray(nodes, jnp.int32),
+        )  # fmt: skip
 
 
 class Handles(eqx.Module):

@@ -75,12 +75,16 @@ class RotatedGram(eqx.Module):
         out_w = jnp.cross(self.ra, v) + tr * w - jnp.einsum("qji,qj->qi", self.mr, w)
         return _seg(jnp.concatenate([out_v, out_w], -1), self.a, num_nodes)
 
-    def block_diagonal(self, num_nodes: int):
+    def blocks(self) -> Float[Array, "Q 6 6"]:
+        """The 6x6 block of ``J^T J`` coupling node ``a`` (rows) and ``b`` (columns)."""
         eye = jnp.eye(3, dtype=self.w.dtype)
         tr = jnp.trace(self.mr, axis1=-2, axis2=-1)[:, None, None]
         top = jnp.concatenate([self.w[:, None, None] * eye, -skew(self.rb)], -1)
         bottom = jnp.concatenate([skew(self.ra), tr * eye - jnp.swapaxes(self.mr, -1, -2)], -1)
-        blocks = jnp.concatenate([top, bottom], -2) * (self.a == self.b)[:, None, None]
+        return jnp.concatenate([top, bottom], -2)
+
+    def block_diagonal(self, num_nodes: int):
+        blocks = self.blocks() * (self.a == self.b)[:, None, None]
         return _seg(blocks, self.a, num_nodes)
 
 
@@ -98,6 +102,7 @@ class BlockJacobian(eqx.Module):
     handle_scale: Float[Array, "L K"]  # sqrt(lambda) phi_lk
     handle_arm: Float[Array, "L K 3"]
     gram: RotatedGram | None
+    handle_block_nodes: Int[Array, " h"] | None  # nodes under handles (preconditioner)
     num_nodes: int = eqx.field(static=True)
 
     @classmethod
@@ -119,7 +124,8 @@ class BlockJacobian(eqx.Module):
         rotated = None if gram is None else RotatedGram.build(gram, r)
         return cls(
             j, k, scale, arm(j), arm(k), cols(j), cols(k),
-            idx, handle_scale, handle_arm, rotated, nodes.shape[0],
+            idx, handle_scale, handle_arm, rotated,
+            None if rotated is None else handles.cliques.nodes, nodes.shape[0],
         )  # fmt: skip
 
     def mv(self, x: Float[Array, "n 6"]):
@@ -183,6 +189,30 @@ class BlockJacobian(eqx.Module):
             return out + self.gram.block_diagonal(n)
         dh = _point_gram(self.handle_scale**2, self.handle_arm).reshape(-1, 6, 6)
         return out + _seg(dh, self.handle_nodes.reshape(-1), n)
+
+    def handle_block(self, damping):
+        """``r_H -> (A_HH + damping I)^-1 r_H`` for the nodes ``H`` under handles, with
+        ``A = J^T J`` assembled densely on them. Stiff handles (a large ``lambda``) couple
+        these nodes far more strongly than the energy does; inverting their block exactly
+        takes that stiffness out of the conditioning that CG sees."""
+        hn, n = self.handle_block_nodes, self.num_nodes
+        h = hn.shape[0]
+        loc = jnp.full(n, h, jnp.int32).at[hn].set(jnp.arange(h, dtype=jnp.int32))
+        bj, bk, _ = self.dense_blocks()
+        gram = lambda a, b: jnp.einsum("tra,trb->tab", a, b)
+        ij, ik = loc[self.pair_j], loc[self.pair_k]
+        g = self.gram
+        block = jnp.zeros((h + 1, h + 1, 6, 6), bj.dtype)  # row/column h collects the rest
+        block = block.at[ij, ij].add(gram(bj, bj)).at[ik, ik].add(gram(bk, bk))
+        block = block.at[ij, ik].add(gram(bj, bk)).at[ik, ij].add(gram(bk, bj))
+        block = block.at[loc[g.a], loc[g.b]].add(g.blocks())[:h, :h]
+        mat = jnp.transpose(block, (0, 2, 1, 3)).reshape(6 * h, 6 * h)
+        scale = jnp.trace(mat) / mat.shape[0]
+        mat = mat + (damping + 1e-12 * scale + jnp.finfo(mat.dtype).tiny) * jnp.eye(
+            6 * h, dtype=mat.dtype
+        )
+        factor = jnp.linalg.cholesky(mat)
+        return lambda rh: jax.scipy.linalg.cho_solve((factor, True), rh.reshape(-1)).reshape(h, 6)
 
     def dense_blocks(self):
         """Explicit blocks ``(d r_t / d inc_j, d r_t / d inc_k)`` `(T, 12, 6)` and the handle

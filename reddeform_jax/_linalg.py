@@ -115,13 +115,17 @@ class LinearSolverConfig(eqx.Module):
 
 
 def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=None):
-    """Solve ``(J^T J + damping I) x = rhs`` for the block Jacobian ``jac``: `(n, 6)`."""
+    """Solve ``(J^T J + damping I) x = rhs`` for the block Jacobian ``jac``: `(n, 6)`.
+
+    PCG's preconditioner is block Jacobi over the nodes, except that the nodes under
+    handles (when ``jac`` knows them, and at most `MAX_HANDLE_BLOCK`) form one block that
+    is factorised exactly (`BlockJacobian.handle_block`)."""
     n = jac.num_nodes
     if config.use_dense(n):
         h = jac.dense_normal()
         h = h + damping * jnp.eye(6 * n, dtype=h.dtype)
         return cholesky_solve(h, rhs)
-    precondition = block_jacobi(jac.block_diagonal(), shift=damping)
+    precondition = normal_preconditioner(jac, damping)
     matvec = lambda x: jac.normal_mv(x) + damping * x
     return pcg(
         matvec,
@@ -131,3 +135,23 @@ def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=No
         rtol=config.cg_rtol if rtol is None else rtol,
         max_steps=config.cg_max_steps,
     )
+
+
+def normal_preconditioner(jac, damping=0.0):
+    """An approximate inverse of ``J^T J + damping I``: block Jacobi over the nodes, with
+    the nodes under handles as one exactly factorised block when there are few enough."""
+    precondition = block_jacobi(jac.block_diagonal(), shift=damping)
+    nodes = jac.handle_block_nodes
+    if nodes is not None and nodes.shape[0] <= MAX_HANDLE_BLOCK:
+        precondition = _with_block(precondition, nodes, jac.handle_block(damping))
+    return precondition
+
+
+MAX_HANDLE_BLOCK = 400  # nodes: a (2400 x 2400) factorisation per linear solve at most
+
+
+def _with_block(fine, nodes, block):
+    """Block Jacobi, except that the nodes ``nodes`` form one block, solved by ``block``."""
+    return lambda r: fine(r).at[nodes].set(block(r[nodes]))
+
+

@@ -26,7 +26,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._constraints import CliquePairs, Handles
-from ._linalg import LinearSolverConfig, block_jacobi, pcg
+from ._linalg import LinearSolverConfig, normal_preconditioner, pcg
 from ._model import ReducedModel
 from ._problem import Problem, chart, sum_squares
 from ._rigid import RigidTransforms
@@ -149,7 +149,8 @@ def _argmin_bwd(solution, grad_out, perturbed, params, support, init, spec):
 
     objective = lambda y: sum_squares(fixed.residuals(chart(base, y)))
     hvp = lambda z: jax.jvp(jax.grad(objective), (y0,), (z,))[1]  # forward-over-reverse
-    precondition = block_jacobi(2.0 * fixed.jacobian(base).block_diagonal())
+    gauss_newton = normal_preconditioner(fixed.jacobian(base))  # H ~ 2 J^T J
+    precondition = lambda r: 0.5 * gauss_newton(r)
     # The true Hessian is positive definite at a strict minimiser; where handles leave a
     # motion free (null space) CG returns the minimum-norm-like solution in the range.
     z = pcg(hvp, y_bar, precondition, rtol=1e-12, max_steps=20 * y0.size).value
@@ -243,6 +244,7 @@ def solve(
     cliques = None
     if not is_traced(indices):  # handles sharing node pairs are summed per pair
         cliques = _clique_pairs(np.asarray(indices)[:, : min(model.k_support, k)])
+    linear = LinearSolverConfig(linear_solver, cg_rtol, cg_max_steps)
 
     # Tolerances below the working precision cannot be met (float32 has eps ~ 1e-7).
     floor = 100 * float(jnp.finfo(model.nodes.dtype).eps)
@@ -251,7 +253,7 @@ def solve(
         rtol=max(rtol, floor),
         xtol=max(xtol, floor),
         damping=damping,
-        linear=LinearSolverConfig(linear_solver, cg_rtol, cg_max_steps),
+        linear=linear,
         progress=progress is not None,
     )
     spec = _Spec(energy, method, pair_weight, solver, options)
@@ -310,6 +312,7 @@ def _clique_pairs(indices: np.ndarray) -> CliquePairs:
 
 
 _CLIQUES: dict = {}
+
 
 
 @eqx.filter_jit

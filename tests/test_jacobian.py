@@ -183,3 +183,25 @@ def test_chart_left_jacobian_inverse(phi):
     )
     grad = jax.grad(lambda p: jnp.sum(so3_left_jacobian_inverse(p)))(phi)
     assert np.all(np.isfinite(np.asarray(grad)))
+
+
+def test_handle_block_preconditioner_absorbs_stiff_handles(setup):
+    """With a stiff constraint the exact handle block keeps PCG short; block Jacobi alone
+    needs many more iterations for the same tolerance."""
+    from reddeform_jax._constraints import HandleGram
+    from reddeform_jax._linalg import normal_preconditioner
+
+    model, handles, pose = setup
+    stiff = Handles(
+        handles.sources, handles.targets, handles.binding, jnp.asarray(1e6), handles.cliques
+    )
+    jac = BlockJacobian.build(
+        rd.energy_moments(model), stiff, model.nodes, pose, HandleGram.build(stiff, model.nodes)
+    )
+    b = jnp.asarray(np.random.default_rng(4).normal(size=(model.num_nodes, 6)))
+    with_block = pcg(jac.normal_mv, b, normal_preconditioner(jac), rtol=1e-8, max_steps=2000)
+    plain = pcg(jac.normal_mv, b, block_jacobi(jac.block_diagonal()), rtol=1e-8, max_steps=2000)
+    assert bool(with_block.converged) and bool(plain.converged)
+    assert int(with_block.num_steps) * 2 <= int(plain.num_steps)
+    exact = np.linalg.solve(np.asarray(jac.dense_normal()), np.asarray(b).reshape(-1))
+    np.testing.assert_allclose(np.asarray(with_block.value).reshape(-1), exact, rtol=1e-5)
