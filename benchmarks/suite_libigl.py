@@ -151,10 +151,15 @@ def _rd(ctx, scene, num_nodes, kw, label, full=True):
     setup_t = C.timed(setup, repeats=ctx.repeats if full else 1, warmup=1)
     model, binding = setup_t["out"]
 
-    @jax.jit
+    # rd.solve compiles itself (once per shape and setting) and does its set-up work
+    # (neighbour search, clique pairs) on concrete inputs, so it is called directly; an
+    # enclosing jax.jit would bake the mesh into the program as constants, which XLA's CPU
+    # backend runs several times slower. Deforming all vertices is one more jitted call.
+    deform = jax.jit(lambda t: rd.deform(model, t, v, binding=binding))
+
     def solve_and_deform(targets, init):
         sol = rd.solve(model, src, targets, init=init, **kw)
-        return sol, rd.deform(model, sol.transforms, v, binding=binding)
+        return sol, deform(sol.transforms)
 
     ident = rd.RigidTransforms.identity(model.num_nodes, v.dtype)
     tg = jnp.asarray(scene.targets)

@@ -216,6 +216,12 @@ def solve(
     `constraint_weight` and the model's `nodes` and `sigma`, by implicit differentiation;
     forward mode (`jax.jvp`) is not supported. Works under `jax.jit` (moving targets does
     not re-trace) and `jax.vmap`. Outside a trace, bad input raises `ValueError`.
+
+    Speed: `solve` is compiled by itself (once per shapes and settings) and does its set-up
+    (handle neighbour search, clique pairs) on concrete inputs, so for repeated solves —
+    an interactive loop — call it directly. An enclosing `jax.jit` works too, but bakes
+    closed-over meshes into the program as constants, which XLA's CPU backend was measured
+    to run several times slower; traced `sources` fall back to an O(L n) neighbour search.
     """
     check_choice(solver, "solver", SOLVERS)
     sources = check_points(sources, "sources")
