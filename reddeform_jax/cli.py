@@ -213,7 +213,7 @@ def deform_command(args) -> int:
     diag = float(np.linalg.norm(np.ptp(rest, axis=0)))
     summary = (f"{model.num_nodes} nodes, {len(indices)} handle vertices, {steps} steps, "
                f"energy {float(sol.energy):.4g}, max handle error {err:.3g} "
-               f"({err / diag:.2%} of the bounding-box diagonal)")
+               f"({err / diag:.2g} of the bounding-box diagonal)")
     if png is not None:
         from ._render import render_before_after
 
