@@ -25,3 +25,18 @@ def test_readme_first_screen_has_the_two_commands():
     assert all("\n" not in c for c in commands), "each command is one copy-pasteable line"
     assert commands[0].startswith("python3 -m venv") and commands[0].endswith("reddeform demo")
     assert commands[1].startswith("python3 -m venv") and commands[1].endswith("pytest")
+
+
+def test_readme_deform_on_a_generated_shape_runs(tmp_path, monkeypatch, capsys):
+    """The README's `reddeform deform` walk-through: its script, then its command."""
+    from reddeform_jax import cli
+
+    monkeypatch.chdir(tmp_path)
+    (block,) = [b for b in _blocks("bash") if "reddeform deform bar.obj" in b]
+    script = re.search(r"<<'EOF'\n(.*?)\nEOF\n", block, flags=re.S).group(1)
+    exec(compile(script, str(README), "exec"), {"__name__": "readme"})
+    command = block.strip().splitlines()[-1].split()
+    assert command[:2] == ["reddeform", "deform"]
+    assert cli.main(command[1:]) == 0
+    assert (tmp_path / "bar_lifted.obj").stat().st_size > 1000
+    assert (tmp_path / "bar_lifted.png").stat().st_size > 1000
