@@ -135,7 +135,7 @@ def test_warm_start_from_solution_takes_few_steps(bend_twist):
     _, model, sources, targets = bend_twist
     sol = rd.solve(model, sources, targets)
     again = rd.solve(model, sources, targets, init=sol.transforms)
-    assert int(again.num_steps) <= 2
+    assert int(again.num_steps) <= 5  # at once, or after 3 flat accepted steps (hovering GN)
 
 
 def test_energy_split_adds_up(bend_twist):

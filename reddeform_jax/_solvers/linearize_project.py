@@ -29,7 +29,7 @@ def linearize_project(problem: Problem, init: RigidTransforms, options: SolverOp
         return (~done) & (step < options.max_steps)
 
     def body(state):
-        t, res, f, lam, warm, step, _ = state
+        t, res, f, lam, warm, stalled, step, _ = state
         jac = problem.jacobian(t)
         g = jac.rmv(res)
         gnorm = jnp.linalg.norm(g)
@@ -55,18 +55,22 @@ def linearize_project(problem: Problem, init: RigidTransforms, options: SolverOp
         # than its tolerance (or round-off): the objective alone cannot resolve positions
         # below sqrt(eps), the step length can.
         ftol = jnp.maximum(options.rtol, 8 * eps) * floor
-        small = (jnp.max(jnp.abs(sol.value)) <= options.xtol) & (jnp.abs(f - f_new) <= ftol)
-        done = small & (lam == 0)
+        flat = jnp.abs(f - f_new) <= ftol
+        small = (jnp.max(jnp.abs(sol.value)) <= options.xtol) & flat
+        # Several iterations in a row that change the objective only by round-off also end
+        # it: the damping cycle can otherwise keep it at the minimiser until `max_steps`.
+        stalled = jnp.where(flat, stalled + 1, 0)
+        done = (small & (lam == 0)) | (stalled >= 5)
         keep = lambda new, old: jax.tree_util.tree_map(
             lambda a, b: jnp.where(accept, a, b), new, old
         )
         t, res, f = keep((t_new, res_new, f_new), (t, res, f))
         report_progress(options, problem, step + 1, f, res)
         warm = jnp.where(accept, jnp.zeros_like(sol.value), sol.value)
-        return t, res, f, lam_new, warm, step + 1, done
+        return t, res, f, lam_new, warm, stalled, step + 1, done
 
     lam0 = jnp.asarray(options.damping, dtype)
     warm0 = jnp.zeros(init.translation.shape[:-1] + (6,), dtype)
-    state = (init, res0, f0, lam0, warm0, jnp.array(0), jnp.array(False))
-    t, _, _, _, _, steps, done = jax.lax.while_loop(cond, body, state)
+    state = (init, res0, f0, lam0, warm0, jnp.array(0), jnp.array(0), jnp.array(False))
+    t, _, _, _, _, _, steps, done = jax.lax.while_loop(cond, body, state)
     return RawResult(t, done, steps)

@@ -35,6 +35,8 @@ class _State(eqx.Module):
     newton: Float[Array, "n 6"]
     stationary: Bool[Array, ""]
     step: Int[Array, ""]
+    objective: Float[Array, ""]  # at the last accepted point
+    stalled: Int[Array, ""]  # accepted steps in a row that changed it by < rtol
     result: optx.RESULTS
 
 
@@ -57,9 +59,11 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         zero = jnp.zeros_like(y)
         jac, grad = self._linearise(y, self.problem.residuals(chart(self.base, y)))
         norm0 = jnp.linalg.norm(grad)
+        inf = jnp.asarray(jnp.inf, y.dtype)
         return _State(
-            y, norm0, jac, zero, zero, jnp.array(False), jnp.array(0), optx.RESULTS.successful
-        )
+            y, norm0, jac, zero, zero, jnp.array(False), jnp.array(0), inf, jnp.array(0),
+            optx.RESULTS.successful,
+        )  # fmt: skip
 
     def _cg_rtol(self, state, grad):
         # Inexact Newton: solve more accurately as the gradient shrinks.
@@ -75,9 +79,15 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         newton = solve_normal(jac, -grad, 0.0, self.options.linear, rtol=rtol).value
         # A Newton step below `xtol` is the answer: stop there (a zero step is accepted
         # and meets optimistix's Cauchy termination), rather than let a search shrink it.
-        stationary = jnp.max(jnp.abs(newton)) <= self.options.xtol
+        # So is an objective that several accepted steps in a row changed by less than
+        # `rtol`: where the residual's curvature dominates, Gauss-Newton hovers at the
+        # minimiser with steps that never shrink (its local convergence needs small
+        # residuals).
+        flat = jnp.abs(objective - state.objective) <= self.options.rtol * objective
+        stalled = jnp.where(flat, state.stalled + 1, 0)
+        stationary = (jnp.max(jnp.abs(newton)) <= self.options.xtol) | (stalled >= 3)
         return _State(
-            y, state.grad0, jac, grad, newton, stationary, state.step + 1,
+            y, state.grad0, jac, grad, newton, stationary, state.step + 1, objective, stalled,
             optx.RESULTS.successful,
         )  # fmt: skip
 
