@@ -102,9 +102,14 @@ def constraint_jacobian_blocks(
         arm = moved
     else:
         raise ValueError(f"frame must be 'node' or 'world', got {frame!r}")
-    eye = jnp.broadcast_to(jnp.eye(3, dtype=phi.dtype), arm.shape[:-1] + (3, 3))
-    block = jnp.concatenate([eye, -skew(arm)], axis=-1)
-    return jnp.sqrt(handles.weight) * phi[..., None, None] * block
+    return point_block(jnp.sqrt(handles.weight) * phi, arm)
+
+
+def point_block(c: Float[Array, "*b"], arm: Float[Array, "*b 3"]) -> Float[Array, "*b 3 6"]:
+    """``c [ I | -[arm]x ]``: how a point ``arm`` away from the rotation centre moves under
+    a left increment ``(v, omega)``, scaled by ``c``."""
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=arm.dtype), arm.shape + (3,))
+    return c[..., None, None] * jnp.concatenate([eye, -skew(arm)], axis=-1)
 
 
 def paper_identity_gradients(handles: Handles):

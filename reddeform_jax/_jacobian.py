@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from ._constraints import HandleGram, Handles
+from ._constraints import HandleGram, Handles, point_block
 from ._moments import PairMoments
 from ._rigid import RigidTransforms, skew
 
@@ -113,17 +113,13 @@ class BlockJacobian(eqx.Module):
         """The blocks at ``transforms``; pass the pose-independent `HandleGram` of the
         handles (built once per problem) to get the O(Q) handle products."""
         r = transforms.rotation_matrix
-        j, k, mu = moments.j, moments.k, moments.mean
-        arm = lambda i: jnp.einsum("tab,tb->ta", r[i], mu - nodes[i])
-        cols = lambda i: jnp.einsum("tab,tbc->tac", r[i], moments.chol)
         idx = handles.indices
         rel = handles.sources[:, None, :] - nodes[idx]
         handle_arm = jnp.einsum("lkab,lkb->lka", r[idx], rel)
         handle_scale = jnp.sqrt(handles.weight) * handles.binding.weights
-        scale = jnp.sqrt(jnp.maximum(moments.mass, 0.0))
         rotated = None if gram is None else RotatedGram.build(gram, r)
         return cls(
-            j, k, scale, arm(j), arm(k), cols(j), cols(k),
+            moments.j, moments.k, *_pair_arms(moments, nodes, r),
             idx, handle_scale, handle_arm, rotated,
             None if rotated is None else handles.cliques.nodes, nodes.shape[0],
         )  # fmt: skip
@@ -217,20 +213,10 @@ class BlockJacobian(eqx.Module):
     def dense_blocks(self):
         """Explicit blocks ``(d r_t / d inc_j, d r_t / d inc_k)`` `(T, 12, 6)` and the handle
         blocks `(L, K, 3, 6)` (for `dense_normal` and the tests)."""
-        dtype = self.arm_j.dtype
-        eye = jnp.eye(3, dtype=dtype)
-
-        def pair_block(arm, f):
-            top = jnp.concatenate([jnp.broadcast_to(eye, arm.shape + (3,)), -skew(arm)], -1)
-            rot = -skew(jnp.swapaxes(f, -1, -2))  # (T, c, a, 3)
-            rot = jnp.swapaxes(rot, 1, 2).reshape(-1, 9, 3)
-            bottom = jnp.concatenate([jnp.zeros_like(rot), rot], -1)
-            return self.pair_scale[:, None, None] * jnp.concatenate([top, bottom], 1)
-
-        h = self.handle_scale[..., None, None] * jnp.concatenate(
-            [jnp.broadcast_to(eye, self.handle_arm.shape + (3,)), -skew(self.handle_arm)], -1
-        )
-        return pair_block(self.arm_j, self.dir_j), -pair_block(self.arm_k, self.dir_k), h
+        s = self.pair_scale
+        bj = _pair_block(s, self.arm_j, self.dir_j)
+        bk = -_pair_block(s, self.arm_k, self.dir_k)
+        return bj, bk, point_block(self.handle_scale, self.handle_arm)
 
     def dense_normal(self) -> Float[Array, "6n 6n"]:
         """``J^T J`` as a dense `(6n, 6n)` matrix, assembled from blocks (small ``n`` only)."""
@@ -250,18 +236,25 @@ class BlockJacobian(eqx.Module):
         return jnp.transpose(h, (0, 2, 1, 3)).reshape(6 * n, 6 * n)
 
 
+def _pair_arms(moments: PairMoments, nodes, r):
+    """``(s, a_j, a_k, f_j, f_k)`` of the pair terms at rotations ``r`` (see the module
+    docstring): ``s = sqrt(m0)``, ``a_i = R_i (mu - g_i)``, ``f_i = R_i L``."""
+    arm = lambda i: jnp.einsum("tab,tb->ta", r[i], moments.mean - nodes[i])
+    cols = lambda i: jnp.einsum("tab,tbc->tac", r[i], moments.chol)
+    scale = jnp.sqrt(jnp.maximum(moments.mass, 0.0))
+    return scale, arm(moments.j), arm(moments.k), cols(moments.j), cols(moments.k)
+
+
+def _pair_block(scale, arm, f) -> Float[Array, "T 12 6"]:
+    """One node's block ``s [I | -[a]x ; 0 | -[f_c]x (c = 0, 1, 2)]`` of a pair term."""
+    top = point_block(jnp.ones_like(scale), arm)
+    rot = -skew(jnp.swapaxes(f, -1, -2))  # (T, c, a, 3)
+    rot = jnp.swapaxes(rot, 1, 2).reshape(-1, 9, 3)  # rows in the residual's (a, c) order
+    bottom = jnp.concatenate([jnp.zeros_like(rot), rot], -1)
+    return scale[:, None, None] * jnp.concatenate([top, bottom], 1)
+
+
 def pair_jacobian_blocks(moments: PairMoments, nodes, transforms: RigidTransforms):
     """``(d r / d inc_j, d r / d inc_k)`` `(T, 12, 6)` each, for `pair_residuals`."""
-    empty = Handles(
-        jnp.zeros((0, 3), nodes.dtype), jnp.zeros((0, 3), nodes.dtype),
-        _empty_binding(nodes.dtype), jnp.asarray(1.0, nodes.dtype),
-    )  # fmt: skip
-    bj, bk, _ = BlockJacobian.build(moments, empty, nodes, transforms).dense_blocks()
-    return bj, bk
-
-
-def _empty_binding(dtype):
-    from ._weights import Binding
-
-    return Binding(jnp.zeros((0, 1), jnp.int32), jnp.zeros((0, 1), dtype), jnp.zeros(0, dtype))
-
+    s, aj, ak, fj, fk = _pair_arms(moments, nodes, transforms.rotation_matrix)
+    return _pair_block(s, aj, fj), -_pair_block(s, ak, fk)
