@@ -15,6 +15,12 @@ Pair term ``t`` (hand-derived, checked against autodiff in the tests), with
 ``dF[:, c] = s (omega_j x f_jc - omega_k x f_kc)`` with ``f_ic = R_i L[:, c]``.
 Handle ``l``: ``dr_l = sqrt(lambda) sum_k phi_lk (v_k + omega_k x a_lk)``,
 ``a_lk = T_k(u_l) - p_k`` (see `reddeform_jax._constraints`).
+
+Second order (`curvature`): with the exponential update ``T_i(y) -> p_i + v_i +
+exp([omega_i]x) (T_i(y) - p_i)`` every residual is linear in ``v`` and, per node, a sum of
+``c exp([omega]x) a`` terms, so the Hessian of ``|r|^2 / 2`` is ``J^T J`` plus one 3x3
+block per node on its rotation: ``S_i = sum c (sym(r a^T) - (r . a) I)`` over the arms
+``a`` of node ``i`` and the residual ``r`` they sit in (from ``1/2 omega x (omega x a)``).
 """
 
 from __future__ import annotations
@@ -103,25 +109,32 @@ class BlockJacobian(eqx.Module):
     handle_arm: Float[Array, "L K 3"]
     gram: RotatedGram | None
     handle_block_nodes: Int[Array, " h"] | None  # nodes under handles (preconditioner)
+    coarse: object  # a `reddeform_jax._coarse.CoarseLevel` for the preconditioner, or None
     num_nodes: int = eqx.field(static=True)
 
     @classmethod
     def build(
         cls, moments: PairMoments, handles: Handles, nodes, transforms: RigidTransforms,
-        gram: HandleGram | None = None,
+        gram: HandleGram | None = None, clusters=None,
     ):  # fmt: skip
         """The blocks at ``transforms``; pass the pose-independent `HandleGram` of the
-        handles (built once per problem) to get the O(Q) handle products."""
+        handles (built once per problem) to get the O(Q) handle products, and node
+        `reddeform_jax._coarse.Clusters` to give the preconditioner a coarse level."""
+        from ._coarse import CoarseLevel
+
         r = transforms.rotation_matrix
         idx = handles.indices
         rel = handles.sources[:, None, :] - nodes[idx]
         handle_arm = jnp.einsum("lkab,lkb->lka", r[idx], rel)
         handle_scale = jnp.sqrt(handles.weight) * handles.binding.weights
         rotated = None if gram is None else RotatedGram.build(gram, r)
+        centres = nodes + transforms.translation
+        coarse = None if clusters is None else CoarseLevel.build(clusters, centres)
         return cls(
             moments.j, moments.k, *_pair_arms(moments, nodes, r),
             idx, handle_scale, handle_arm, rotated,
-            None if rotated is None else handles.cliques.nodes, nodes.shape[0],
+            None if rotated is None else handles.cliques.nodes,
+            coarse, nodes.shape[0],
         )  # fmt: skip
 
     def mv(self, x: Float[Array, "n 6"]):
@@ -228,12 +241,35 @@ class BlockJacobian(eqx.Module):
         h = h.at[self.pair_k, self.pair_k].add(cross(bk, bk))
         h = h.at[self.pair_j, self.pair_k].add(cross(bj, bk))
         h = h.at[self.pair_k, self.pair_j].add(cross(bk, bj))
-        hn = self.handle_nodes
-        blocks = jnp.einsum("lpab,lqac->lpqbc", hb, hb)
-        rows = jnp.broadcast_to(hn[:, :, None], blocks.shape[:3])
-        cols = jnp.broadcast_to(hn[:, None, :], blocks.shape[:3])
-        h = h.at[rows, cols].add(blocks)
+        if self.gram is not None:  # one block per distinct node pair
+            h = h.at[self.gram.a, self.gram.b].add(self.gram.blocks())
+        else:
+            hn = self.handle_nodes
+            blocks = jnp.einsum("lpab,lqac->lpqbc", hb, hb)
+            rows = jnp.broadcast_to(hn[:, :, None], blocks.shape[:3])
+            cols = jnp.broadcast_to(hn[:, None, :], blocks.shape[:3])
+            h = h.at[rows, cols].add(blocks)
         return jnp.transpose(h, (0, 2, 1, 3)).reshape(6 * n, 6 * n)
+
+
+def curvature(jac: BlockJacobian, res) -> Float[Array, "n 3 3"]:
+    """The residual-curvature blocks ``S_i`` `(n, 3, 3)` at residuals ``res`` (see the module
+    docstring): ``J^T J + blockdiag(0, S_i)`` is the exact Hessian of ``|r|^2 / 2`` for the
+    exponential update, so Newton's method converges quadratically where Gauss–Newton,
+    with a residual that does not vanish at the optimum, converges only linearly."""
+    rp, rh = res
+    s = jac.pair_scale[:, None, None]
+    cols = rp[:, 3:].reshape(-1, 3, 3)  # (T, a, c): residual column c of F
+    outer = lambda arm, f: s * (
+        rp[:, :3, None] * arm[:, None, :] + jnp.einsum("tac,tbc->tab", cols, f)
+    )
+    m = _seg(outer(jac.arm_j, jac.dir_j), jac.pair_j, jac.num_nodes)
+    m = m - _seg(outer(jac.arm_k, jac.dir_k), jac.pair_k, jac.num_nodes)
+    mh = jac.handle_scale[..., None, None] * rh[:, None, :, None] * jac.handle_arm[..., None, :]
+    m = m + _seg(mh.reshape(-1, 3, 3), jac.handle_nodes.reshape(-1), jac.num_nodes)
+    eye = jnp.eye(3, dtype=m.dtype)
+    trace = jnp.trace(m, axis1=-2, axis2=-1)[:, None, None]
+    return 0.5 * (m + jnp.swapaxes(m, -1, -2)) - trace * eye
 
 
 def _pair_arms(moments: PairMoments, nodes, r):

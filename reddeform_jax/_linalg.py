@@ -1,9 +1,12 @@
-"""Linear algebra for the normal equations: block-Jacobi PCG and a dense Cholesky path.
+"""Linear algebra for the normal equations: preconditioned CG and a dense Cholesky path.
 
-All systems here are symmetric positive (semi-)definite in the per-node 6-vectors
-`(n, 6)`. The iterative path never forms a matrix: it needs only a matrix-vector product
-and the 6x6 diagonal blocks; the direct path assembles ``(6n, 6n)`` and is meant for small
-``n`` where one factorisation beats many CG iterations.
+The systems here act on per-node 6-vectors `(n, 6)`: Gauss–Newton's ``J^T J`` (positive
+semi-definite) or Newton's exact Hessian (``J^T J`` plus per-node rotation blocks, which
+may be indefinite; CG reports it). The iterative path never forms an ``n x n`` matrix: it
+needs a matrix-vector product, the 6x6 diagonal blocks, the dense block of the nodes under
+handles, and a small coarse level (`reddeform_jax._coarse`); the direct path assembles
+``(6n, 6n)`` and is meant for small ``n`` where one factorisation beats many CG
+iterations.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ class CGResult(eqx.Module):
     value: Float[Array, "n 6"]
     num_steps: Int[Array, ""]
     converged: Bool[Array, ""]
+    indefinite: Bool[Array, ""]  # the matrix showed non-positive curvature
 
 
 def block_jacobi(diag_blocks: Float[Array, "n 6 6"], shift=0.0):
@@ -53,7 +57,9 @@ def pcg(
     max_steps: int = 500,
 ) -> CGResult:
     """Preconditioned conjugate gradients for ``A x = b``, stopping at
-    ``|b - A x| <= rtol |b|`` (Euclidean norms) or after ``max_steps``.
+    ``|b - A x| <= rtol |b|`` (Euclidean norms), after ``max_steps``, or at a direction of
+    non-positive curvature ``p^T A p <= 0`` (``A`` not positive definite, or ``p`` in its
+    null space: no further progress is possible), which is reported in `indefinite`.
 
     A `lax.while_loop`: jit-, vmap- and GPU-friendly; reverse-mode differentiation through
     it is not intended (the implicit gradient solves its own system). Running out of steps
@@ -66,32 +72,36 @@ def pcg(
     tol2 = (rtol**2) * bnorm2
 
     def cond(state):
-        _, r, _, _, _, step = state
-        return (jnp.sum(r * r) > tol2) & (step < max_steps)
+        _, r, _, _, _, step, indefinite = state
+        return (jnp.sum(r * r) > tol2) & (step < max_steps) & ~indefinite
 
     def body(state):
-        x, r, z, p, rz, step = state
+        x, r, z, p, rz, step, _ = state
         ap = matvec(p)
         pap = jnp.sum(p * ap)
-        alpha = jnp.where(pap > 0, rz / jnp.where(pap > 0, pap, 1.0), 0.0)
+        indefinite = ~(pap > 0)
+        alpha = jnp.where(indefinite, 0.0, rz / jnp.where(indefinite, 1.0, pap))
         x = x + alpha * p
         r = r - alpha * ap
         z = precondition(r)
         rz_new = jnp.sum(r * z)
         beta = jnp.where(rz > 0, rz_new / jnp.where(rz > 0, rz, 1.0), 0.0)
-        return x, r, z, z + beta * p, rz_new, step + 1
+        return x, r, z, z + beta * p, rz_new, step + 1, indefinite
 
     rz = jnp.sum(r * z)
-    x, r, _, _, _, steps = jax.lax.while_loop(cond, body, (x, r, z, z, rz, jnp.array(0)))
-    return CGResult(x, steps, jnp.sum(r * r) <= tol2)
+    init = (x, r, z, z, rz, jnp.array(0), jnp.array(False))
+    x, r, _, _, _, steps, indefinite = jax.lax.while_loop(cond, body, init)
+    return CGResult(x, steps, (jnp.sum(r * r) <= tol2) & ~indefinite, indefinite)
 
 
 def cholesky_solve(matrix: Float[Array, "m m"], b: Float[Array, "n 6"]) -> CGResult:
     """Dense direct solve through lineax's Cholesky (``matrix`` symmetric positive definite)."""
     op = lx.MatrixLinearOperator(matrix, lx.positive_semidefinite_tag)
     sol = lx.linear_solve(op, b.reshape(-1), lx.Cholesky(), throw=False)
-    ok = (sol.result == lx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
-    return CGResult(sol.value.reshape(b.shape), jnp.array(1), ok)
+    # Cholesky of a matrix that is not positive definite yields non-finite values.
+    finite = jnp.all(jnp.isfinite(sol.value))
+    ok = (sol.result == lx.RESULTS.successful) & finite
+    return CGResult(sol.value.reshape(b.shape), jnp.array(1), ok, ~finite)
 
 
 class LinearSolverConfig(eqx.Module):
@@ -101,12 +111,23 @@ class LinearSolverConfig(eqx.Module):
       `"auto"` (Cholesky up to `dense_max_nodes` nodes, PCG above).
     - `cg_rtol`, `cg_max_steps`: PCG stopping rule ``|r| <= cg_rtol |b|``. The outer
       solvers tighten `cg_rtol` as the gradient shrinks (an inexact-Newton schedule).
+    - `max_clusters`: at most this many clusters in PCG's coarse level
+      (`reddeform_jax._coarse`); 0 turns it off.
     """
 
     method: str = eqx.field(static=True, default="auto")
     cg_rtol: float = eqx.field(static=True, default=1e-3)
     cg_max_steps: int = eqx.field(static=True, default=300)
     dense_max_nodes: int = eqx.field(static=True, default=64)
+    max_clusters: int = eqx.field(static=True, default=256)
+
+    def num_clusters(self, num_nodes: int) -> int:
+        """Clusters of the coarse level for ``num_nodes`` nodes (0: none)."""
+        from ._coarse import Clusters
+
+        if self.use_dense(num_nodes) or self.max_clusters <= 0:
+            return 0
+        return Clusters.size_for(num_nodes, self.max_clusters)
 
     def use_dense(self, num_nodes: int) -> bool:
         if self.method == "auto":
@@ -114,19 +135,30 @@ class LinearSolverConfig(eqx.Module):
         return self.method == "cholesky"
 
 
-def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=None):
-    """Solve ``(J^T J + damping I) x = rhs`` for the block Jacobian ``jac``: `(n, 6)`.
+def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=None,
+                 curvature=None):  # fmt: skip
+    """Solve ``(J^T J + damping I) x = rhs`` for the block Jacobian ``jac``: `(n, 6)`; with
+    `curvature` `(n, 3, 3)` (`reddeform_jax._jacobian.curvature`), the Newton system
+    ``(J^T J + blockdiag(0, S) + damping I) x = rhs`` instead, which need not be positive
+    definite (reported in the result's `indefinite`).
 
     PCG's preconditioner is block Jacobi over the nodes, except that the nodes under
     handles (when ``jac`` knows them, and at most `MAX_HANDLE_BLOCK`) form one block that
-    is factorised exactly (`BlockJacobian.handle_block`)."""
+    is factorised exactly (`BlockJacobian.handle_block`); it is built from ``J^T J`` alone,
+    so it stays positive definite whatever ``S``."""
     n = jac.num_nodes
     if config.use_dense(n):
         h = jac.dense_normal()
+        if curvature is not None:
+            rot = jnp.zeros((n, 6, 6), h.dtype).at[:, 3:, 3:].set(curvature)
+            h = h + _block_diag(rot)
         h = h + damping * jnp.eye(6 * n, dtype=h.dtype)
         return cholesky_solve(h, rhs)
     precondition = normal_preconditioner(jac, damping)
-    matvec = lambda x: jac.normal_mv(x) + damping * x
+    if curvature is None:
+        matvec = lambda x: jac.normal_mv(x) + damping * x
+    else:
+        matvec = lambda x: jac.normal_mv(x) + damping * x + _rotation_mv(curvature, x)
     return pcg(
         matvec,
         rhs,
@@ -137,13 +169,29 @@ def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=No
     )
 
 
+def _rotation_mv(curvature, x):
+    """``blockdiag(0, S) x`` for per-node 3x3 blocks ``S`` acting on the rotations."""
+    turn = jnp.einsum("nab,nb->na", curvature, x[:, 3:])
+    return jnp.concatenate([jnp.zeros_like(turn), turn], axis=-1)
+
+
+def _block_diag(blocks: Float[Array, "n 6 6"]) -> Float[Array, "6n 6n"]:
+    n = blocks.shape[0]
+    eye = jnp.eye(n, dtype=blocks.dtype)
+    return jnp.einsum("ij,iab->iajb", eye, blocks).reshape(6 * n, 6 * n)
+
+
 def normal_preconditioner(jac, damping=0.0):
     """An approximate inverse of ``J^T J + damping I``: block Jacobi over the nodes, with
-    the nodes under handles as one exactly factorised block when there are few enough."""
+    the nodes under handles as one exactly factorised block when there are few enough,
+    plus the coarse correction of ``jac.coarse`` when it has one (`reddeform_jax._coarse`)."""
     precondition = block_jacobi(jac.block_diagonal(), shift=damping)
     nodes = jac.handle_block_nodes
     if nodes is not None and nodes.shape[0] <= MAX_HANDLE_BLOCK:
         precondition = _with_block(precondition, nodes, jac.handle_block(damping))
+    if jac.coarse is not None:
+        fine, coarse = precondition, jac.coarse.correction(jac, damping)
+        precondition = lambda r: fine(r) + coarse(r)
     return precondition
 
 

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import jaxlie
 from jaxtyping import Array, Float
 
+from ._coarse import Clusters
 from ._constraints import HandleGram, Handles, constraint_residuals
 from ._jacobian import BlockJacobian
 from ._moments import PairMoments, pair_residuals
@@ -35,9 +36,13 @@ class Problem(eqx.Module):
     centre: Float[Array, " 3"]
     scale: Float[Array, ""]
     gram: HandleGram | None
+    clusters: Clusters | None  # the preconditioner's coarse level
 
     @classmethod
-    def build(cls, nodes, moments: PairMoments, handles: Handles) -> Problem:
+    def build(
+        cls, nodes, moments: PairMoments, handles: Handles, num_clusters: int = 0
+    ) -> Problem:
+        """`num_clusters`: clusters of the preconditioner's coarse level (0: none)."""
         # The normalisation does not change the minimiser, so it carries no gradient.
         centre = jax.lax.stop_gradient(jnp.mean(nodes, axis=0))
         extent = jax.lax.stop_gradient(jnp.max(nodes, axis=0) - jnp.min(nodes, axis=0))
@@ -51,7 +56,8 @@ class Problem(eqx.Module):
         )
         nodes = to(nodes)
         gram = None if handles.cliques is None else HandleGram.build(handles, nodes)
-        return cls(moments, handles, nodes, centre, scale, gram)
+        clusters = Clusters.farthest_point(nodes, num_clusters) if num_clusters else None
+        return cls(moments, handles, nodes, centre, scale, gram, clusters)
 
     def to_local(self, t: RigidTransforms) -> RigidTransforms:
         return RigidTransforms(t.quat_wxyz, t.translation / self.scale)
@@ -67,7 +73,9 @@ class Problem(eqx.Module):
         )
 
     def jacobian(self, t: RigidTransforms) -> BlockJacobian:
-        return BlockJacobian.build(self.moments, self.handles, self.nodes, t, self.gram)
+        return BlockJacobian.build(
+            self.moments, self.handles, self.nodes, t, self.gram, self.clusters
+        )
 
 
 def sum_squares(res) -> Float[Array, ""]:

@@ -107,7 +107,8 @@ def _problem(params: _Params, support, spec: _Spec) -> Problem:
     indices, cliques = support
     binding = bind(m.weight, m.nodes, m.sigma, params.sources, m.k_support, indices)
     handles = Handles(params.sources, params.targets, binding, params.weight, cliques)
-    return Problem.build(m.nodes, moments, handles)
+    num_clusters = spec.options.linear.num_clusters(m.num_nodes)
+    return Problem.build(m.nodes, moments, handles, num_clusters)
 
 
 @eqx.filter_custom_vjp
@@ -187,6 +188,7 @@ def solve(
     cg_rtol: float = 1e-3,
     cg_max_steps: int = 300,
     damping: float = 0.0,
+    exact_hessian: bool = True,
     progress: Callable | None = None,
 ) -> Solution:
     """Solve for the node transforms that move handle points ``sources`` to ``targets``.
@@ -205,6 +207,10 @@ def solve(
     - `linear_solver`: `"auto" | "cg" | "cholesky"` for the normal equations
       (`cg_rtol`, `cg_max_steps` for PCG); `damping`: initial LM damping of
       `linearize_project`.
+    - `exact_hessian`: `gauss_newton` takes Newton steps with the exact Hessian (``J^T J``
+      plus the residual's curvature, which converges quadratically although the
+      residual is not zero at the optimum) wherever it is positive definite, and
+      Gauss–Newton steps elsewhere; `False`: Gauss–Newton steps only.
     - `progress`: optional ``progress(step, energy, max_handle_error)`` called on the host
       at every accepted iteration (world units), while `solve` waits for the result; one
       compilation serves every callback. Under an enclosing `jax.jit` it is not called.
@@ -261,6 +267,7 @@ def solve(
         damping=damping,
         linear=linear,
         progress=progress is not None,
+        exact_hessian=exact_hessian,
     )
     spec = _Spec(energy, method, pair_weight, solver, options)
     params = _Params(

@@ -20,6 +20,7 @@ class SolverOptions(eqx.Module):
     damping: float = eqx.field(static=True, default=0.0)
     linear: LinearSolverConfig = LinearSolverConfig()
     progress: bool = eqx.field(static=True, default=False)
+    exact_hessian: bool = eqx.field(static=True, default=True)  # gauss_newton's steps
 
 
 class RawResult(eqx.Module):

@@ -15,12 +15,13 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import optimistix as optx
 from equinox.internal import ω
 from jaxtyping import Array, Bool, Float, Int
 
-from .._jacobian import BlockJacobian
+from .._jacobian import BlockJacobian, curvature
 from .._linalg import solve_normal
 from .._problem import Problem, chart, sum_squares, tangent_to_chart
 from .._rigid import RigidTransforms
@@ -29,7 +30,7 @@ from ._common import RawResult, SolverOptions, report_progress
 
 class _State(eqx.Module):
     y: Float[Array, "n 6"]
-    grad0: Float[Array, ""]
+    eta: Float[Array, ""]  # the last CG forcing term
     jac: BlockJacobian
     grad: Float[Array, "n 6"]
     newton: Float[Array, "n 6"]
@@ -41,8 +42,10 @@ class _State(eqx.Module):
 
 
 class StructuredNewtonDescent(optx.AbstractDescent):
-    """Newton step (``damped=False``) or damped Newton step ``(J^T J + I / step_size)``
-    (``damped=True``, for a trust region) from the problem's block Jacobian."""
+    """Newton step (``damped=False``: with the exact Hessian where it is positive
+    definite, when `SolverOptions.exact_hessian`; Gauss–Newton's ``J^T J`` otherwise) or
+    damped Gauss–Newton step ``(J^T J + I / step_size)`` (``damped=True``, for a trust
+    region) from the problem's block Jacobian."""
 
     problem: Problem
     base: RigidTransforms
@@ -58,17 +61,23 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         del f_info_struct
         zero = jnp.zeros_like(y)
         jac, grad = self._linearise(y, self.problem.residuals(chart(self.base, y)))
-        norm0 = jnp.linalg.norm(grad)
+        eta = jnp.asarray(self.options.linear.cg_rtol, y.dtype)
         inf = jnp.asarray(jnp.inf, y.dtype)
         return _State(
-            y, norm0, jac, zero, zero, jnp.array(False), jnp.array(0), inf, jnp.array(0),
+            y, eta, jac, grad, zero, jnp.array(False), jnp.array(0), inf, jnp.array(0),
             optx.RESULTS.successful,
         )  # fmt: skip
 
     def _cg_rtol(self, state, grad):
-        # Inexact Newton: solve more accurately as the gradient shrinks.
-        rel = jnp.linalg.norm(grad) / jnp.maximum(state.grad0, jnp.finfo(grad.dtype).tiny)
-        return jnp.clip(rel, 1e-10, self.options.linear.cg_rtol)
+        # Inexact Newton with Eisenstat and Walker's forcing term (their choice 2): solve
+        # as accurately as the last step's gradient reduction says Newton's local
+        # convergence can use, and no more.
+        tiny = jnp.finfo(grad.dtype).tiny
+        ratio = jnp.linalg.norm(grad) / jnp.maximum(jnp.linalg.norm(state.grad), tiny)
+        eta = 0.9 * ratio**2
+        guard = 0.9 * state.eta**2
+        eta = jnp.where(guard > 0.1, jnp.maximum(eta, guard), eta)
+        return jnp.clip(eta, 1e-10, self.options.linear.cg_rtol)
 
     def query(self, y, f_info, state):
         jac, grad = self._linearise(y, f_info.residual)
@@ -76,7 +85,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         report_progress(self.options, self.problem, state.step, objective, f_info.residual)
         # An inexact Newton step is still a descent step, so CG running out is no failure.
         rtol = self._cg_rtol(state, grad)
-        newton = solve_normal(jac, -grad, 0.0, self.options.linear, rtol=rtol).value
+        newton = self._direction(jac, grad, f_info.residual, rtol)
         # A Newton step below `xtol` is the answer: stop there (a zero step is accepted
         # and meets optimistix's Cauchy termination), rather than let a search shrink it.
         # So is an objective that several accepted steps in a row changed by less than
@@ -87,17 +96,31 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         stalled = jnp.where(flat, state.stalled + 1, 0)
         stationary = (jnp.max(jnp.abs(newton)) <= self.options.xtol) | (stalled >= 3)
         return _State(
-            y, state.grad0, jac, grad, newton, stationary, state.step + 1, objective, stalled,
+            y, rtol, jac, grad, newton, stationary, state.step + 1, objective, stalled,
             optx.RESULTS.successful,
         )  # fmt: skip
+
+    def _direction(self, jac, grad, residual, rtol):
+        """The Newton direction with the exact Hessian when it is positive definite along
+        the CG iterates and points downhill; the Gauss–Newton direction otherwise (far
+        from a minimiser the residual curvature can make the Hessian indefinite)."""
+        gauss_newton = lambda: solve_normal(jac, -grad, 0.0, self.options.linear, rtol=rtol).value
+        if not self.options.exact_hessian or self.damped:
+            return gauss_newton()
+        sol = solve_normal(
+            jac, -grad, 0.0, self.options.linear, rtol=rtol,
+            curvature=curvature(jac, residual),
+        )  # fmt: skip
+        downhill = jnp.sum(sol.value * grad) < 0
+        usable = ~sol.indefinite & jnp.all(jnp.isfinite(sol.value)) & downhill
+        return jax.lax.cond(usable, lambda: sol.value, gauss_newton)
 
     def step(self, step_size, state):
         if self.damped:
             lam = jnp.where(step_size > 0, 1.0 / jnp.where(step_size > 0, step_size, 1.0), jnp.inf)
             lam = jnp.minimum(lam, jnp.finfo(state.grad.dtype).max / 1e8)
-            rtol = self._cg_rtol(state, state.grad)
             increment = solve_normal(
-                state.jac, -state.grad, lam, self.options.linear, rtol=rtol
+                state.jac, -state.grad, lam, self.options.linear, rtol=state.eta
             ).value
         else:
             increment = step_size * state.newton

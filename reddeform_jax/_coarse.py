@@ -1,0 +1,134 @@
+"""A coarse level for the normal equations: clusters of nodes that move rigidly together.
+
+Block Jacobi resolves what is local and leaves the smooth, long-range modes (a long shape
+bending slowly) to CG, whose iterations then grow with the number of nodes; near a
+minimiser the gradient is made of little else. The coarse space gives every cluster one
+rigid increment ``(V, Omega)`` about its centre ``c``; node ``i`` of the cluster moves by
+``(v_i, omega_i) = (V + Omega x (p_i - c), Omega)`` (``p_i`` the node's current centre),
+which is exactly how a rigid motion of the cluster moves its nodes, so a global rigid
+motion is in the coarse space and costs no energy there.
+
+In the arms-and-scales form of `BlockJacobian` the coarse Jacobian ``J P`` is again a
+`BlockJacobian`, over the clusters: every arm measured from a node centre ``p_i`` is
+measured from its cluster's centre instead (``a -> a + p_i - c``). Its normal matrix
+``P^T J^T J P`` is small, assembled densely and factorised once per linear solve; the
+preconditioner adds its correction ``P (P^T J^T J P)^-1 P^T`` to block Jacobi (two-level
+additive Schwarz).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from ._jacobian import BlockJacobian, RotatedGram, _point_gram
+
+NODES_PER_CLUSTER = 8
+
+
+class Clusters(eqx.Module):
+    """A partition of the nodes: `labels` `(n,)` in ``[0, num)``."""
+
+    labels: Int[Array, " n"]
+    num: int = eqx.field(static=True)
+
+    @classmethod
+    def farthest_point(cls, nodes: Float[Array, "n 3"], num: int) -> Clusters:
+        """``num`` farthest-point centres among the nodes (the first node first), every
+        node in the cluster of its nearest centre. Traceable: O(num n) work, no host step,
+        so it runs inside the compiled solve whatever the nodes."""
+        nodes = jax.lax.stop_gradient(nodes)
+        dist2 = lambda i: jnp.sum((nodes - nodes[i]) ** 2, axis=-1)
+
+        def pick(i, state):
+            chosen, d2 = state
+            nxt = jnp.argmax(d2).astype(jnp.int32)
+            return chosen.at[i].set(nxt), jnp.minimum(d2, dist2(nxt))
+
+        chosen = jnp.zeros(num, jnp.int32)
+        chosen, _ = jax.lax.fori_loop(1, num, pick, (chosen, dist2(0)))
+        centres = nodes[chosen]
+        d2 = jnp.sum((nodes[:, None, :] - centres[None, :, :]) ** 2, axis=-1)
+        # Each centre is a node at distance 0 from itself: no cluster is empty.
+        return cls(jnp.argmin(d2, axis=1).astype(jnp.int32), num)
+
+    @staticmethod
+    def size_for(num_nodes: int, max_clusters: int) -> int:
+        """How many clusters for ``num_nodes`` nodes: about `NODES_PER_CLUSTER` nodes each,
+        at most ``max_clusters`` (the coarse factorisation is dense)."""
+        return max(1, min(max_clusters, num_nodes // NODES_PER_CLUSTER))
+
+
+class CoarseLevel(eqx.Module):
+    """The clusters with every node's offset ``d_i = p_i - c`` from its cluster centre."""
+
+    clusters: Clusters
+    offset: Float[Array, "n 3"]
+
+    @classmethod
+    def build(cls, clusters: Clusters, centres: Float[Array, "n 3"]) -> CoarseLevel:
+        lab, num = clusters.labels, clusters.num
+        count = jax.ops.segment_sum(jnp.ones_like(centres[:, 0]), lab, num)
+        mean = jax.ops.segment_sum(centres, lab, num) / count[:, None]
+        return cls(clusters, centres - mean[lab])
+
+    def prolong(self, xc: Float[Array, "c 6"]) -> Float[Array, "n 6"]:
+        """``P xc``: every node moved by its cluster's rigid increment."""
+        x = xc[self.clusters.labels]
+        return jnp.concatenate([x[:, :3] + jnp.cross(x[:, 3:], self.offset), x[:, 3:]], -1)
+
+    def restrict(self, r: Float[Array, "n 6"]) -> Float[Array, "c 6"]:
+        """``P^T r``: forces summed per cluster, with their torques about its centre."""
+        torque = r[:, 3:] + jnp.cross(self.offset, r[:, :3])
+        rc = jnp.concatenate([r[:, :3], torque], -1)
+        return jax.ops.segment_sum(rc, self.clusters.labels, self.clusters.num)
+
+    def jacobian(self, jac: BlockJacobian) -> BlockJacobian:
+        """``J P`` as a `BlockJacobian` over the clusters (arms re-measured from the
+        cluster centres)."""
+        lab, d = self.clusters.labels, self.offset
+        gram = None
+        if jac.gram is not None:
+            g = jac.gram
+            da, db = d[g.a], d[g.b]
+            w = g.w[:, None]
+            ra, rb = g.ra + w * da, g.rb + w * db
+            mr = (
+                g.mr + g.ra[:, :, None] * db[:, None, :] + da[:, :, None] * g.rb[:, None, :]
+                + w[..., None] * da[:, :, None] * db[:, None, :]
+            )  # fmt: skip
+            gram = RotatedGram(lab[g.a], lab[g.b], g.w, ra, rb, mr)
+        return BlockJacobian(
+            lab[jac.pair_j], lab[jac.pair_k], jac.pair_scale,
+            jac.arm_j + d[jac.pair_j], jac.arm_k + d[jac.pair_k], jac.dir_j, jac.dir_k,
+            lab[jac.handle_nodes], jac.handle_scale, jac.handle_arm + d[jac.handle_nodes],
+            gram, None, None, self.clusters.num,
+        )  # fmt: skip
+
+    def gram(self) -> Float[Array, "c 6 6"]:
+        """``P^T P`` per cluster (the coarse image of a damping ``mu I``)."""
+        eye = jnp.zeros((6, 6), self.offset.dtype).at[3:, 3:].set(jnp.eye(3))
+        blocks = _point_gram(jnp.ones_like(self.offset[:, 0]), self.offset) + eye
+        return jax.ops.segment_sum(blocks, self.clusters.labels, self.clusters.num)
+
+    def correction(self, jac: BlockJacobian, damping=0.0):
+        """``r -> P (P^T (J^T J + damping I) P)^-1 P^T r``, factorised once."""
+        num = self.clusters.num
+        mat = self.jacobian(jac).dense_normal()
+        damp = jnp.zeros((num, num, 6, 6), mat.dtype).at[jnp.arange(num), jnp.arange(num)].set(
+            damping * self.gram()
+        )
+        mat = mat + jnp.transpose(damp, (0, 2, 1, 3)).reshape(6 * num, 6 * num)
+        # Clusters that nothing constrains (or a rank-deficient cluster) keep it invertible.
+        scale = jnp.trace(mat) / mat.shape[0]
+        eye = jnp.eye(6 * num, dtype=mat.dtype)
+        factor = jnp.linalg.cholesky(mat + (1e-10 * scale + jnp.finfo(mat.dtype).tiny) * eye)
+
+        def apply(r):
+            rc = self.restrict(r).reshape(-1)
+            xc = jax.scipy.linalg.cho_solve((factor, True), rc)
+            return self.prolong(xc.reshape(num, 6))
+
+        return apply

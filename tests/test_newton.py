@@ -1,0 +1,164 @@
+"""Newton's exact Hessian (residual curvature) and the coarse level of the preconditioner,
+each against an independent route (autodiff Hessians, materialised prolongations)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+import reddeform_jax as rd
+from reddeform_jax._coarse import Clusters, CoarseLevel
+from reddeform_jax._constraints import CliquePairs, HandleGram, Handles, constraint_residuals
+from reddeform_jax._jacobian import BlockJacobian, curvature
+from reddeform_jax._linalg import LinearSolverConfig, block_jacobi, pcg, solve_normal
+from reddeform_jax._weights import bind
+
+
+@pytest.fixture(scope="module")
+def setup():
+    mesh = trimesh.creation.box(extents=[3.0, 1.0, 1.0]).subdivide().subdivide()
+    pts = np.asarray(mesh.vertices)
+    model = rd.ReducedModel.from_points(pts, num_nodes=14, k_support=5, k_neighbors=5)
+    rng = np.random.default_rng(0)
+    sources = jnp.asarray(pts[rng.choice(len(pts), 25, replace=False)] + 0.01)
+    targets = sources + jnp.asarray(rng.normal(size=sources.shape) * 0.2)
+    binding = bind(model.weight, model.nodes, model.sigma, sources, model.k_support)
+    handles = Handles(
+        sources, targets, binding, jnp.asarray(7.0), CliquePairs.from_indices(binding.indices)
+    )
+    pose = rd.RigidTransforms.identity(model.num_nodes).retract_exp(
+        jnp.asarray(rng.normal(size=(model.num_nodes, 6)) * 0.6)
+    )
+    moments = rd.energy_moments(model)
+    jac = BlockJacobian.build(
+        moments, handles, model.nodes, pose, HandleGram.build(handles, model.nodes)
+    )
+    return model, moments, handles, pose, jac
+
+
+def _residuals(moments, handles, nodes, t):
+    return rd.pair_residuals(moments, nodes, t), constraint_residuals(handles, nodes, t)
+
+
+def test_exact_hessian_is_gauss_newton_plus_curvature(setup):
+    """``J^T J + blockdiag(0, S)`` = the autodiff Hessian of ``|r|^2 / 2`` under the
+    exponential update, at a pose where the residual is far from zero."""
+    model, moments, handles, pose, jac = setup
+    n = model.num_nodes
+
+    def half_sum_squares(d):
+        t = pose.retract_exp(d.reshape(n, 6))
+        return 0.5 * sum(jnp.sum(r**2) for r in _residuals(moments, handles, model.nodes, t))
+
+    hess = jax.hessian(half_sum_squares)(jnp.zeros(6 * n))
+    s = curvature(jac, _residuals(moments, handles, model.nodes, pose))
+    mine = np.asarray(jac.dense_normal()).copy()
+    for i in range(n):
+        mine[6 * i + 3 : 6 * i + 6, 6 * i + 3 : 6 * i + 6] += np.asarray(s[i])
+    assert np.max(np.abs(np.asarray(s))) > 1e-2  # the curvature is not negligible here
+    np.testing.assert_allclose(mine, np.asarray(hess), atol=1e-10)
+    # and the PCG / dense routes of the Newton system agree with it
+    b = jnp.asarray(np.random.default_rng(1).normal(size=(n, 6)))
+    shifted = np.asarray(hess) + 5.0 * np.eye(6 * n)  # positive definite
+    exact = np.linalg.solve(shifted, np.asarray(b).reshape(-1))
+    for method in ("cg", "cholesky"):
+        sol = solve_normal(jac, b, 5.0, LinearSolverConfig(method, 1e-12, 5000), curvature=s)
+        assert bool(sol.converged) and not bool(sol.indefinite)
+        np.testing.assert_allclose(np.asarray(sol.value).reshape(-1), exact, rtol=1e-8)
+
+
+def test_pcg_reports_indefinite_matrices():
+    a = jnp.diag(jnp.asarray([1.0, 2.0, -1.0, 3.0, 1.0, 1.0]))
+    out = pcg(lambda x: (a @ x.reshape(-1)).reshape(1, 6), jnp.ones((1, 6)), lambda r: r)
+    assert bool(out.indefinite) and not bool(out.converged)
+    spd = pcg(lambda x: 2.0 * x, jnp.ones((1, 6)), lambda r: r)
+    assert bool(spd.converged) and not bool(spd.indefinite)
+
+
+def test_farthest_point_clusters(setup):
+    model = setup[0]
+    clusters = jax.jit(Clusters.farthest_point, static_argnums=1)(model.nodes, 4)
+    labels = np.asarray(clusters.labels)
+    assert labels.shape == (model.num_nodes,) and set(labels) == {0, 1, 2, 3}
+    again = Clusters.farthest_point(model.nodes, 4)
+    np.testing.assert_array_equal(np.asarray(again.labels), labels)
+    assert Clusters.size_for(10_000, 256) == 256 and Clusters.size_for(100, 256) == 12
+    assert Clusters.size_for(5, 256) == 1
+
+
+def test_coarse_level_is_the_galerkin_projection(setup):
+    """`CoarseLevel.jacobian` gives ``P^T J^T J P`` for the rigid-cluster prolongation
+    ``P`` (materialised here by autodiff of `prolong`), `restrict` is ``P^T`` and
+    `gram` is ``P^T P``; a global rigid motion of a cluster lies in the coarse space."""
+    model, _, _, pose, jac = setup
+    n = model.num_nodes
+    clusters = Clusters.farthest_point(model.nodes, 3)
+    level = CoarseLevel.build(clusters, model.nodes + pose.translation)
+    p = jax.jacfwd(lambda xc: level.prolong(xc.reshape(3, 6)).reshape(-1))(jnp.zeros(18))
+    p = np.asarray(p)
+    normal = np.asarray(jac.dense_normal())
+    coarse = np.asarray(level.jacobian(jac).dense_normal())
+    np.testing.assert_allclose(coarse, p.T @ normal @ p, rtol=1e-10, atol=1e-10)
+    r = jnp.asarray(np.random.default_rng(2).normal(size=(n, 6)))
+    np.testing.assert_allclose(
+        np.asarray(level.restrict(r)).reshape(-1), p.T @ np.asarray(r).reshape(-1), atol=1e-12
+    )
+    gram = np.zeros((18, 18))
+    for c, block in enumerate(np.asarray(level.gram())):
+        gram[6 * c : 6 * c + 6, 6 * c : 6 * c + 6] = block
+    np.testing.assert_allclose(gram, p.T @ p, atol=1e-12)
+    # The correction solves the coarse system exactly: P^T A (P A_c^-1 P^T r) = P^T r.
+    damping = 0.3
+    apply = level.correction(jac, damping)
+    a = normal + damping * np.eye(6 * n)
+    x = np.asarray(apply(r)).reshape(-1)
+    np.testing.assert_allclose(p.T @ a @ x, p.T @ np.asarray(r).reshape(-1), rtol=1e-7)
+
+
+def test_coarse_level_cuts_cg_iterations():
+    """On a long bar with a hundred nodes, the two-level preconditioner needs far fewer CG
+    iterations (half at most) than block Jacobi for a smooth (bending) right-hand side."""
+    mesh = trimesh.creation.box(extents=[8.0, 1.0, 1.0]).subdivide().subdivide().subdivide()
+    pts = np.asarray(mesh.vertices)
+    model = rd.ReducedModel.from_points(pts, num_nodes=120, seed=0)
+    moments = rd.energy_moments(model)
+    ends = pts[np.abs(pts[:, 0]) > 3.9]
+    binding = bind(model.weight, model.nodes, model.sigma, jnp.asarray(ends), model.k_support)
+    handles = Handles(jnp.asarray(ends), jnp.asarray(ends), binding, jnp.asarray(1.0))
+    pose = rd.RigidTransforms.identity(model.num_nodes)
+    plain = BlockJacobian.build(moments, handles, model.nodes, pose)
+    clusters = Clusters.farthest_point(model.nodes, Clusters.size_for(120, 256))
+    two_level = BlockJacobian.build(moments, handles, model.nodes, pose, None, clusters)
+    # the gradient of a slow bend: y-displacements quadratic along the bar
+    x = np.asarray(model.nodes)[:, 0] / 4.0
+    b = jnp.zeros((model.num_nodes, 6)).at[:, 1].set(jnp.asarray(x**2 - 0.3))
+    from reddeform_jax._linalg import normal_preconditioner
+
+    one = pcg(plain.normal_mv, b, block_jacobi(plain.block_diagonal()), rtol=1e-6,
+              max_steps=5000)  # fmt: skip
+    two = pcg(two_level.normal_mv, b, normal_preconditioner(two_level), rtol=1e-6,
+              max_steps=5000)  # fmt: skip
+    assert bool(one.converged) and bool(two.converged)
+    assert 2 * int(two.num_steps) <= int(one.num_steps), (int(two.num_steps), int(one.num_steps))
+    np.testing.assert_allclose(np.asarray(two.value), np.asarray(one.value), rtol=1e-4, atol=1e-6)
+
+
+def test_newton_steps_converge_faster_to_the_same_minimiser():
+    """gauss_newton with the exact Hessian reaches the Gauss–Newton-only minimiser (a
+    bend with non-zero energy at the optimum) in fewer steps."""
+    from reddeform_jax._demo import bar_scene
+
+    scene = bar_scene(num_nodes=80, edge=0.25)
+    mesh, model = scene.mesh, scene.model
+    sources = jnp.asarray(mesh.vertices[scene.handle_indices])
+    targets = jnp.asarray(scene.targets)
+    exact = rd.solve(model, sources, targets, linear_solver="cg")
+    plain = rd.solve(model, sources, targets, linear_solver="cg", exact_hessian=False,
+                     max_steps=200)  # fmt: skip
+    assert bool(exact.converged) and bool(plain.converged)
+    assert int(exact.num_steps) < int(plain.num_steps)
+    diag = float(np.linalg.norm(np.ptp(np.asarray(mesh.vertices), axis=0)))
+    moved = lambda s: np.asarray(rd.deform(model, s.transforms, jnp.asarray(mesh.vertices)))
+    assert np.max(np.abs(moved(exact) - moved(plain))) <= 1e-5 * diag
+    np.testing.assert_allclose(float(exact.energy), float(plain.energy), rtol=1e-8)
