@@ -21,6 +21,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax.tree_util import Partial
 from jaxtyping import Array, Float, Int
 
 from ._jacobian import BlockJacobian, RotatedGram, _point_gram
@@ -113,7 +114,7 @@ class CoarseLevel(eqx.Module):
         blocks = _point_gram(jnp.ones_like(self.offset[:, 0]), self.offset) + eye
         return jax.ops.segment_sum(blocks, self.clusters.labels, self.clusters.num)
 
-    def correction(self, jac: BlockJacobian, damping=0.0):
+    def correction(self, jac: BlockJacobian, damping=0.0) -> Partial:
         """``r -> P (P^T (J^T J + damping I) P)^-1 P^T r``, factorised once."""
         num = self.clusters.num
         mat = self.jacobian(jac).dense_normal()
@@ -125,10 +126,9 @@ class CoarseLevel(eqx.Module):
         scale = jnp.trace(mat) / mat.shape[0]
         eye = jnp.eye(6 * num, dtype=mat.dtype)
         factor = jnp.linalg.cholesky(mat + (1e-10 * scale + jnp.finfo(mat.dtype).tiny) * eye)
+        return Partial(_correct, self, factor)
 
-        def apply(r):
-            rc = self.restrict(r).reshape(-1)
-            xc = jax.scipy.linalg.cho_solve((factor, True), rc)
-            return self.prolong(xc.reshape(num, 6))
 
-        return apply
+def _correct(level: CoarseLevel, factor, r):
+    xc = jax.scipy.linalg.cho_solve((factor, True), level.restrict(r).reshape(-1))
+    return level.prolong(xc.reshape(level.clusters.num, 6))

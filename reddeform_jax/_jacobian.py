@@ -28,6 +28,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax.tree_util import Partial
 from jaxtyping import Array, Float, Int
 
 from ._constraints import HandleGram, Handles, point_block
@@ -220,8 +221,7 @@ class BlockJacobian(eqx.Module):
         mat = mat + (damping + 1e-12 * scale + jnp.finfo(mat.dtype).tiny) * jnp.eye(
             6 * h, dtype=mat.dtype
         )
-        factor = jnp.linalg.cholesky(mat)
-        return lambda rh: jax.scipy.linalg.cho_solve((factor, True), rh.reshape(-1)).reshape(h, 6)
+        return Partial(_cho_solve, jnp.linalg.cholesky(mat))
 
     def dense_blocks(self):
         """Explicit blocks ``(d r_t / d inc_j, d r_t / d inc_k)`` `(T, 12, 6)` and the handle
@@ -250,6 +250,10 @@ class BlockJacobian(eqx.Module):
             cols = jnp.broadcast_to(hn[:, None, :], blocks.shape[:3])
             h = h.at[rows, cols].add(blocks)
         return jnp.transpose(h, (0, 2, 1, 3)).reshape(6 * n, 6 * n)
+
+
+def _cho_solve(factor, r: Float[Array, "h 6"]) -> Float[Array, "h 6"]:
+    return jax.scipy.linalg.cho_solve((factor, True), r.reshape(-1)).reshape(r.shape)
 
 
 def curvature(jac: BlockJacobian, res) -> Float[Array, "n 3 3"]:

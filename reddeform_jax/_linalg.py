@@ -17,6 +17,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
+from jax.tree_util import Partial
 from jaxtyping import Array, Bool, Float, Int
 
 
@@ -27,8 +28,11 @@ class CGResult(eqx.Module):
     indefinite: Bool[Array, ""]  # the matrix showed non-positive curvature
 
 
-def block_jacobi(diag_blocks: Float[Array, "n 6 6"], shift=0.0):
+def block_jacobi(diag_blocks: Float[Array, "n 6 6"], shift=0.0) -> Partial:
     """``x -> (D + shift I)^-1 x`` for 6x6 diagonal blocks ``D`` (Cholesky per block).
+
+    Preconditioners here are `jax.tree_util.Partial`s: functions whose factors are pytree
+    leaves, so a solver can keep one in its loop state and reuse it across steps.
 
     A tiny relative jitter keeps blocks of unconstrained, isolated nodes invertible.
     """
@@ -36,15 +40,14 @@ def block_jacobi(diag_blocks: Float[Array, "n 6 6"], shift=0.0):
     scale = jnp.trace(diag_blocks, axis1=-2, axis2=-1)[:, None, None] / 6.0
     tiny = jnp.finfo(diag_blocks.dtype).eps * 1e3
     blocks = diag_blocks + (shift + tiny * scale + jnp.finfo(diag_blocks.dtype).tiny) * eye
-    factor = jnp.linalg.cholesky(blocks)
+    return Partial(_block_solve, jnp.linalg.cholesky(blocks))
 
-    def apply(x):
-        y = jax.scipy.linalg.solve_triangular(factor, x[..., None], lower=True)
-        return jax.scipy.linalg.solve_triangular(jnp.swapaxes(factor, -1, -2), y, lower=False)[
-            ..., 0
-        ]
 
-    return apply
+def _block_solve(factor, x):
+    y = jax.scipy.linalg.solve_triangular(factor, x[..., None], lower=True)
+    return jax.scipy.linalg.solve_triangular(jnp.swapaxes(factor, -1, -2), y, lower=False)[
+        ..., 0
+    ]
 
 
 def pcg(
@@ -136,7 +139,7 @@ class LinearSolverConfig(eqx.Module):
 
 
 def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=None,
-                 curvature=None):  # fmt: skip
+                 curvature=None, precondition=None):  # fmt: skip
     """Solve ``(J^T J + damping I) x = rhs`` for the block Jacobian ``jac``: `(n, 6)`; with
     `curvature` `(n, 3, 3)` (`reddeform_jax._jacobian.curvature`), the Newton system
     ``(J^T J + blockdiag(0, S) + damping I) x = rhs`` instead, which need not be positive
@@ -144,8 +147,9 @@ def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=No
 
     PCG's preconditioner is block Jacobi over the nodes, except that the nodes under
     handles (when ``jac`` knows them, and at most `MAX_HANDLE_BLOCK`) form one block that
-    is factorised exactly (`BlockJacobian.handle_block`); it is built from ``J^T J`` alone,
-    so it stays positive definite whatever ``S``."""
+    is factorised exactly (`BlockJacobian.handle_block`), plus a coarse level; it is built
+    from ``J^T J`` alone, so it stays positive definite whatever ``S``. A `precondition`
+    built earlier (`normal_preconditioner`, at a nearby pose) may be passed instead."""
     n = jac.num_nodes
     if config.use_dense(n):
         h = jac.dense_normal()
@@ -154,7 +158,8 @@ def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=No
             h = h + _block_diag(rot)
         h = h + damping * jnp.eye(6 * n, dtype=h.dtype)
         return cholesky_solve(h, rhs)
-    precondition = normal_preconditioner(jac, damping)
+    if precondition is None:
+        precondition = normal_preconditioner(jac, damping)
     if curvature is None:
         matvec = lambda x: jac.normal_mv(x) + damping * x
     else:
@@ -181,25 +186,26 @@ def _block_diag(blocks: Float[Array, "n 6 6"]) -> Float[Array, "6n 6n"]:
     return jnp.einsum("ij,iab->iajb", eye, blocks).reshape(6 * n, 6 * n)
 
 
-def normal_preconditioner(jac, damping=0.0):
+def normal_preconditioner(jac, damping=0.0) -> Partial:
     """An approximate inverse of ``J^T J + damping I``: block Jacobi over the nodes, with
     the nodes under handles as one exactly factorised block when there are few enough,
     plus the coarse correction of ``jac.coarse`` when it has one (`reddeform_jax._coarse`)."""
     precondition = block_jacobi(jac.block_diagonal(), shift=damping)
     nodes = jac.handle_block_nodes
     if nodes is not None and nodes.shape[0] <= MAX_HANDLE_BLOCK:
-        precondition = _with_block(precondition, nodes, jac.handle_block(damping))
+        precondition = Partial(_with_block, precondition, nodes, jac.handle_block(damping))
     if jac.coarse is not None:
-        fine, coarse = precondition, jac.coarse.correction(jac, damping)
-        precondition = lambda r: fine(r) + coarse(r)
+        precondition = Partial(_additive, precondition, jac.coarse.correction(jac, damping))
     return precondition
 
 
 MAX_HANDLE_BLOCK = 400  # nodes: a (2400 x 2400) factorisation per linear solve at most
 
 
-def _with_block(fine, nodes, block):
+def _with_block(fine, nodes, block, r):
     """Block Jacobi, except that the nodes ``nodes`` form one block, solved by ``block``."""
-    return lambda r: fine(r).at[nodes].set(block(r[nodes]))
+    return fine(r).at[nodes].set(block(r[nodes]))
 
 
+def _additive(fine, coarse, r):
+    return fine(r) + coarse(r)

@@ -22,10 +22,12 @@ from equinox.internal import ω
 from jaxtyping import Array, Bool, Float, Int
 
 from .._jacobian import BlockJacobian, curvature
-from .._linalg import solve_normal
+from .._linalg import normal_preconditioner, solve_normal
 from .._problem import Problem, chart, sum_squares, tangent_to_chart
 from .._rigid import RigidTransforms
 from ._common import RawResult, SolverOptions, report_progress
+
+REBUILD_ANGLE = 0.1  # radians
 
 
 class _State(eqx.Module):
@@ -38,6 +40,8 @@ class _State(eqx.Module):
     step: Int[Array, ""]
     objective: Float[Array, ""]  # at the last accepted point
     stalled: Int[Array, ""]  # accepted steps in a row that changed it by < rtol
+    precondition: object  # the undamped PCG preconditioner (a `Partial`), or None
+    built_at: Float[Array, "n 6"]  # the chart point it was built at
     result: optx.RESULTS
 
 
@@ -65,8 +69,25 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         inf = jnp.asarray(jnp.inf, y.dtype)
         return _State(
             y, eta, jac, grad, zero, jnp.array(False), jnp.array(0), inf, jnp.array(0),
-            optx.RESULTS.successful,
+            self._precondition(jac), y, optx.RESULTS.successful,
         )  # fmt: skip
+
+    def _precondition(self, jac):
+        reuse = not self.damped and not self.options.linear.use_dense(jac.num_nodes)
+        return normal_preconditioner(jac) if reuse else None
+
+    def _refresh(self, y, jac, state):
+        """The preconditioner is rebuilt (two dense factorisations) only once some node has
+        turned by more than `REBUILD_ANGLE` since it was built; nearer, the old one serves
+        as well, and a warm-started re-solve builds it once."""
+        if state.precondition is None:
+            return None, state.built_at
+        turned = jnp.max(jnp.abs(y[:, 3:] - state.built_at[:, 3:]))
+        stale = turned > REBUILD_ANGLE
+        precondition = jax.lax.cond(
+            stale, lambda: normal_preconditioner(jac), lambda: state.precondition
+        )
+        return precondition, jnp.where(stale, y, state.built_at)
 
     def _cg_rtol(self, state, grad):
         # Inexact Newton with Eisenstat and Walker's forcing term (their choice 2): solve
@@ -85,7 +106,8 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         report_progress(self.options, self.problem, state.step, objective, f_info.residual)
         # An inexact Newton step is still a descent step, so CG running out is no failure.
         rtol = self._cg_rtol(state, grad)
-        newton = self._direction(jac, grad, f_info.residual, rtol)
+        precondition, built_at = self._refresh(y, jac, state)
+        newton = self._direction(jac, grad, f_info.residual, rtol, precondition)
         # A Newton step below `xtol` is the answer: stop there (a zero step is accepted
         # and meets optimistix's Cauchy termination), rather than let a search shrink it.
         # So is an objective that several accepted steps in a row changed by less than
@@ -95,21 +117,25 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         flat = jnp.abs(objective - state.objective) <= self.options.rtol * objective
         stalled = jnp.where(flat, state.stalled + 1, 0)
         stationary = (jnp.max(jnp.abs(newton)) <= self.options.xtol) | (stalled >= 3)
+
         return _State(
             y, rtol, jac, grad, newton, stationary, state.step + 1, objective, stalled,
-            optx.RESULTS.successful,
+            precondition, built_at, optx.RESULTS.successful,
         )  # fmt: skip
 
-    def _direction(self, jac, grad, residual, rtol):
+    def _direction(self, jac, grad, residual, rtol, precondition):
         """The Newton direction with the exact Hessian when it is positive definite along
         the CG iterates and points downhill; the Gauss–Newton direction otherwise (far
         from a minimiser the residual curvature can make the Hessian indefinite)."""
-        gauss_newton = lambda: solve_normal(jac, -grad, 0.0, self.options.linear, rtol=rtol).value
+        linear = self.options.linear
+        gauss_newton = lambda: solve_normal(
+            jac, -grad, 0.0, linear, rtol=rtol, precondition=precondition
+        ).value
         if not self.options.exact_hessian or self.damped:
             return gauss_newton()
         sol = solve_normal(
-            jac, -grad, 0.0, self.options.linear, rtol=rtol,
-            curvature=curvature(jac, residual),
+            jac, -grad, 0.0, linear, rtol=rtol, curvature=curvature(jac, residual),
+            precondition=precondition,
         )  # fmt: skip
         downhill = jnp.sum(sol.value * grad) < 0
         usable = ~sol.indefinite & jnp.all(jnp.isfinite(sol.value)) & downhill
