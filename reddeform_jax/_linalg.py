@@ -163,7 +163,7 @@ def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=No
     if curvature is None:
         matvec = lambda x: jac.normal_mv(x) + damping * x
     else:
-        matvec = lambda x: jac.normal_mv(x) + damping * x + _rotation_mv(curvature, x)
+        matvec = lambda x: jac.normal_mv(x) + damping * x + rotation_mv(curvature, x)
     return pcg(
         matvec,
         rhs,
@@ -174,7 +174,7 @@ def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=No
     )
 
 
-def _rotation_mv(curvature, x):
+def rotation_mv(curvature, x):
     """``blockdiag(0, S) x`` for per-node 3x3 blocks ``S`` acting on the rotations."""
     turn = jnp.einsum("nab,nb->na", curvature, x[:, 3:])
     return jnp.concatenate([jnp.zeros_like(turn), turn], axis=-1)

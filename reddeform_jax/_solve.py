@@ -10,9 +10,10 @@ the targets, ``lambda``), ``grad_y F(0, theta) = 0``, so by the implicit functio
 
     theta_bar = -(d/dtheta grad_y F)^T z,   with   H z = y_bar,   H = hess_y F(0, theta).
 
-``H`` is the *true* Hessian (Hessian-vector products by forward-over-reverse AD), not the
-Gauss–Newton ``J^T J``, because the residual is not zero at the optimum; the system is
-solved matrix-free by CG preconditioned with the Gauss–Newton 6x6 blocks.
+``H`` is the *true* Hessian, not the Gauss–Newton ``J^T J``, because the residual is not
+zero at the optimum: ``J^T J`` plus the residual-curvature blocks of
+`reddeform_jax._jacobian.curvature`, exact for this chart. The system is solved
+matrix-free by CG preconditioned like the forward solve.
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._constraints import CliquePairs, Handles
-from ._linalg import LinearSolverConfig, normal_preconditioner, pcg
+from ._jacobian import curvature
+from ._linalg import LinearSolverConfig, normal_preconditioner, pcg, rotation_mv
 from ._model import ReducedModel
 from ._problem import Problem, chart, sum_squares
 from ._rigid import RigidTransforms
@@ -148,9 +150,13 @@ def _argmin_bwd(solution, grad_out, perturbed, params, support, init, spec):
         problem = _problem(p, support, spec)
         return jax.grad(lambda y: sum_squares(problem.residuals(chart(base, y))))(y0)
 
-    objective = lambda y: sum_squares(fixed.residuals(chart(base, y)))
-    hvp = lambda z: jax.jvp(jax.grad(objective), (y0,), (z,))[1]  # forward-over-reverse
-    gauss_newton = normal_preconditioner(fixed.jacobian(base))  # H ~ 2 J^T J
+    # The chart at y = 0 is the exponential update, so the Hessian of the objective is
+    # 2 (J^T J + blockdiag(0, S)) exactly (`reddeform_jax._jacobian.curvature`; checked
+    # against autodiff in the tests): products with it cost two block-sparse passes.
+    jac = fixed.jacobian(base)
+    s = curvature(jac, fixed.residuals(base))
+    hvp = lambda z: 2.0 * (jac.normal_mv(z) + rotation_mv(s, z))
+    gauss_newton = normal_preconditioner(jac)  # H ~ 2 J^T J
     precondition = lambda r: 0.5 * gauss_newton(r)
     # The true Hessian is positive definite at a strict minimiser; where handles leave a
     # motion free (null space) CG returns the minimum-norm-like solution in the range.

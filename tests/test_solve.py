@@ -213,6 +213,51 @@ def test_gradient_through_solve_nodes_and_sigma(smooth):
         np.testing.assert_allclose(float(jnp.sum(getattr(grads, field) * d)), fd, rtol=1e-5)
 
 
+def test_gradient_through_solve_pcg_path_matches_the_direct_one(smooth):
+    """The adjoint by PCG with the coarse level (forward solve by PCG too) equals the one
+    through the dense path, and the autodiff Hessian-vector-product route of the paper's
+    definition: ``-(d grad_y F / d theta)^T H^-1 y_bar`` with ``H`` from `jax.hessian`."""
+    pts, model, sources, targets, goal = smooth
+
+    def loss(tg, linear_solver):
+        sol = rd.solve(model, sources, tg, constraint_weight=10.0, rtol=1e-15, xtol=1e-13,
+                       max_steps=200, linear_solver=linear_solver)  # fmt: skip
+        return jnp.sum((rd.deform(model, sol.transforms, pts) - goal) ** 2), sol
+
+    (_, sol), g_cg = jax.value_and_grad(lambda t: loss(t, "cg"), has_aux=True)(targets)
+    g_dense = jax.grad(lambda t: loss(t, "cholesky")[0])(targets)
+    np.testing.assert_allclose(np.asarray(g_cg), np.asarray(g_dense), rtol=1e-7, atol=1e-10)
+
+    from reddeform_jax._constraints import Handles
+    from reddeform_jax._problem import Problem, chart, sum_squares
+    from reddeform_jax._weights import bind
+
+    def grad_y(tg, y):
+        b = bind(model.weight, model.nodes, model.sigma, sources, model.k_support)
+        handles = Handles(sources, tg, b, jnp.asarray(10.0))
+        problem = Problem.build(model.nodes, rd.energy_moments(model), handles)
+        base = problem.to_local(sol.transforms)
+        return jax.grad(lambda y: sum_squares(problem.residuals(chart(base, y))))(y)
+
+    y0 = jnp.zeros((model.num_nodes, 6))
+    hess = jax.jacfwd(lambda y: grad_y(targets, y.reshape(-1, 6)).reshape(-1))(y0.reshape(-1))
+    cross = jax.jacfwd(lambda tg: grad_y(tg, y0).reshape(-1))(targets)  # (6n, L, 3)
+    scale = Problem.build(model.nodes, rd.energy_moments(model), Handles(
+        sources, targets, bind(model.weight, model.nodes, model.sigma, sources,
+                               model.k_support), jnp.asarray(10.0))).scale  # fmt: skip
+
+    def deformed(y):
+        t = rd.RigidTransforms(sol.transforms.quat_wxyz, sol.transforms.translation / scale)
+        moved = chart(t, y.reshape(-1, 6))
+        world = rd.RigidTransforms(moved.quat_wxyz, moved.translation * scale)
+        return jnp.sum((rd.deform(model, world, pts) - goal) ** 2)
+
+    y_bar = jax.grad(deformed)(y0.reshape(-1))
+    z = np.linalg.solve(np.asarray(hess), np.asarray(y_bar))
+    expected = -np.einsum("i,ilc->lc", z, np.asarray(cross))
+    np.testing.assert_allclose(np.asarray(g_cg), expected, rtol=1e-6, atol=1e-9)
+
+
 def test_jit_does_not_retrace_for_new_targets(smooth):
     pts, model, sources, targets, _ = smooth
 
