@@ -107,7 +107,13 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         # An inexact Newton step is still a descent step, so CG running out is no failure.
         rtol = self._cg_rtol(state, grad)
         precondition, built_at = self._refresh(y, jac, state)
-        newton = self._direction(jac, grad, f_info.residual, rtol, precondition)
+        # After a step declared stationary (a zero step) optimistix queries once more
+        # before its termination test sees the zero change: that query needs no solve.
+        newton = jax.lax.cond(
+            state.stationary,
+            lambda: jnp.zeros_like(grad),
+            lambda: self._direction(jac, grad, f_info.residual, rtol, precondition),
+        )
         # A Newton step below `xtol` is the answer: stop there (a zero step is accepted
         # and meets optimistix's Cauchy termination), rather than let a search shrink it.
         # So is an objective that several accepted steps in a row changed by less than
