@@ -20,7 +20,8 @@ COLUMNS = [
     "mesh", "vertices", "handles", "side", "config", "setup_median_s", "cold_solve_s",
     "full_solve_median_s", "interactive_median_s", "interactive_min_s", "interactive_max_s",
     "interactive_ratio_vs_igl", "full_ratio_vs_igl", "handle_error_rel", "arap_energy",
-    "edge_strain_rms", "iterations",
+    "edge_strain_rms", "iterations", "interactive_iterations_median",
+    "interactive_handle_error_rel", "interactive_energy_excess",
 ]
 MESHES = ("bunny.off", "armadillo.obj", "skull.obj")
 
@@ -43,6 +44,9 @@ def run(ctx: C.Context):
     configs = [("defaults", {})]
     if not ctx.quick:
         configs.append(("rtol=1e-6, xtol=1e-5", {"rtol": 1e-6, "xtol": 1e-5}))
+        # A fixed budget per frame, as arap_solve's fixed iteration count: not converged
+        # (the row says so), its handle error and quality are reported beside it.
+        configs.append(("max_steps=2 per update", {"max_steps": 2}))
     rows, targets = [], []
     for scene in scenes:
         ctx.advance(scene.name)
@@ -77,7 +81,11 @@ def run(ctx: C.Context):
              "bounding-box diagonal. "
              "Interactive: each timed call moves the top handles by 1% of the diagonal from "
              "the previous call's targets, warm-started from the previous result, and deforms "
-             "all vertices.")
+             "all vertices; every configuration starts that loop from a converged solve. "
+             "interactive_handle_error_rel / interactive_energy_excess: the last update's "
+             "handle miss (of the diagonal) and its objective above a converged solve of the "
+             "same update (relative). The max_steps=2 row is a fixed budget per update, like "
+             "arap_solve's fixed iteration count: not converged, judged by those two columns.")
     return rows, targets, notes
 
 
@@ -176,10 +184,13 @@ def _rd(ctx, scene, num_nodes, kw, label, full=True):
     row.update(_quality(scene, np.asarray(out)))
     row.update(iterations=int(sol.num_steps), converged=bool(sol.converged),
                solution_energy=float(sol.energy))
-    state = {"t": sol.transforms, "step": 0, "steps": []}
+    # The interactive loop starts from a converged solve whatever the configuration.
+    start = sol.transforms if full else rd.solve(model, src, tg).transforms
+    state = {"t": start, "step": 0, "steps": []}
 
     def interactive():
         state["step"] += 1
+        state["prev"] = state["t"]
         s, o = solve_and_deform(jnp.asarray(scene.nudged(state["step"])), state["t"])
         state["t"] = s.transforms
         state["steps"].append(s.num_steps)
@@ -188,4 +199,14 @@ def _rd(ctx, scene, num_nodes, kw, label, full=True):
     inter = C.timed(interactive, repeats=ctx.repeats, warmup=1)
     row.update(**C.stats_row("interactive", inter))
     row["interactive_iterations_median"] = float(np.median([int(s) for s in state["steps"]]))
+    # The last update against a converged solve of the same step from the same start.
+    last, out = inter["out"]
+    goal = scene.nudged(state["step"])
+    ref = rd.solve(model, src, jnp.asarray(goal), init=state["prev"])
+    miss = np.max(np.linalg.norm(np.asarray(out)[scene.handle_indices] - goal, axis=1))
+    row.update(
+        interactive_converged=bool(last.converged),
+        interactive_handle_error_rel=float(miss / scene.extent),
+        interactive_energy_excess=float(last.energy / ref.energy - 1.0),
+    )
     return row
