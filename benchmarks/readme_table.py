@@ -48,17 +48,24 @@ def block(results: Path, rel: str = "benchmarks/results") -> str:
     if "libigl" in docs:
         rows = []
         for r in docs["libigl"]["rows"]:
+            # Quality is that of a full solve; rows without one show only the interactive
+            # columns (their update's handle miss and objective excess over a converged one).
+            full = r.get("full_solve_median_s") is not None
             rows.append({
                 "mesh": r["mesh"], "vertices": r["vertices"], "handles": r["handles"],
                 "method": "libigl arap" if r["side"] == "libigl" else f"rd {r['config']}",
                 "interactive re-solve": C.fmt_t(r.get("interactive_median_s")),
                 "vs libigl": _ratio(r.get("interactive_ratio_vs_igl")),
+                "steps": r.get("interactive_iterations_median"),
+                "update's handle error / diag": r.get("interactive_handle_error_rel"),
+                "update's objective excess": r.get("interactive_energy_excess"),
                 "full solve": C.fmt_t(r.get("full_solve_median_s")),
-                "ARAP energy": r.get("arap_energy"), "edge strain (RMS)": r.get("edge_strain_rms"),
-                "handle error / diag": r.get("handle_error_rel"),
+                "ARAP energy": r.get("arap_energy") if full else None,
+                "edge strain (RMS)": r.get("edge_strain_rms") if full else None,
+                "handle error / diag": r.get("handle_error_rel") if full else None,
             })
-        lines += ["**vs libigl ARAP** (same handles; quality of both outputs by one shared "
-                  "function)", "", C.markdown_table(rows)]
+        lines += ["**vs libigl ARAP** (same handles; quality of both full-solve outputs by "
+                  "one shared function)", "", C.markdown_table(rows)]
     if "scaling" in docs:
         rows = [{"nodes": r["nodes"], "points": r["points"], "handles": r["handles"],
                  "iterations": r["iterations"], "full solve": C.fmt_t(r["solve_median_s"])

@@ -19,7 +19,7 @@ TITLE = "Scaling"
 COLUMNS = [
     "case", "nodes", "points", "handles", "iterations", "converged", "compile_s",
     "solve_median_s", "solve_min_s", "solve_max_s", "solve_runs", "per_iteration_s",
-    "peak_rss_delta_bytes", "xla_temp_bytes", "points_per_s", "time_median_s",
+    "peak_rss_delta_bytes", "points_per_s", "time_median_s",
     "recompilations",
 ]
 
@@ -53,23 +53,22 @@ def run(ctx: C.Context):
         src, tg = jnp.asarray(scene.sources), jnp.asarray(scene.targets)
         ident = rd.RigidTransforms.identity(n, src.dtype)
         kw = {"max_steps": 2} if n in one_iteration_only else {}
-        fn = jax.jit(lambda tg, init, model=model, src=src, kw=kw: rd.solve(
-            model, src, tg, init=init, **kw))
+        # rd.solve is called directly, as its docstring advises for repeated solves (it
+        # compiles itself once per shape and setting); an enclosing jax.jit would bake the
+        # model in as constants (measured 2.8x slower at 1k nodes on this CPU).
+        solve = lambda tg, init, model=model, src=src, kw=kw: rd.solve(
+            model, src, tg, init=init, **kw)
         with C.PeakRSS() as mem:
             t = time.perf_counter()
-            compiled = fn.lower(tg, ident).compile()
-            compile_s = time.perf_counter() - t
-            first = jax.block_until_ready(compiled(tg, ident))
-        try:
-            temp = compiled.memory_analysis().temp_size_in_bytes
-        except Exception:  # noqa: BLE001 - not every backend reports it
-            temp = None
+            first = jax.block_until_ready(solve(tg, ident))
+            cold_s = time.perf_counter() - t
         first_s = time.perf_counter()
-        jax.block_until_ready(compiled(tg, ident))
+        jax.block_until_ready(solve(tg, ident))
         first_s = time.perf_counter() - first_s
         runs = int(min(ctx.repeats, max(1, budget_s // max(first_s, 1e-9))))
-        tm = C.timed(lambda: compiled(tg, ident), repeats=runs, warmup=0)
+        tm = C.timed(lambda: solve(tg, ident), repeats=runs, warmup=0)
         sol = tm["out"]
+        compile_s = max(cold_s - tm["median"], 0.0)  # tracing + compilation
         steps = int(sol.num_steps)
         row = {
             "case": "solve (one outer iteration timing)" if kw else "full solve",
@@ -78,7 +77,7 @@ def run(ctx: C.Context):
             "converged": bool(sol.converged), "energy": float(sol.energy),
             "max_handle_error": float(sol.max_handle_error), "compile_s": compile_s,
             **C.stats_row("solve", tm), "per_iteration_s": tm["median"] / max(steps, 1),
-            "peak_rss_delta_bytes": mem.delta, "xla_temp_bytes": temp,
+            "peak_rss_delta_bytes": mem.delta,
         }
         del first
         rows.append(row)
@@ -178,8 +177,9 @@ def run(ctx: C.Context):
              "Cholesky up to 64 nodes, block-Jacobi PCG above). per_iteration_s = solve "
              "median / iterations; at 16k nodes the solve is capped at max_steps=2 and only "
              "the per-iteration figure is meaningful. Sizes whose single solve exceeds 6 s "
-             "get fewer than 5 timed runs (solve_runs says how many). compile_s = "
-             "jax.jit(...).lower().compile() of the whole solve. peak_rss_delta_bytes: "
+             "get fewer than 5 timed runs (solve_runs says how many). rd.solve is called "
+             "directly (no enclosing jax.jit); compile_s = first call minus the warm median "
+             "(tracing + compilation). peak_rss_delta_bytes: "
              "process RSS above its level before "
              "compile + first solve (psutil, 5 ms sampling). Re-compilations counted with "
              "jax.monitoring's backend-compile events.")

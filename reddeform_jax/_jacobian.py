@@ -109,7 +109,7 @@ class BlockJacobian(eqx.Module):
     handle_scale: Float[Array, "L K"]  # sqrt(lambda) phi_lk
     handle_arm: Float[Array, "L K 3"]
     gram: RotatedGram | None
-    handle_block_nodes: Int[Array, " h"] | None  # nodes under handles (preconditioner)
+    handle_block_nodes: Int[Array, "G m"] | None  # nodes under handles, grouped (`handle_block`)
     coarse: object  # a `reddeform_jax._coarse.CoarseLevel` for the preconditioner, or None
     num_nodes: int = eqx.field(static=True)
 
@@ -134,7 +134,7 @@ class BlockJacobian(eqx.Module):
         return cls(
             moments.j, moments.k, *_pair_arms(moments, nodes, r),
             idx, handle_scale, handle_arm, rotated,
-            None if rotated is None else handles.cliques.nodes,
+            None if rotated is None else handle_groups(nodes, handles.cliques.nodes),
             coarse, nodes.shape[0],
         )  # fmt: skip
 
@@ -202,26 +202,43 @@ class BlockJacobian(eqx.Module):
 
     def handle_block(self, damping):
         """``r_H -> (A_HH + damping I)^-1 r_H`` for the nodes ``H`` under handles, with
-        ``A = J^T J`` assembled densely on them. Stiff handles (a large ``lambda``) couple
-        these nodes far more strongly than the energy does; inverting their block exactly
-        takes that stiffness out of the conditioning that CG sees."""
-        hn, n = self.handle_block_nodes, self.num_nodes
-        h = hn.shape[0]
-        loc = jnp.full(n, h, jnp.int32).at[hn].set(jnp.arange(h, dtype=jnp.int32))
+        ``A = J^T J`` assembled densely on them: one block per group of
+        `handle_block_nodes` `(G, m)` (padded with ``num_nodes``), coupling between groups
+        left out. Stiff handles (a large ``lambda``) couple these nodes far more strongly
+        than the energy does; inverting their blocks exactly takes that stiffness out of
+        the conditioning that CG sees."""
+        groups, n = self.handle_block_nodes, self.num_nodes
+        num, m = groups.shape
+        # (group, slot) of every node; other nodes and pairs across groups go to the spare
+        # group `num`, slot `m`.
+        flat = groups.reshape(-1)
+        group = jnp.full(n + 1, num, jnp.int32).at[flat].set(
+            jnp.repeat(jnp.arange(num, dtype=jnp.int32), m)
+        )[:n]
+        slot = jnp.full(n + 1, m, jnp.int32).at[flat].set(
+            jnp.tile(jnp.arange(m, dtype=jnp.int32), num)
+        )[:n]
         bj, bk, _ = self.dense_blocks()
         gram = lambda a, b: jnp.einsum("tra,trb->tab", a, b)
-        ij, ik = loc[self.pair_j], loc[self.pair_k]
-        g = self.gram
-        block = jnp.zeros((h + 1, h + 1, 6, 6), bj.dtype)  # row/column h collects the rest
-        block = block.at[ij, ij].add(gram(bj, bj)).at[ik, ik].add(gram(bk, bk))
-        block = block.at[ij, ik].add(gram(bj, bk)).at[ik, ij].add(gram(bk, bj))
-        block = block.at[loc[g.a], loc[g.b]].add(g.blocks())[:h, :h]
-        mat = jnp.transpose(block, (0, 2, 1, 3)).reshape(6 * h, 6 * h)
-        scale = jnp.trace(mat) / mat.shape[0]
-        mat = mat + (damping + 1e-12 * scale + jnp.finfo(mat.dtype).tiny) * jnp.eye(
-            6 * h, dtype=mat.dtype
-        )
-        return Partial(_cho_solve, jnp.linalg.cholesky(mat))
+        block = jnp.zeros((num + 1, m + 1, m + 1, 6, 6), bj.dtype)
+
+        def add(block, a, b, blocks):
+            same = jnp.where(group[a] == group[b], group[a], num)
+            return block.at[same, slot[a], slot[b]].add(blocks)
+
+        j, k, g = self.pair_j, self.pair_k, self.gram
+        block = add(block, j, j, gram(bj, bj))
+        block = add(block, k, k, gram(bk, bk))
+        block = add(block, j, k, gram(bj, bk))
+        block = add(block, k, j, gram(bk, bj))
+        block = add(block, g.a, g.b, g.blocks())[:num, :m, :m]
+        mat = jnp.transpose(block, (0, 1, 3, 2, 4)).reshape(num, 6 * m, 6 * m)
+        scale = jnp.trace(mat, axis1=-2, axis2=-1)[:, None, None] / (6 * m)
+        eye = jnp.eye(6 * m, dtype=mat.dtype)
+        mat = mat + (damping + 1e-12 * scale + jnp.finfo(mat.dtype).tiny) * eye
+        # One group at a time (`lax.map`): batched dense factorisations inside one XLA CPU
+        # program were seen to stall.
+        return Partial(_cho_solve, jax.lax.map(jnp.linalg.cholesky, mat))
 
     def dense_blocks(self):
         """Explicit blocks ``(d r_t / d inc_j, d r_t / d inc_k)`` `(T, 12, 6)` and the handle
@@ -252,8 +269,44 @@ class BlockJacobian(eqx.Module):
         return jnp.transpose(h, (0, 2, 1, 3)).reshape(6 * n, 6 * n)
 
 
-def _cho_solve(factor, r: Float[Array, "h 6"]) -> Float[Array, "h 6"]:
-    return jax.scipy.linalg.cho_solve((factor, True), r.reshape(-1)).reshape(r.shape)
+def _cho_solve(factor, r: Float[Array, "G m 6"]) -> Float[Array, "G m 6"]:
+    solve = lambda fb: jax.scipy.linalg.cho_solve((fb[0], True), fb[1])
+    return jax.lax.map(solve, (factor, r.reshape(r.shape[0], -1))).reshape(r.shape)
+
+
+# Up to MAX_HANDLE_BLOCK nodes under handles form one dense block (a 2400 x 2400
+# factorisation at most); more are split into groups of at most MAX_HANDLE_GROUP, which keeps
+# the factorisations and, above all, the triangular solves in every CG step cheap (measured:
+# 1,411 handle nodes in 6 groups of 236 made a 10k-node solve twice as slow as no block).
+MAX_HANDLE_BLOCK = 400
+MAX_HANDLE_GROUP = 64
+
+
+def handle_groups(nodes: Float[Array, "n 3"], under: Int[Array, " h"]) -> Int[Array, "G m"]:
+    """The nodes under handles in groups (one group up to `MAX_HANDLE_BLOCK` nodes, else
+    groups of at most `MAX_HANDLE_GROUP`), neighbours together (consecutive in Morton
+    order of their rest positions), padded with ``n``."""
+    n, h = nodes.shape[0], under.shape[0]
+    num = 1 if h <= MAX_HANDLE_BLOCK else -(-h // MAX_HANDLE_GROUP)
+    m = -(-h // num)
+    p = jax.lax.stop_gradient(nodes[under])
+    lo, hi = jnp.min(p, axis=0), jnp.max(p, axis=0)
+    cell = jnp.floor((p - lo) / jnp.maximum(hi - lo, jnp.finfo(p.dtype).tiny) * 1023.0)
+    code = _morton(jnp.clip(cell, 0, 1023).astype(jnp.uint32))
+    ordered = under[jnp.argsort(code)]
+    return jnp.concatenate([ordered, jnp.full(num * m - h, n, ordered.dtype)]).reshape(num, m)
+
+
+def _morton(cell):
+    """Interleave three 10-bit integers per row into one Morton (z-order) code."""
+
+    def spread(v):
+        v = (v | (v << 16)) & 0x030000FF
+        v = (v | (v << 8)) & 0x0300F00F
+        v = (v | (v << 4)) & 0x030C30C3
+        return (v | (v << 2)) & 0x09249249
+
+    return spread(cell[:, 0]) | (spread(cell[:, 1]) << 1) | (spread(cell[:, 2]) << 2)
 
 
 def curvature(jac: BlockJacobian, res) -> Float[Array, "n 3 3"]:

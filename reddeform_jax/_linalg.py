@@ -20,6 +20,8 @@ import lineax as lx
 from jax.tree_util import Partial
 from jaxtyping import Array, Bool, Float, Int
 
+from ._coarse import Clusters
+
 
 class CGResult(eqx.Module):
     value: Float[Array, "n 6"]
@@ -126,8 +128,6 @@ class LinearSolverConfig(eqx.Module):
 
     def num_clusters(self, num_nodes: int) -> int:
         """Clusters of the coarse level for ``num_nodes`` nodes (0: none)."""
-        from ._coarse import Clusters
-
         if self.use_dense(num_nodes) or self.max_clusters <= 0:
             return 0
         return Clusters.size_for(num_nodes, self.max_clusters)
@@ -146,8 +146,8 @@ def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=No
     definite (reported in the result's `indefinite`).
 
     PCG's preconditioner is block Jacobi over the nodes, except that the nodes under
-    handles (when ``jac`` knows them, and at most `MAX_HANDLE_BLOCK`) form one block that
-    is factorised exactly (`BlockJacobian.handle_block`), plus a coarse level; it is built
+    handles (when ``jac`` knows them) form blocks of neighbours that are factorised
+    exactly (`BlockJacobian.handle_block`), plus a coarse level; it is built
     from ``J^T J`` alone, so it stays positive definite whatever ``S``. A `precondition`
     built earlier (`normal_preconditioner`, at a nearby pose) may be passed instead."""
     n = jac.num_nodes
@@ -188,23 +188,23 @@ def _block_diag(blocks: Float[Array, "n 6 6"]) -> Float[Array, "6n 6n"]:
 
 def normal_preconditioner(jac, damping=0.0) -> Partial:
     """An approximate inverse of ``J^T J + damping I``: block Jacobi over the nodes, with
-    the nodes under handles as one exactly factorised block when there are few enough,
+    the nodes under handles as exactly factorised blocks (groups of neighbours),
     plus the coarse correction of ``jac.coarse`` when it has one (`reddeform_jax._coarse`)."""
     precondition = block_jacobi(jac.block_diagonal(), shift=damping)
     nodes = jac.handle_block_nodes
-    if nodes is not None and nodes.shape[0] <= MAX_HANDLE_BLOCK:
+    if nodes is not None:
         precondition = Partial(_with_block, precondition, nodes, jac.handle_block(damping))
     if jac.coarse is not None:
         precondition = Partial(_additive, precondition, jac.coarse.correction(jac, damping))
     return precondition
 
 
-MAX_HANDLE_BLOCK = 400  # nodes: a (2400 x 2400) factorisation per linear solve at most
-
-
-def _with_block(fine, nodes, block, r):
-    """Block Jacobi, except that the nodes ``nodes`` form one block, solved by ``block``."""
-    return fine(r).at[nodes].set(block(r[nodes]))
+def _with_block(fine, groups, block, r):
+    """Block Jacobi, except that each group of nodes `(G, m)` (padded with ``n``) is one
+    block, solved by ``block``."""
+    padded = jnp.concatenate([r, jnp.zeros_like(r[:1])])
+    out = block(padded[groups])
+    return fine(r).at[groups.reshape(-1)].set(out.reshape(-1, 6), mode="drop")
 
 
 def _additive(fine, coarse, r):

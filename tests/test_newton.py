@@ -162,3 +162,28 @@ def test_newton_steps_converge_faster_to_the_same_minimiser():
     moved = lambda s: np.asarray(rd.deform(model, s.transforms, jnp.asarray(mesh.vertices)))
     assert np.max(np.abs(moved(exact) - moved(plain))) <= 1e-5 * diag
     np.testing.assert_allclose(float(exact.energy), float(plain.energy), rtol=1e-8)
+
+
+def test_grouped_handle_blocks(setup, monkeypatch):
+    """Handle nodes beyond `MAX_HANDLE_BLOCK` are split into groups of neighbours (every
+    node in exactly one group, padding aside); the grouped preconditioner still lets PCG
+    reach the exact solution."""
+    import reddeform_jax._jacobian as jacobian
+    from reddeform_jax._linalg import normal_preconditioner
+
+    model, moments, handles, pose, _ = setup
+    monkeypatch.setattr(jacobian, "MAX_HANDLE_BLOCK", 4)
+    monkeypatch.setattr(jacobian, "MAX_HANDLE_GROUP", 4)
+    jac = BlockJacobian.build(
+        moments, handles, model.nodes, pose, HandleGram.build(handles, model.nodes)
+    )
+    groups = np.asarray(jac.handle_block_nodes)
+    under = np.asarray(handles.cliques.nodes)
+    assert groups.shape[1] <= 4 and groups.shape[0] == -(-len(under) // 4)
+    real = groups[groups < model.num_nodes]
+    assert sorted(real) == sorted(under)
+    b = jnp.asarray(np.random.default_rng(5).normal(size=(model.num_nodes, 6)))
+    out = pcg(jac.normal_mv, b, normal_preconditioner(jac), rtol=1e-10, max_steps=2000)
+    exact = np.linalg.solve(np.asarray(jac.dense_normal()), np.asarray(b).reshape(-1))
+    assert bool(out.converged)
+    np.testing.assert_allclose(np.asarray(out.value).reshape(-1), exact, rtol=1e-6, atol=1e-8)
