@@ -216,7 +216,8 @@ def solve(
     - `exact_hessian`: `gauss_newton` takes Newton steps with the exact Hessian (``J^T J``
       plus the residual's curvature, which converges quadratically although the
       residual is not zero at the optimum) wherever it is positive definite, and
-      Gauss–Newton steps elsewhere; `False`: Gauss–Newton steps only.
+      Gauss–Newton steps elsewhere; `False`: Gauss–Newton steps only. Applies to the PCG
+      path; the dense path (small models) takes Gauss–Newton steps.
     - `progress`: optional ``progress(step, energy, max_handle_error)`` called on the host
       at every accepted iteration (world units), while `solve` waits for the result; one
       compilation serves every callback. Under an enclosing `jax.jit` it is not called.

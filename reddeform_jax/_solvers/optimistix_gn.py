@@ -137,7 +137,11 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         gauss_newton = lambda: solve_normal(
             jac, -grad, 0.0, linear, rtol=rtol, precondition=precondition
         ).value
-        if not self.options.exact_hessian or self.damped:
+        # Small problems (the dense Cholesky path) keep Gauss–Newton steps: there, under
+        # `jax.vmap`, the Newton and fallback factorisations run side by side in one XLA
+        # CPU program, which was seen to stall (30 nodes, a batch of 5).
+        dense = linear.use_dense(jac.num_nodes)
+        if not self.options.exact_hessian or self.damped or dense:
             return gauss_newton()
         sol = solve_normal(
             jac, -grad, 0.0, linear, rtol=rtol, curvature=curvature(jac, residual),
