@@ -25,6 +25,7 @@ from jax.tree_util import Partial
 from jaxtyping import Array, Float, Int
 
 from ._jacobian import BlockJacobian, RotatedGram, _point_gram
+from ._spd import spd_solver
 
 NODES_PER_CLUSTER = 8
 
@@ -125,10 +126,10 @@ class CoarseLevel(eqx.Module):
         # Clusters that nothing constrains (or a rank-deficient cluster) keep it invertible.
         scale = jnp.trace(mat) / mat.shape[0]
         eye = jnp.eye(6 * num, dtype=mat.dtype)
-        factor = jnp.linalg.cholesky(mat + (1e-10 * scale + jnp.finfo(mat.dtype).tiny) * eye)
-        return Partial(_correct, self, factor)
+        mat = mat + (1e-10 * scale + jnp.finfo(mat.dtype).tiny) * eye
+        return Partial(_correct, self, spd_solver(mat[None]))
 
 
-def _correct(level: CoarseLevel, factor, r):
-    xc = jax.scipy.linalg.cho_solve((factor, True), level.restrict(r).reshape(-1))
+def _correct(level: CoarseLevel, solver, r):
+    xc = solver(level.restrict(r).reshape(1, -1))
     return level.prolong(xc.reshape(level.clusters.num, 6))

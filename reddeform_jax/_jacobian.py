@@ -34,6 +34,7 @@ from jaxtyping import Array, Float, Int
 from ._constraints import HandleGram, Handles, point_block
 from ._moments import PairMoments
 from ._rigid import RigidTransforms, skew
+from ._spd import spd_solver
 
 _seg = jax.ops.segment_sum
 
@@ -236,9 +237,7 @@ class BlockJacobian(eqx.Module):
         scale = jnp.trace(mat, axis1=-2, axis2=-1)[:, None, None] / (6 * m)
         eye = jnp.eye(6 * m, dtype=mat.dtype)
         mat = mat + (damping + 1e-12 * scale + jnp.finfo(mat.dtype).tiny) * eye
-        # One group at a time (`lax.map`): batched dense factorisations inside one XLA CPU
-        # program were seen to stall.
-        return Partial(_cho_solve, jax.lax.map(jnp.linalg.cholesky, mat))
+        return Partial(_grouped, spd_solver(mat))
 
     def dense_blocks(self):
         """Explicit blocks ``(d r_t / d inc_j, d r_t / d inc_k)`` `(T, 12, 6)` and the handle
@@ -269,9 +268,8 @@ class BlockJacobian(eqx.Module):
         return jnp.transpose(h, (0, 2, 1, 3)).reshape(6 * n, 6 * n)
 
 
-def _cho_solve(factor, r: Float[Array, "G m 6"]) -> Float[Array, "G m 6"]:
-    solve = lambda fb: jax.scipy.linalg.cho_solve((fb[0], True), fb[1])
-    return jax.lax.map(solve, (factor, r.reshape(r.shape[0], -1))).reshape(r.shape)
+def _grouped(solver, r: Float[Array, "G m 6"]) -> Float[Array, "G m 6"]:
+    return solver(r.reshape(r.shape[0], -1)).reshape(r.shape)
 
 
 # Up to MAX_HANDLE_BLOCK nodes under handles form one dense block (a 2400 x 2400

@@ -21,6 +21,7 @@ from jax.tree_util import Partial
 from jaxtyping import Array, Bool, Float, Int
 
 from ._coarse import Clusters
+from ._spd import spd_solver
 
 
 class CGResult(eqx.Module):
@@ -31,7 +32,7 @@ class CGResult(eqx.Module):
 
 
 def block_jacobi(diag_blocks: Float[Array, "n 6 6"], shift=0.0) -> Partial:
-    """``x -> (D + shift I)^-1 x`` for 6x6 diagonal blocks ``D`` (Cholesky per block).
+    """``x -> (D + shift I)^-1 x`` for 6x6 diagonal blocks ``D`` (inverted once).
 
     Preconditioners here are `jax.tree_util.Partial`s: functions whose factors are pytree
     leaves, so a solver can keep one in its loop state and reuse it across steps.
@@ -42,14 +43,7 @@ def block_jacobi(diag_blocks: Float[Array, "n 6 6"], shift=0.0) -> Partial:
     scale = jnp.trace(diag_blocks, axis1=-2, axis2=-1)[:, None, None] / 6.0
     tiny = jnp.finfo(diag_blocks.dtype).eps * 1e3
     blocks = diag_blocks + (shift + tiny * scale + jnp.finfo(diag_blocks.dtype).tiny) * eye
-    return Partial(_block_solve, jnp.linalg.cholesky(blocks))
-
-
-def _block_solve(factor, x):
-    y = jax.scipy.linalg.solve_triangular(factor, x[..., None], lower=True)
-    return jax.scipy.linalg.solve_triangular(jnp.swapaxes(factor, -1, -2), y, lower=False)[
-        ..., 0
-    ]
+    return spd_solver(blocks)
 
 
 def pcg(
