@@ -24,8 +24,10 @@ from ._quadrature import (
 from ._rigid import RigidTransforms as RigidTransforms, project_twist as project_twist
 from ._solve import (
     SOLVERS as SOLVERS,
+    PreparedSolve as PreparedSolve,
     Solution as Solution,
     default_constraint_weight as default_constraint_weight,
+    prepare as prepare,
     solve as solve,
 )
 from ._weights import WEIGHT_FAMILIES as WEIGHT_FAMILIES, Binding as Binding

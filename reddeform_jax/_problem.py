@@ -59,6 +59,12 @@ class Problem(eqx.Module):
         clusters = Clusters.farthest_point(nodes, num_clusters) if num_clusters else None
         return cls(moments, handles, nodes, centre, scale, gram, clusters)
 
+    def with_targets(self, targets: Float[Array, "L 3"]) -> Problem:
+        """The same problem with the handles' targets replaced (world units): nothing else
+        in it depends on them."""
+        local = (targets - self.centre) / self.scale
+        return eqx.tree_at(lambda p: p.handles.targets, self, local)
+
     def to_local(self, t: RigidTransforms) -> RigidTransforms:
         return RigidTransforms(t.quat_wxyz, t.translation / self.scale)
 

@@ -18,6 +18,7 @@ matrix-free by CG preconditioned like the forward solve.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import equinox as eqx
@@ -114,8 +115,9 @@ def _problem(params: _Params, support, spec: _Spec) -> Problem:
 
 
 @eqx.filter_custom_vjp
-def _argmin(params: _Params, support, init: RigidTransforms, spec: _Spec) -> RawResult:
-    problem = _problem(jax.lax.stop_gradient(params), support, spec)
+def _argmin(params: _Params, support, init: RigidTransforms, spec: _Spec, problem) -> RawResult:
+    """The solver's minimiser of ``problem`` (which is ``_problem(params, support, spec)``,
+    built by the caller, without gradients) with its implicit gradient w.r.t. ``params``."""
     raw = _solver_fn(spec.solver)(problem, problem.to_local(init), spec.options)
     t = problem.to_world(raw.transforms)
     finite = jnp.all(jnp.isfinite(t.quat_wxyz)) & jnp.all(jnp.isfinite(t.translation))
@@ -123,15 +125,15 @@ def _argmin(params: _Params, support, init: RigidTransforms, spec: _Spec) -> Raw
 
 
 @_argmin.def_fwd
-def _argmin_fwd(perturbed, params, support, init, spec):
+def _argmin_fwd(perturbed, params, support, init, spec, problem):
     del perturbed
-    out = _argmin.fn(params, support, init, spec)
+    out = _argmin.fn(params, support, init, spec, problem)
     return out, out.transforms
 
 
 @_argmin.def_bwd
-def _argmin_bwd(solution, grad_out, perturbed, params, support, init, spec):
-    del init
+def _argmin_bwd(solution, grad_out, perturbed, params, support, init, spec, problem):
+    del init, problem
     ct = grad_out.transforms
     zeros_like = lambda a, g: jnp.zeros_like(a) if g is None else g
     ct = RigidTransforms(
@@ -230,24 +232,103 @@ def solve(
     forward mode (`jax.jvp`) is not supported. Works under `jax.jit` (moving targets does
     not re-trace) and `jax.vmap`. Outside a trace, bad input raises `ValueError`.
 
-    Speed: `solve` is compiled by itself (once per shapes and settings) and does its set-up
-    (handle neighbour search, clique pairs) on concrete inputs, so for repeated solves —
-    an interactive loop — call it directly. An enclosing `jax.jit` works too, but bakes
+    Speed: `solve` is `prepare` (the set-up that does not depend on the targets: handle
+    neighbour search, clique pairs, energy moments) followed by `PreparedSolve.solve`,
+    each compiled by itself once per shapes and settings. For repeated solves with the
+    same handle points — an interactive loop — call `prepare` once and
+    `PreparedSolve.solve` per update. An enclosing `jax.jit` works too, but bakes
     closed-over meshes into the program as constants, which XLA's CPU backend was measured
     to run several times slower; traced `sources` fall back to an O(L n) neighbour search.
     """
+    prepared = prepare(
+        model, sources, energy, solver, constraint_weight, method=method,
+        pair_weight=pair_weight, quadrature=quadrature, max_steps=max_steps, rtol=rtol,
+        xtol=xtol, linear_solver=linear_solver, cg_rtol=cg_rtol, cg_max_steps=cg_max_steps,
+        damping=damping, exact_hessian=exact_hessian,
+    )  # fmt: skip
+    return prepared.solve(targets, init, progress=progress)
+
+
+class PreparedSolve(eqx.Module):
+    """`solve` for one model and one set of handle points, with everything that does not
+    depend on the targets done once (`prepare`): the neighbour search and energy moments,
+    the handles' Gram blocks and the preconditioner's coarse clusters — what libigl's
+    `arap_precomputation` is to `arap_solve`. A pytree: pass it through `jax.jit` and
+    `jax.vmap` like any other argument.
+
+    `solve(targets, init=None, progress=None)` is `reddeform_jax.solve` with this model,
+    these sources and these settings. Gradients w.r.t. the targets are exact; w.r.t. the
+    model, sources or constraint weight they are too when `prepare` is called inside the
+    differentiated function (`reddeform_jax.solve` does exactly that).
+    """
+
+    params: _Params
+    support: tuple
+    spec: _Spec
+    problem: Problem
+
+    def solve(
+        self,
+        targets: Float[Array, "L 3"],
+        init: RigidTransforms | None = None,
+        progress: Callable | None = None,
+    ) -> Solution:
+        """Node transforms that move the prepared sources to `targets` `(L, 3)`, from
+        `init` (identity by default). See `reddeform_jax.solve`."""
+        targets = check_points(targets, "targets")
+        if targets.shape != self.params.sources.shape:
+            raise ValueError(
+                f"sources {self.params.sources.shape} and targets {targets.shape} must match"
+            )
+        init = _check_init(init, self.params.model)
+        params = eqx.tree_at(lambda p: p.targets, self.params, targets)
+        if progress is None:
+            return _solve_jit(params, self.support, init, self.spec, self.problem)
+        options = dataclasses.replace(self.spec.options, progress=True)
+        spec = dataclasses.replace(self.spec, options=options)
+        _common.PROGRESS[0] = progress
+        try:
+            return jax.block_until_ready(
+                _solve_jit(params, self.support, init, spec, self.problem)
+            )
+        finally:
+            _common.PROGRESS[0] = None
+
+
+def prepare(
+    model: ReducedModel,
+    sources: Float[Array, "L 3"],
+    energy: str = "generalized",
+    solver: str = "gauss_newton",
+    constraint_weight: float | None = None,
+    *,
+    method: str = "analytic",
+    pair_weight: str | None = None,
+    quadrature=None,
+    max_steps: int = 100,
+    rtol: float = 1e-10,
+    xtol: float = 1e-9,
+    linear_solver: str = "auto",
+    cg_rtol: float = 1e-3,
+    cg_max_steps: int = 300,
+    damping: float = 0.0,
+    exact_hessian: bool = True,
+) -> PreparedSolve:
+    """Everything of `solve` that does not depend on the targets, done once for repeated
+    solves with the same model and handle points (an interactive drag): returns a
+    `PreparedSolve`, whose ``solve(targets, init)`` then costs only the iterations.
+
+    Arguments as for `solve`. Outside a trace, bad input raises `ValueError`, as does a
+    handle point that no node's support reaches.
+
+    ```python
+    prepared = rd.prepare(model, sources)
+    for targets in drag:
+        sol = prepared.solve(targets, init=sol.transforms)
+    ```
+    """
     check_choice(solver, "solver", SOLVERS)
     sources = check_points(sources, "sources")
-    targets = check_points(targets, "targets")
-    if sources.shape != targets.shape:
-        raise ValueError(f"sources {sources.shape} and targets {targets.shape} must match")
-    if init is None:
-        init = RigidTransforms.identity(model.num_nodes, model.nodes.dtype)
-    elif init.quat_wxyz.shape != (model.num_nodes, 4):
-        raise ValueError(
-            f"init has transforms of shape {init.quat_wxyz.shape[:-1]}, the model has "
-            f"{model.num_nodes} nodes"
-        )
     if constraint_weight is None:
         num_terms = _num_terms(model, energy, method, pair_weight, quadrature)
         constraint_weight = default_constraint_weight(num_terms, sources.shape[0])
@@ -273,30 +354,37 @@ def solve(
         xtol=max(xtol, floor),
         damping=damping,
         linear=linear,
-        progress=progress is not None,
         exact_hessian=exact_hessian,
     )
     spec = _Spec(energy, method, pair_weight, solver, options)
-    params = _Params(
-        model, sources, targets, jnp.asarray(constraint_weight, model.nodes.dtype), quadrature
-    )
-    if progress is None:
-        sol, support_min = _solve_jit(params, (indices, cliques), init, spec)
-    else:
-        _common.PROGRESS[0] = progress
-        try:
-            sol, support_min = jax.block_until_ready(
-                _solve_jit(params, (indices, cliques), init, spec)
-            )
-        finally:
-            _common.PROGRESS[0] = None
+    weight = jnp.asarray(constraint_weight, model.nodes.dtype)
+    # The targets are filled in by each solve; nothing prepared depends on them.
+    params = _Params(model, sources, sources, weight, quadrature)
+    support = (indices, cliques)
+    problem, support_min = _prepare_jit(params, support, spec)
     if not is_traced(support_min) and not float(support_min) > 0:
-        # Checked on the compiled solve's own binding, so it costs no extra pass.
         raise ValueError(
             "some handle points (sources) lie outside every node's support; add nodes or "
             "widen sigma"
         )
-    return sol
+    return PreparedSolve(params, support, spec, problem)
+
+
+def _check_init(init: RigidTransforms | None, model: ReducedModel) -> RigidTransforms:
+    if init is None:
+        return RigidTransforms.identity(model.num_nodes, model.nodes.dtype)
+    if init.quat_wxyz.shape != (model.num_nodes, 4):
+        raise ValueError(
+            f"init has transforms of shape {init.quat_wxyz.shape[:-1]}, the model has "
+            f"{model.num_nodes} nodes"
+        )
+    return init
+
+
+@eqx.filter_jit
+def _prepare_jit(params: _Params, support, spec: _Spec):
+    problem = _problem(params, support, spec)
+    return problem, jnp.min(problem.handles.binding.raw_sum)
 
 
 def _num_terms(model, energy, method, pair_weight, quadrature) -> int:
@@ -336,16 +424,17 @@ _CLIQUES: dict = {}
 
 
 @eqx.filter_jit
-def _solve_jit(params: _Params, support, init: RigidTransforms, spec: _Spec) -> Solution:
-    raw = _argmin(params, support, jax.lax.stop_gradient(init), spec)
-    problem = _problem(params, support, spec)
+def _solve_jit(params: _Params, support, init: RigidTransforms, spec: _Spec, problem) -> Solution:
+    problem = problem.with_targets(params.targets)
+    fixed = jax.lax.stop_gradient(problem)
+    raw = _argmin(params, support, jax.lax.stop_gradient(init), spec, fixed)
     pair_res, handle_res = problem.residuals(problem.to_local(raw.transforms))
     s2 = problem.scale**2
     terms = {"deformation": s2 * jnp.sum(pair_res**2), "constraint": s2 * jnp.sum(handle_res**2)}
     handle_error = (
         jnp.max(jnp.linalg.norm(handle_res, axis=-1)) * problem.scale / jnp.sqrt(params.weight)
     )
-    sol = Solution(
+    return Solution(
         raw.transforms,
         raw.converged,
         raw.num_steps,
@@ -353,4 +442,3 @@ def _solve_jit(params: _Params, support, init: RigidTransforms, spec: _Spec) -> 
         terms,
         handle_error,
     )
-    return sol, jnp.min(problem.handles.binding.raw_sum)

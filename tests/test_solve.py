@@ -312,3 +312,36 @@ def test_bad_input_is_refused(bar, change, message):
     args.update(change)
     with pytest.raises((ValueError, TypeError), match=message):
         rd.solve(model, **args)
+
+
+@pytest.mark.parametrize("linear_solver", ["cholesky", "cg"])
+def test_prepared_solve_equals_solve(smooth, linear_solver):
+    _, model, sources, targets, _ = smooth
+    prepared = rd.prepare(model, sources, linear_solver=linear_solver)
+    for tg in (targets, targets + 0.1):
+        a = prepared.solve(tg)
+        b = rd.solve(model, sources, tg, linear_solver=linear_solver)
+        assert int(a.num_steps) == int(b.num_steps)
+        np.testing.assert_allclose(a.transforms.translation, b.transforms.translation, atol=1e-12)
+        np.testing.assert_allclose(a.transforms.quat_wxyz, b.transforms.quat_wxyz, atol=1e-12)
+        np.testing.assert_allclose(float(a.energy), float(b.energy), rtol=1e-12)
+    with pytest.raises(ValueError, match="must match"):
+        prepared.solve(targets[:-1])
+
+
+def test_prepared_solve_under_jit_compiles_once_and_differentiates(smooth):
+    pts, model, sources, targets, goal = smooth
+    prepared = rd.prepare(
+        model, sources, constraint_weight=10.0, rtol=1e-15, xtol=1e-13, max_steps=200
+    )
+
+    @jax.jit
+    @eqx.debug.assert_max_traces(max_traces=1)
+    def loss(prepared, tg):
+        return jnp.sum((rd.deform(model, prepared.solve(tg).transforms, pts) - goal) ** 2)
+
+    grad = jax.jit(jax.grad(loss, argnums=1))
+    expected = jax.grad(lambda tg: _loss(model, sources, tg, pts, goal))(targets)
+    np.testing.assert_allclose(grad(prepared, targets), expected, rtol=1e-8, atol=1e-12)
+    for shift in (0.1, -0.2):
+        jax.block_until_ready(loss(prepared, targets + shift))

@@ -98,7 +98,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         eta = 0.9 * ratio**2
         guard = 0.9 * state.eta**2
         eta = jnp.where(guard > 0.1, jnp.maximum(eta, guard), eta)
-        return jnp.clip(eta, 1e-10, self.options.linear.cg_rtol)
+        return jnp.clip(eta, 0.1 * self.options.rtol**0.5, self.options.linear.cg_rtol)
 
     def query(self, y, f_info, state):
         jac, grad = self._linearise(y, f_info.residual)
