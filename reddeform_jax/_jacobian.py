@@ -272,11 +272,13 @@ def _grouped(solver, r: Float[Array, "G m 6"]) -> Float[Array, "G m 6"]:
     return solver(r.reshape(r.shape[0], -1)).reshape(r.shape)
 
 
-# Up to MAX_HANDLE_BLOCK nodes under handles form one dense block (a 2400 x 2400
-# factorisation at most); more are split into groups of at most MAX_HANDLE_GROUP, which keeps
-# the factorisations and, above all, the triangular solves in every CG step cheap (measured:
-# 1,411 handle nodes in 6 groups of 236 made a 10k-node solve twice as slow as no block).
-MAX_HANDLE_BLOCK = 400
+# Up to MAX_HANDLE_BLOCK nodes under handles form one dense block (768 x 768 at most, small
+# enough to be inverted explicitly: `reddeform_jax._spd`); more are split into groups of at
+# most MAX_HANDLE_GROUP, which keeps the factorisations and the products in every CG step
+# cheap. Measured: 193 handle nodes in one block (factorised, not inverted) made the
+# 1k-node scaling solve 0.64 s, in four groups 0.42 s; 1,411 handle nodes in 6 groups of
+# 236 made a 10k-node solve twice as slow as no block.
+MAX_HANDLE_BLOCK = 128
 MAX_HANDLE_GROUP = 64
 
 
