@@ -1,4 +1,4 @@
-"""Batched SPD blocks: explicit inverse and Cholesky paths agree with a dense solve."""
+"""Batched SPD blocks: the explicit inverses agree with a dense solve."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -7,9 +7,8 @@ import pytest
 from reddeform_jax import _spd
 
 
-@pytest.mark.parametrize("d, explicit_max", [(6, 768), (40, 768), (40, 16)])
-def test_spd_solver_solves(d, explicit_max, monkeypatch):
-    monkeypatch.setattr(_spd, "EXPLICIT_INVERSE_MAX", explicit_max)
+@pytest.mark.parametrize("d", [6, 40])  # batched, and one at a time
+def test_spd_solver_solves(d):
     rng = np.random.default_rng(d)
     a = rng.normal(size=(3, d, d))
     mats = a @ np.swapaxes(a, 1, 2) + d * np.eye(d)
