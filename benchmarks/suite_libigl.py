@@ -77,7 +77,9 @@ def run(ctx: C.Context):
     notes = (f"libigl arap_solve with its default max_iter={igl.ARAPData().max_iter} "
              "(ARAP_ENERGY_TYPE_DEFAULT); reddeform_jax with the library defaults "
              "(energy='generalized', solver='gauss_newton', linear_solver='auto') and, on the "
-             "armadillo, a looser-tolerance row. handle_error_rel = max handle miss / "
+             "armadillo, a looser-tolerance row; its set-up (like arap_precomputation) builds "
+             "the model, binds the vertices and calls rd.prepare once, and every solve is "
+             "PreparedSolve.solve. handle_error_rel = max handle miss / "
              "bounding-box diagonal. "
              "Interactive: each timed call moves the top handles by 1% of the diagonal from "
              "the previous call's targets, warm-started from the previous result, and deforms "
@@ -152,21 +154,23 @@ def _rd(ctx, scene, num_nodes, kw, label, full=True):
     v = jnp.asarray(scene.vertices)
     src = jnp.asarray(scene.sources)
 
+    # The counterpart of arap_precomputation: the model, the vertices' binding, and
+    # `rd.prepare` (everything of a solve that does not depend on the targets).
     def setup():
         model = rd.ReducedModel.from_points(scene.vertices, num_nodes=num_nodes, seed=0)
-        return model, model.bind(v)
+        return model, model.bind(v), rd.prepare(model, src, **kw)
 
     setup_t = C.timed(setup, repeats=ctx.repeats if full else 1, warmup=1)
-    model, binding = setup_t["out"]
+    model, binding, prepared = setup_t["out"]
 
-    # rd.solve compiles itself (once per shape and setting) and does its set-up work
-    # (neighbour search, clique pairs) on concrete inputs, so it is called directly; an
-    # enclosing jax.jit would bake the mesh into the program as constants, which XLA's CPU
-    # backend runs several times slower. Deforming all vertices is one more jitted call.
+    # The prepared solve compiles itself (once per shape and setting), so it is called
+    # directly; an enclosing jax.jit would bake the mesh into the program as constants,
+    # which XLA's CPU backend runs several times slower. Deforming all vertices is one more
+    # jitted call.
     deform = jax.jit(lambda t: rd.deform(model, t, v, binding=binding))
 
     def solve_and_deform(targets, init):
-        sol = rd.solve(model, src, targets, init=init, **kw)
+        sol = prepared.solve(targets, init=init)
         return sol, deform(sol.transforms)
 
     ident = rd.RigidTransforms.identity(model.num_nodes, v.dtype)
