@@ -154,10 +154,11 @@ def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=No
         return cholesky_solve(h, rhs)
     if precondition is None:
         precondition = normal_preconditioner(jac, damping)
+    normal = jac.assembled()
     if curvature is None:
-        matvec = lambda x: jac.normal_mv(x) + damping * x
+        matvec = lambda x: normal.mv(x) + damping * x
     else:
-        matvec = lambda x: jac.normal_mv(x) + damping * x + rotation_mv(curvature, x)
+        matvec = lambda x: normal.mv(x) + damping * x + rotation_mv(curvature, x)
     return pcg(
         matvec,
         rhs,

@@ -133,6 +133,10 @@ def test_block_jacobian_products(setup, with_cliques):
     np.testing.assert_allclose(
         np.asarray(jac.normal_mv(x)).reshape(-1), np.asarray(normal @ x.reshape(-1)), atol=1e-11
     )
+    np.testing.assert_allclose(
+        np.asarray(jac.assembled().mv(x)).reshape(-1), np.asarray(normal @ x.reshape(-1)),
+        atol=1e-11,
+    )
     r = jnp.asarray(rng.normal(size=full.shape[0]))
     split = (
         r[: moments.num_terms * 12].reshape(-1, 12),
