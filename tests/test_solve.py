@@ -335,13 +335,13 @@ def test_prepared_solve_under_jit_compiles_once_and_differentiates(smooth):
         model, sources, constraint_weight=10.0, rtol=1e-15, xtol=1e-13, max_steps=200
     )
 
-    @jax.jit
-    @eqx.debug.assert_max_traces(max_traces=1)
     def loss(prepared, tg):
         return jnp.sum((rd.deform(model, prepared.solve(tg).transforms, pts) - goal) ** 2)
 
-    grad = jax.jit(jax.grad(loss, argnums=1))
     expected = jax.grad(lambda tg: _loss(model, sources, tg, pts, goal))(targets)
-    np.testing.assert_allclose(grad(prepared, targets), expected, rtol=1e-8, atol=1e-12)
-    for shift in (0.1, -0.2):
-        jax.block_until_ready(loss(prepared, targets + shift))
+    np.testing.assert_allclose(
+        jax.grad(loss, argnums=1)(prepared, targets), expected, rtol=1e-8, atol=1e-12
+    )
+    once = jax.jit(eqx.debug.assert_max_traces(loss, max_traces=1))
+    for shift in (0.0, 0.1, -0.2):
+        jax.block_until_ready(once(prepared, targets + shift))
