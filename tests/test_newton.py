@@ -51,7 +51,7 @@ def test_exact_hessian_is_gauss_newton_plus_curvature(setup):
         t = pose.retract_exp(d.reshape(n, 6))
         return 0.5 * sum(jnp.sum(r**2) for r in _residuals(moments, handles, model.nodes, t))
 
-    hess = jax.hessian(half_sum_squares)(jnp.zeros(6 * n))
+    hess = jax.jit(jax.hessian(half_sum_squares))(jnp.zeros(6 * n))
     s = curvature(jac, _residuals(moments, handles, model.nodes, pose))
     mine = np.asarray(jac.dense_normal()).copy()
     for i in range(n):
@@ -63,7 +63,8 @@ def test_exact_hessian_is_gauss_newton_plus_curvature(setup):
     shifted = np.asarray(hess) + 5.0 * np.eye(6 * n)  # positive definite
     exact = np.linalg.solve(shifted, np.asarray(b).reshape(-1))
     for method in ("cg", "cholesky"):
-        sol = solve_normal(jac, b, 5.0, LinearSolverConfig(method, 1e-12, 5000), curvature=s)
+        config = LinearSolverConfig(method, 1e-12, 5000)
+        sol = jax.jit(lambda j, b, s: solve_normal(j, b, 5.0, config, curvature=s))(jac, b, s)
         assert bool(sol.converged) and not bool(sol.indefinite)
         np.testing.assert_allclose(np.asarray(sol.value).reshape(-1), exact, rtol=1e-8)
 

@@ -240,8 +240,10 @@ def test_gradient_through_solve_pcg_path_matches_the_direct_one(smooth):
         return jax.grad(lambda y: sum_squares(problem.residuals(chart(base, y))))(y)
 
     y0 = jnp.zeros((model.num_nodes, 6))
-    hess = jax.jacfwd(lambda y: grad_y(targets, y.reshape(-1, 6)).reshape(-1))(y0.reshape(-1))
-    cross = jax.jacfwd(lambda tg: grad_y(tg, y0).reshape(-1))(targets)  # (6n, L, 3)
+    hess = jax.jit(jax.jacfwd(lambda y: grad_y(targets, y.reshape(-1, 6)).reshape(-1)))(
+        y0.reshape(-1)
+    )
+    cross = jax.jit(jax.jacfwd(lambda tg: grad_y(tg, y0).reshape(-1)))(targets)  # (6n, L, 3)
     scale = Problem.build(model.nodes, rd.energy_moments(model), Handles(
         sources, targets, bind(model.weight, model.nodes, model.sigma, sources,
                                model.k_support), jnp.asarray(10.0))).scale  # fmt: skip
