@@ -58,9 +58,13 @@ class Clusters(eqx.Module):
 
     @staticmethod
     def size_for(num_nodes: int, max_clusters: int) -> int:
-        """How many clusters for ``num_nodes`` nodes: about `NODES_PER_CLUSTER` nodes each,
-        at most ``max_clusters`` (the coarse factorisation is dense)."""
-        return max(1, min(max_clusters, num_nodes // NODES_PER_CLUSTER))
+        """How many clusters for ``num_nodes`` nodes: about ``2 sqrt(n)``, with at least
+        `NODES_PER_CLUSTER` nodes each and at most ``max_clusters`` (the coarse level is
+        inverted densely, at a cost cubic in its size, once per preconditioner build).
+        Measured on the scaling and armadillo cases: n / 8 clusters suit 300 nodes, n / 16
+        to n / 24 suit 1,000 (0.45 s -> 0.32 s for the full solve; n / 32 is slower)."""
+        by_size = round(2.0 * num_nodes**0.5)
+        return max(1, min(max_clusters, num_nodes // NODES_PER_CLUSTER, by_size))
 
 
 class CoarseLevel(eqx.Module):

@@ -84,7 +84,9 @@ def test_farthest_point_clusters(setup):
     assert labels.shape == (model.num_nodes,) and set(labels) == {0, 1, 2, 3}
     again = Clusters.farthest_point(model.nodes, 4)
     np.testing.assert_array_equal(np.asarray(again.labels), labels)
-    assert Clusters.size_for(10_000, 256) == 256 and Clusters.size_for(100, 256) == 12
+    # about 2 sqrt(n), at least 8 nodes each, at most the cap
+    assert Clusters.size_for(10_000, 256) == 200 and Clusters.size_for(100, 256) == 12
+    assert Clusters.size_for(90_000, 256) == 256 and Clusters.size_for(1_000, 256) == 63
     assert Clusters.size_for(5, 256) == 1
 
 

@@ -27,7 +27,7 @@ from .._problem import Problem, chart, sum_squares, tangent_to_chart
 from .._rigid import RigidTransforms
 from ._common import RawResult, SolverOptions, report_progress
 
-REBUILD_ANGLE = 0.1  # radians
+REBUILD_ANGLE = 0.3  # radians
 
 
 class _State(eqx.Module):
