@@ -304,10 +304,9 @@ def _grouped(solver, r: Float[Array, "G m 6"]) -> Float[Array, "G m 6"]:
 
 # Up to MAX_HANDLE_BLOCK nodes under handles form one dense block (768 x 768 at most, small
 # enough to be inverted explicitly: `reddeform_jax._spd`); more are split into groups of at
-# most MAX_HANDLE_GROUP, which keeps the factorisations and the products in every CG step
-# cheap. Measured: 193 handle nodes in one block (factorised, not inverted) made the
-# 1k-node scaling solve 0.64 s, in four groups 0.42 s; 1,411 handle nodes in 6 groups of
-# 236 made a 10k-node solve twice as slow as no block.
+# most MAX_HANDLE_GROUP, which keeps the inversions and the products in every CG step
+# cheap. Measured: 193 handle nodes in one block (1158 rows, factorised) made the 1k-node
+# scaling solve 0.64 s, in four inverted groups 0.42 s.
 MAX_HANDLE_BLOCK = 128
 MAX_HANDLE_GROUP = 64
 

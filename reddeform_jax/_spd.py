@@ -5,8 +5,9 @@ level, `LinearSolverConfig.max_clusters`) or ``6 * 128`` (`_jacobian.MAX_HANDLE_
 The inverse is formed explicitly, so that applying it is one matrix-vector product: two
 triangular solves on XLA's CPU backend were measured five times slower (474 rows: 105 us
 against 20 us per application inside a loop; 1536 rows: 4.4 ms against 0.8 ms), and CG
-applies each block once per iteration. Forming the inverse costs about three
-factorisations (1536 rows: 230 ms against 136 ms), paid once per preconditioner.
+applies each block once per iteration. Forming the inverse costs a few factorisations
+(at 1536 rows it took the coarse level's build from 136 ms to 232 ms), paid once per
+preconditioner build.
 """
 
 from __future__ import annotations

@@ -77,7 +77,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         return normal_preconditioner(jac) if reuse else None
 
     def _refresh(self, y, jac, state):
-        """The preconditioner is rebuilt (two dense factorisations) only once some node has
+        """The preconditioner is rebuilt (its dense blocks inverted) only once some node has
         turned by more than `REBUILD_ANGLE` since it was built; nearer, the old one serves
         as well, and a warm-started re-solve builds it once."""
         if state.precondition is None:
@@ -98,6 +98,9 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         eta = 0.9 * ratio**2
         guard = 0.9 * state.eta**2
         eta = jnp.where(guard > 0.1, jnp.maximum(eta, guard), eta)
+        # No tighter than 0.1 sqrt(rtol): the objective is quadratic in a step's error, so
+        # the termination test cannot see more. (After the first step of a warm start the
+        # stiff handles make the gradient ratio tiny and the unfloored term over-solved.)
         return jnp.clip(eta, 0.1 * self.options.rtol**0.5, self.options.linear.cg_rtol)
 
     def query(self, y, f_info, state):
