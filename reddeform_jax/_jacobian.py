@@ -228,19 +228,17 @@ class BlockJacobian(eqx.Module):
         slot = jnp.full(n + 1, m, jnp.int32).at[flat].set(
             jnp.tile(jnp.arange(m, dtype=jnp.int32), num)
         )[:n]
-        bj, bk, _ = self.dense_blocks()
-        gram = lambda a, b: jnp.einsum("tra,trb->tab", a, b)
-        block = jnp.zeros((num + 1, m + 1, m + 1, 6, 6), bj.dtype)
+        normal = self.assembled()
+        block = jnp.zeros((num + 1, m + 1, m + 1, 6, 6), normal.diagonal.dtype)
 
         def add(block, a, b, blocks):
             same = jnp.where(group[a] == group[b], group[a], num)
             return block.at[same, slot[a], slot[b]].add(blocks)
 
-        j, k, g = self.pair_j, self.pair_k, self.gram
-        block = add(block, j, j, gram(bj, bj))
-        block = add(block, k, k, gram(bk, bk))
-        block = add(block, j, k, gram(bj, bk))
-        block = add(block, k, j, gram(bk, bj))
+        j, k, g, nodes = self.pair_j, self.pair_k, self.gram, jnp.arange(n)
+        block = add(block, nodes, nodes, normal.diagonal)
+        block = add(block, j, k, normal.coupling)
+        block = add(block, k, j, jnp.swapaxes(normal.coupling, -1, -2))
         block = add(block, g.a, g.b, g.blocks())[:num, :m, :m]
         mat = jnp.transpose(block, (0, 1, 3, 2, 4)).reshape(num, 6 * m, 6 * m)
         scale = jnp.trace(mat, axis1=-2, axis2=-1)[:, None, None] / (6 * m)
@@ -259,17 +257,15 @@ class BlockJacobian(eqx.Module):
     def dense_normal(self) -> Float[Array, "6n 6n"]:
         """``J^T J`` as a dense `(6n, 6n)` matrix, assembled from blocks (small ``n`` only)."""
         n = self.num_nodes
-        bj, bk, hb = self.dense_blocks()
-        cross = lambda a, b: jnp.einsum("...ab,...ac->...bc", a, b)
-        h = jnp.zeros((n, n, 6, 6), bj.dtype)
-        h = h.at[self.pair_j, self.pair_j].add(cross(bj, bj))
-        h = h.at[self.pair_k, self.pair_k].add(cross(bk, bk))
-        h = h.at[self.pair_j, self.pair_k].add(cross(bj, bk))
-        h = h.at[self.pair_k, self.pair_j].add(cross(bk, bj))
+        normal = self.assembled()
+        nodes = jnp.arange(n)
+        h = jnp.zeros((n, n, 6, 6), normal.diagonal.dtype).at[nodes, nodes].add(normal.diagonal)
+        h = h.at[self.pair_j, self.pair_k].add(normal.coupling)
+        h = h.at[self.pair_k, self.pair_j].add(jnp.swapaxes(normal.coupling, -1, -2))
         if self.gram is not None:  # one block per distinct node pair
             h = h.at[self.gram.a, self.gram.b].add(self.gram.blocks())
         else:
-            hn = self.handle_nodes
+            hn, hb = self.handle_nodes, point_block(self.handle_scale, self.handle_arm)
             blocks = jnp.einsum("lpab,lqac->lpqbc", hb, hb)
             rows = jnp.broadcast_to(hn[:, :, None], blocks.shape[:3])
             cols = jnp.broadcast_to(hn[:, None, :], blocks.shape[:3])

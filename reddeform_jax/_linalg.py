@@ -140,7 +140,7 @@ def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=No
     definite (reported in the result's `indefinite`).
 
     PCG's preconditioner is block Jacobi over the nodes, except that the nodes under
-    handles (when ``jac`` knows them) form blocks of neighbours that are factorised
+    handles (when ``jac`` knows them) form blocks of neighbours that are inverted
     exactly (`BlockJacobian.handle_block`), plus a coarse level; it is built
     from ``J^T J`` alone, so it stays positive definite whatever ``S``. A `precondition`
     built earlier (`normal_preconditioner`, at a nearby pose) may be passed instead."""
@@ -183,7 +183,7 @@ def _block_diag(blocks: Float[Array, "n 6 6"]) -> Float[Array, "6n 6n"]:
 
 def normal_preconditioner(jac, damping=0.0) -> Partial:
     """An approximate inverse of ``J^T J + damping I``: block Jacobi over the nodes, with
-    the nodes under handles as exactly factorised blocks (groups of neighbours),
+    the nodes under handles as exactly inverted blocks (groups of neighbours),
     plus the coarse correction of ``jac.coarse`` when it has one (`reddeform_jax._coarse`)."""
     precondition = block_jacobi(jac.block_diagonal(), shift=damping)
     nodes = jac.handle_block_nodes
