@@ -54,11 +54,18 @@ def pcg(
     *,
     rtol: float | Array = 1e-6,
     max_steps: int = 500,
+    energy_norm: bool = False,
 ) -> CGResult:
     """Preconditioned conjugate gradients for ``A x = b``, stopping at
-    ``|b - A x| <= rtol |b|`` (Euclidean norms), after ``max_steps``, or at a direction of
-    non-positive curvature ``p^T A p <= 0`` (``A`` not positive definite, or ``p`` in its
-    null space: no further progress is possible), which is reported in `indefinite`.
+    ``|b - A x| <= rtol |b|``, after ``max_steps``, or at a direction of non-positive
+    curvature ``p^T A p <= 0`` (``A`` not positive definite, or ``p`` in its null space:
+    no further progress is possible), which is reported in `indefinite`.
+
+    The norm is Euclidean, or with `energy_norm` the preconditioner's ``|r|^2 = r^T M^-1
+    r``: with ``M ~ A`` that is the error's ``A``-norm, which weighs every mode by what it
+    contributes to the quadratic model. The Euclidean norm is dominated by the stiffest
+    rows (here the handles'), so a step that meets a loose Euclidean tolerance can leave
+    the soft modes (the energy's) barely solved.
 
     A `lax.while_loop`: jit-, vmap- and GPU-friendly; reverse-mode differentiation through
     it is not intended (the implicit gradient solves its own system). Running out of steps
@@ -67,12 +74,17 @@ def pcg(
     x = jnp.zeros_like(b) if x0 is None else x0
     r = b - matvec(x)
     z = precondition(r)
-    bnorm2 = jnp.sum(b * b)
+    if energy_norm:
+        bnorm2 = jnp.sum(r * z) if x0 is None else jnp.sum(b * precondition(b))
+        size2 = lambda r, z: jnp.sum(r * z)
+    else:
+        bnorm2 = jnp.sum(b * b)
+        size2 = lambda r, z: jnp.sum(r * r)
     tol2 = (rtol**2) * bnorm2
 
     def cond(state):
-        _, r, _, _, _, step, indefinite = state
-        return (jnp.sum(r * r) > tol2) & (step < max_steps) & ~indefinite
+        _, r, z, _, _, step, indefinite = state
+        return (size2(r, z) > tol2) & (step < max_steps) & ~indefinite
 
     def body(state):
         x, r, z, p, rz, step, _ = state
@@ -89,8 +101,8 @@ def pcg(
 
     rz = jnp.sum(r * z)
     init = (x, r, z, z, rz, jnp.array(0), jnp.array(False))
-    x, r, _, _, _, steps, indefinite = jax.lax.while_loop(cond, body, init)
-    return CGResult(x, steps, (jnp.sum(r * r) <= tol2) & ~indefinite, indefinite)
+    x, r, z, _, _, steps, indefinite = jax.lax.while_loop(cond, body, init)
+    return CGResult(x, steps, (size2(r, z) <= tol2) & ~indefinite, indefinite)
 
 
 def cholesky_solve(matrix: Float[Array, "m m"], b: Float[Array, "n 6"]) -> CGResult:
@@ -166,6 +178,7 @@ def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=No
         x0,
         rtol=config.cg_rtol if rtol is None else rtol,
         max_steps=config.cg_max_steps,
+        energy_norm=True,
     )
 
 

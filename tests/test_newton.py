@@ -77,6 +77,63 @@ def test_pcg_reports_indefinite_matrices():
     assert bool(spd.converged) and not bool(spd.indefinite)
 
 
+def test_pcg_energy_norm_stopping_rule():
+    """With `energy_norm`, PCG stops once ``r^T M^-1 r <= rtol^2 b^T M^-1 b`` (checked here
+    from the returned iterate, from zero and from a warm start), on a badly scaled system;
+    run to a tight tolerance it reaches the exact solution."""
+    rng = np.random.default_rng(3)
+    n = 40
+    q, _ = np.linalg.qr(rng.normal(size=(6 * n, 6 * n)))
+    scale = np.sqrt(np.where(np.arange(6 * n) < 12, 1e6, 1.0))
+    a = scale[:, None] * ((q * rng.uniform(1.0, 1e3, 6 * n)) @ q.T) * scale[None, :]
+    blocks = np.stack([a[6 * i : 6 * i + 6, 6 * i : 6 * i + 6] for i in range(n)])
+    precondition = block_jacobi(jnp.asarray(blocks))
+    matvec = lambda x: (jnp.asarray(a) @ x.reshape(-1)).reshape(n, 6)
+    b = jnp.asarray(rng.normal(size=(n, 6)))
+    size = lambda r: float(jnp.sqrt(jnp.sum(r * precondition(r))))
+    for x0 in (None, 0.1 * b):
+        out = pcg(matvec, b, precondition, x0, rtol=1e-3, max_steps=2000, energy_norm=True)
+        assert bool(out.converged) and int(out.num_steps) > 1
+        assert size(b - matvec(out.value)) <= 1e-3 * size(b) * (1 + 1e-8)
+    out = pcg(matvec, b, precondition, rtol=1e-12, max_steps=2000, energy_norm=True)
+    exact = np.linalg.solve(a, np.asarray(b).reshape(-1))
+    np.testing.assert_allclose(np.asarray(out.value).reshape(-1), exact, rtol=1e-6, atol=1e-9)
+
+
+def test_newton_stops_at_a_step_that_leaves_less_than_xtol():
+    """Once inexact Newton converges quadratically, the step whose successor would be below
+    `xtol` is the last one solved: the two queries after it solve nothing, and the answer
+    equals a solve run to the tightest tolerances."""
+    import reddeform_jax._solvers.optimistix_gn as gn
+    from reddeform_jax._demo import bar_scene
+
+    scene = bar_scene(num_nodes=80, edge=0.25)
+    mesh, model = scene.mesh, scene.model
+    sources = jnp.asarray(mesh.vertices[scene.handle_indices])
+    targets = jnp.asarray(scene.targets)
+    solves = []
+    direction = gn.StructuredNewtonDescent._direction
+
+    def counted(self, *args):
+        out = direction(self, *args)
+        jax.debug.callback(lambda: solves.append(1))
+        return out
+
+    gn.StructuredNewtonDescent._direction = counted
+    try:  # max_steps=71: a setting no other test traces, so this one is traced afresh
+        sol = rd.solve(model, sources, targets, linear_solver="cg", max_steps=71)
+        jax.block_until_ready(sol.transforms)
+    finally:
+        gn.StructuredNewtonDescent._direction = direction
+    tight = rd.solve(model, sources, targets, linear_solver="cg", rtol=1e-14, xtol=1e-14)
+    assert bool(sol.converged) and bool(tight.converged)
+    assert len(solves) == int(sol.num_steps) - 2, (len(solves), int(sol.num_steps))
+    diag = float(np.linalg.norm(np.ptp(np.asarray(mesh.vertices), axis=0)))
+    moved = lambda s: np.asarray(rd.deform(model, s.transforms, jnp.asarray(mesh.vertices)))
+    assert np.max(np.abs(moved(sol) - moved(tight))) <= 1e-8 * diag
+    np.testing.assert_allclose(float(sol.energy), float(tight.energy), rtol=1e-12)
+
+
 def test_farthest_point_clusters(setup):
     model = setup[0]
     clusters = jax.jit(Clusters.farthest_point, static_argnums=1)(model.nodes, 4)

@@ -36,6 +36,8 @@ class _State(eqx.Module):
     jac: BlockJacobian
     grad: Float[Array, "n 6"]
     newton: Float[Array, "n 6"]
+    newton_size: Float[Array, ""]  # max |newton| of the last solve (inf before any)
+    final: Bool[Array, ""]  # taken in full, `newton` leaves less than `xtol` to go
     stationary: Bool[Array, ""]
     step: Int[Array, ""]
     objective: Float[Array, ""]  # at the last accepted point
@@ -65,10 +67,19 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         del f_info_struct
         zero = jnp.zeros_like(y)
         jac, grad = self._linearise(y, self.problem.residuals(chart(self.base, y)))
-        eta = jnp.asarray(self.options.linear.cg_rtol, y.dtype)
+        # The first step's forcing term: from rest (the identity) the first steps are far
+        # from Newton's local convergence and a loose solve serves; a warm start is
+        # presumably near a minimiser, where a loose first step costs extra steps
+        # (armadillo, 300 nodes, re-solve after a nudge: 8 steps with 1e-3, 6 with 1e-5).
+        base = self.base
+        rest = jnp.all(base.translation == 0) & jnp.all(jnp.abs(base.quat_wxyz[:, 0]) == 1)
+        warm = self.options.rtol**0.5
+        eta = jnp.where(rest, self.options.linear.cg_rtol, min(warm, self.options.linear.cg_rtol))
+        eta = eta.astype(y.dtype)
         inf = jnp.asarray(jnp.inf, y.dtype)
+        false = jnp.array(False)
         return _State(
-            y, eta, jac, grad, zero, jnp.array(False), jnp.array(0), inf, jnp.array(0),
+            y, eta, jac, grad, zero, inf, false, false, jnp.array(0), inf, jnp.array(0),
             self._precondition(jac), y, optx.RESULTS.successful,
         )  # fmt: skip
 
@@ -101,7 +112,8 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         # No tighter than 0.1 sqrt(rtol): the objective is quadratic in a step's error, so
         # the termination test cannot see more. (After the first step of a warm start the
         # stiff handles make the gradient ratio tiny and the unfloored term over-solved.)
-        return jnp.clip(eta, 0.1 * self.options.rtol**0.5, self.options.linear.cg_rtol)
+        eta = jnp.clip(eta, 0.1 * self.options.rtol**0.5, self.options.linear.cg_rtol)
+        return jnp.where(state.step == 0, state.eta, eta)
 
     def query(self, y, f_info, state):
         jac, grad = self._linearise(y, f_info.residual)
@@ -110,13 +122,18 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         # An inexact Newton step is still a descent step, so CG running out is no failure.
         rtol = self._cg_rtol(state, grad)
         precondition, built_at = self._refresh(y, jac, state)
+        # The last step, a converging Newton step, was taken in full and left less than
+        # `xtol` to go: this point is the answer.
+        taken = jnp.max(jnp.abs(y - state.y - tangent_to_chart(state.y, state.newton)))
+        done = state.final & (taken <= 1e-3 * state.newton_size)
         # After a step declared stationary (a zero step) optimistix queries once more
         # before its termination test sees the zero change: that query needs no solve.
-        newton = jax.lax.cond(
-            state.stationary,
-            lambda: jnp.zeros_like(grad),
+        newton, exact = jax.lax.cond(
+            state.stationary | done,
+            lambda: (jnp.zeros_like(grad), jnp.array(False)),
             lambda: self._direction(jac, grad, f_info.residual, rtol, precondition),
         )
+        size = jnp.max(jnp.abs(newton))
         # A Newton step below `xtol` is the answer: stop there (a zero step is accepted
         # and meets optimistix's Cauchy termination), rather than let a search shrink it.
         # So is an objective that several accepted steps in a row changed by less than
@@ -125,17 +142,25 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         # residuals).
         flat = jnp.abs(objective - state.objective) <= self.options.rtol * objective
         stalled = jnp.where(flat, state.stalled + 1, 0)
-        stationary = (jnp.max(jnp.abs(newton)) <= self.options.xtol) | (stalled >= 3)
+        stationary = done | (size <= self.options.xtol) | (stalled >= 3)
+        # In inexact Newton's quadratic regime the step after this one is about
+        # ``((size / last)^2 + rtol) size`` (the second term: CG's tolerance): once ten
+        # times that is below `xtol`, this step is the last.
+        last = state.newton_size
+        quadratic = exact & (size <= 0.1 * last)
+        after = ((size / last) ** 2 + rtol) * size
+        final = quadratic & (10 * after <= self.options.xtol)
 
         return _State(
-            y, rtol, jac, grad, newton, stationary, state.step + 1, objective, stalled,
-            precondition, built_at, optx.RESULTS.successful,
+            y, rtol, jac, grad, newton, size, final, stationary, state.step + 1, objective,
+            stalled, precondition, built_at, optx.RESULTS.successful,
         )  # fmt: skip
 
     def _direction(self, jac, grad, residual, rtol, precondition):
         """The Newton direction with the exact Hessian when it is positive definite along
         the CG iterates and points downhill; the Gauss–Newton direction otherwise (far
-        from a minimiser the residual curvature can make the Hessian indefinite)."""
+        from a minimiser the residual curvature can make the Hessian indefinite). Also
+        whether it is the exact Newton direction, solved to the requested tolerance."""
         linear = self.options.linear
         gauss_newton = lambda: solve_normal(
             jac, -grad, 0.0, linear, rtol=rtol, precondition=precondition
@@ -145,14 +170,15 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         # CPU program, which was seen to stall (30 nodes, a batch of 5).
         dense = linear.use_dense(jac.num_nodes)
         if not self.options.exact_hessian or self.damped or dense:
-            return gauss_newton()
+            return gauss_newton(), jnp.array(False)
         sol = solve_normal(
             jac, -grad, 0.0, linear, rtol=rtol, curvature=curvature(jac, residual),
             precondition=precondition,
         )  # fmt: skip
         downhill = jnp.sum(sol.value * grad) < 0
         usable = ~sol.indefinite & jnp.all(jnp.isfinite(sol.value)) & downhill
-        return jax.lax.cond(usable, lambda: sol.value, gauss_newton)
+        value = jax.lax.cond(usable, lambda: sol.value, gauss_newton)
+        return value, usable & sol.converged
 
     def step(self, step_size, state):
         if self.damped:
