@@ -100,40 +100,6 @@ def test_pcg_energy_norm_stopping_rule():
     np.testing.assert_allclose(np.asarray(out.value).reshape(-1), exact, rtol=1e-6, atol=1e-9)
 
 
-def test_newton_stops_at_a_step_that_leaves_less_than_xtol():
-    """Once inexact Newton converges quadratically, the step whose successor would be below
-    `xtol` is the last one solved: the two queries after it solve nothing, and the answer
-    equals a solve run to the tightest tolerances."""
-    import reddeform_jax._solvers.optimistix_gn as gn
-    from reddeform_jax._demo import bar_scene
-
-    scene = bar_scene(num_nodes=80, edge=0.25)
-    mesh, model = scene.mesh, scene.model
-    sources = jnp.asarray(mesh.vertices[scene.handle_indices])
-    targets = jnp.asarray(scene.targets)
-    solves = []
-    direction = gn.StructuredNewtonDescent._direction
-
-    def counted(self, *args):
-        out = direction(self, *args)
-        jax.debug.callback(lambda: solves.append(1))
-        return out
-
-    gn.StructuredNewtonDescent._direction = counted
-    try:  # max_steps=71: a setting no other test traces, so this one is traced afresh
-        sol = rd.solve(model, sources, targets, linear_solver="cg", max_steps=71)
-        jax.block_until_ready(sol.transforms)
-    finally:
-        gn.StructuredNewtonDescent._direction = direction
-    tight = rd.solve(model, sources, targets, linear_solver="cg", rtol=1e-14, xtol=1e-14)
-    assert bool(sol.converged) and bool(tight.converged)
-    assert len(solves) == int(sol.num_steps) - 2, (len(solves), int(sol.num_steps))
-    diag = float(np.linalg.norm(np.ptp(np.asarray(mesh.vertices), axis=0)))
-    moved = lambda s: np.asarray(rd.deform(model, s.transforms, jnp.asarray(mesh.vertices)))
-    assert np.max(np.abs(moved(sol) - moved(tight))) <= 1e-8 * diag
-    np.testing.assert_allclose(float(sol.energy), float(tight.energy), rtol=1e-12)
-
-
 def test_farthest_point_clusters(setup):
     model = setup[0]
     clusters = jax.jit(Clusters.farthest_point, static_argnums=1)(model.nodes, 4)
@@ -206,22 +172,43 @@ def test_coarse_level_cuts_cg_iterations():
 
 def test_newton_steps_converge_faster_to_the_same_minimiser():
     """gauss_newton with the exact Hessian reaches the Gauss–Newton-only minimiser (a
-    bend with non-zero energy at the optimum) in fewer steps."""
+    bend with non-zero energy at the optimum) in fewer steps, and the one of a solve run
+    to the tightest tolerances. Once inexact Newton converges quadratically, the step
+    whose successor would be below `xtol` is the last one solved: the two queries after
+    it solve nothing."""
+    import reddeform_jax._solvers.optimistix_gn as gn
     from reddeform_jax._demo import bar_scene
 
     scene = bar_scene(num_nodes=80, edge=0.25)
     mesh, model = scene.mesh, scene.model
     sources = jnp.asarray(mesh.vertices[scene.handle_indices])
     targets = jnp.asarray(scene.targets)
-    exact = rd.solve(model, sources, targets, linear_solver="cg")
+    solves = []
+    direction = gn.StructuredNewtonDescent._direction
+
+    def counted(self, *args):
+        out = direction(self, *args)
+        jax.debug.callback(lambda: solves.append(1))
+        return out
+
+    gn.StructuredNewtonDescent._direction = counted
+    try:  # max_steps=71: a setting no other test traces, so this one is traced afresh
+        exact = rd.solve(model, sources, targets, linear_solver="cg", max_steps=71)
+        jax.block_until_ready(exact.transforms)
+    finally:
+        gn.StructuredNewtonDescent._direction = direction
     plain = rd.solve(model, sources, targets, linear_solver="cg", exact_hessian=False,
                      max_steps=200)  # fmt: skip
-    assert bool(exact.converged) and bool(plain.converged)
+    tight = rd.solve(model, sources, targets, linear_solver="cg", rtol=1e-14, xtol=1e-14)
+    assert bool(exact.converged) and bool(plain.converged) and bool(tight.converged)
     assert int(exact.num_steps) < int(plain.num_steps)
+    assert len(solves) == int(exact.num_steps) - 2, (len(solves), int(exact.num_steps))
     diag = float(np.linalg.norm(np.ptp(np.asarray(mesh.vertices), axis=0)))
     moved = lambda s: np.asarray(rd.deform(model, s.transforms, jnp.asarray(mesh.vertices)))
     assert np.max(np.abs(moved(exact) - moved(plain))) <= 1e-5 * diag
+    assert np.max(np.abs(moved(exact) - moved(tight))) <= 1e-8 * diag
     np.testing.assert_allclose(float(exact.energy), float(plain.energy), rtol=1e-8)
+    np.testing.assert_allclose(float(exact.energy), float(tight.energy), rtol=1e-12)
 
 
 def test_grouped_handle_blocks(setup, monkeypatch):
