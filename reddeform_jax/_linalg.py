@@ -120,8 +120,9 @@ class LinearSolverConfig(eqx.Module):
 
     - `method`: `"cg"` (block-Jacobi PCG, matrix-free), `"cholesky"` (dense, assembled) or
       `"auto"` (Cholesky up to `dense_max_nodes` nodes, PCG above).
-    - `cg_rtol`, `cg_max_steps`: PCG stopping rule ``|r| <= cg_rtol |b|``. The outer
-      solvers tighten `cg_rtol` as the gradient shrinks (an inexact-Newton schedule).
+    - `cg_rtol`, `cg_max_steps`: PCG stopping rule ``|r| <= cg_rtol |b|`` in the
+      preconditioner's energy norm (`pcg`'s `energy_norm`). The outer solvers tighten
+      `cg_rtol` as the gradient shrinks (an inexact-Newton schedule).
     - `max_clusters`: at most this many clusters in PCG's coarse level
       (`reddeform_jax._coarse`); 0 turns it off.
     """
@@ -155,7 +156,8 @@ def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=No
     handles (when ``jac`` knows them) form blocks of neighbours that are inverted
     exactly (`BlockJacobian.handle_block`), plus a coarse level; it is built
     from ``J^T J`` alone, so it stays positive definite whatever ``S``. A `precondition`
-    built earlier (`normal_preconditioner`, at a nearby pose) may be passed instead."""
+    built earlier (`normal_preconditioner`, at a nearby pose) may be passed instead. PCG
+    stops on `rtol` in the preconditioner's energy norm."""
     n = jac.num_nodes
     if config.use_dense(n):
         h = jac.dense_normal()

@@ -37,7 +37,7 @@ class _State(eqx.Module):
     grad: Float[Array, "n 6"]
     newton: Float[Array, "n 6"]
     newton_size: Float[Array, ""]  # max |newton| of the last solve (inf before any)
-    final: Bool[Array, ""]  # taken in full, `newton` leaves less than `xtol` to go
+    final: Bool[Array, ""]  # once taken in full, `newton` leaves less than `xtol` to go
     stationary: Bool[Array, ""]
     step: Int[Array, ""]
     objective: Float[Array, ""]  # at the last accepted point
@@ -113,7 +113,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         # the termination test cannot see more. (After the first step of a warm start the
         # stiff handles make the gradient ratio tiny and the unfloored term over-solved.)
         eta = jnp.clip(eta, 0.1 * self.options.rtol**0.5, self.options.linear.cg_rtol)
-        return jnp.where(state.step == 0, state.eta, eta)
+        return jnp.where(state.step == 0, state.eta, eta)  # the first one is set in `init`
 
     def query(self, y, f_info, state):
         jac, grad = self._linearise(y, f_info.residual)
