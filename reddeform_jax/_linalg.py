@@ -146,7 +146,7 @@ class LinearSolverConfig(eqx.Module):
 
 
 def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=None,
-                 curvature=None, precondition=None):  # fmt: skip
+                 curvature=None, precondition=None, normal=None):  # fmt: skip
     """Solve ``(J^T J + damping I) x = rhs`` for the block Jacobian ``jac``: `(n, 6)`; with
     `curvature` `(n, 3, 3)` (`reddeform_jax._jacobian.curvature`), the Newton system
     ``(J^T J + blockdiag(0, S) + damping I) x = rhs`` instead, which need not be positive
@@ -156,8 +156,9 @@ def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=No
     handles (when ``jac`` knows them) form blocks of neighbours that are inverted
     exactly (`BlockJacobian.handle_block`), plus a coarse level; it is built
     from ``J^T J`` alone, so it stays positive definite whatever ``S``. A `precondition`
-    built earlier (`normal_preconditioner`, at a nearby pose) may be passed instead. PCG
-    stops on `rtol` in the preconditioner's energy norm."""
+    built earlier (`normal_preconditioner`, at a nearby pose) may be passed instead, and
+    so may ``normal = jac.assembled()``. PCG stops on `rtol` in the preconditioner's
+    energy norm."""
     n = jac.num_nodes
     if config.use_dense(n):
         h = jac.dense_normal()
@@ -168,7 +169,8 @@ def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=No
         return cholesky_solve(h, rhs)
     if precondition is None:
         precondition = normal_preconditioner(jac, damping)
-    normal = jac.assembled()
+    if normal is None:
+        normal = jac.assembled()
     if curvature is None:
         matvec = lambda x: normal.mv(x) + damping * x
     else:

@@ -162,22 +162,21 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         from a minimiser the residual curvature can make the Hessian indefinite). Also
         whether it is the exact Newton direction, solved to the requested tolerance."""
         linear = self.options.linear
-        gauss_newton = lambda: solve_normal(
-            jac, -grad, 0.0, linear, rtol=rtol, precondition=precondition
-        ).value
+        solve = lambda s=None, normal=None: solve_normal(
+            jac, -grad, 0.0, linear, rtol=rtol, curvature=s, precondition=precondition,
+            normal=normal,
+        )  # fmt: skip
         # Small problems (the dense Cholesky path) keep Gauss–Newton steps: there, under
         # `jax.vmap`, the Newton and fallback factorisations run side by side in one XLA
         # CPU program, which was seen to stall (30 nodes, a batch of 5).
         dense = linear.use_dense(jac.num_nodes)
         if not self.options.exact_hessian or self.damped or dense:
-            return gauss_newton(), jnp.array(False)
-        sol = solve_normal(
-            jac, -grad, 0.0, linear, rtol=rtol, curvature=curvature(jac, residual),
-            precondition=precondition,
-        )  # fmt: skip
+            return solve().value, jnp.array(False)
+        normal = jac.assembled()  # one assembly for the Newton solve and its fallback
+        sol = solve(curvature(jac, residual), normal)
         downhill = jnp.sum(sol.value * grad) < 0
         usable = ~sol.indefinite & jnp.all(jnp.isfinite(sol.value)) & downhill
-        value = jax.lax.cond(usable, lambda: sol.value, gauss_newton)
+        value = jax.lax.cond(usable, lambda: sol.value, lambda: solve(None, normal).value)
         return value, usable & sol.converged
 
     def step(self, step_size, state):
