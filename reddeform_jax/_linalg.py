@@ -211,6 +211,25 @@ def normal_preconditioner(jac, damping=0.0) -> Partial:
     return precondition
 
 
+def rotated_preconditioner(precondition: Partial, turn: Float[Array, "n 3 3"]) -> Partial:
+    """A preconditioner built at one pose, carried to another where every node has turned
+    by ``turn`` since: ``r -> Q M^-1 Q^T r`` with ``Q = blockdiag(turn_i, turn_i)``.
+
+    A node-centred increment turns with its node (``(v, omega) = (R_i v_b, R_i omega_b)``
+    for a body-frame ``(v_b, omega_b)``), and in the body frame the blocks of ``J^T J``
+    depend on the pose only through the relative rotations ``R_i^T R_k`` of coupled nodes:
+    the diagonal blocks not at all. So while neighbours turn together a preconditioner
+    rotated along stays as good as a rebuilt one, however far the shape turns overall."""
+    return Partial(_rotated, precondition, turn)
+
+
+def _rotated(precondition, turn, r):
+    back = lambda x: jnp.einsum("nba,nb->na", turn, x)
+    forth = lambda x: jnp.einsum("nab,nb->na", turn, x)
+    z = precondition(jnp.concatenate([back(r[:, :3]), back(r[:, 3:])], -1))
+    return jnp.concatenate([forth(z[:, :3]), forth(z[:, 3:])], -1)
+
+
 def _with_block(fine, groups, block, r):
     """Block Jacobi, except that each group of nodes `(G, m)` (padded with ``n``) is one
     block, solved by ``block``."""

@@ -18,6 +18,7 @@ from jaxtyping import Array, Float
 from ._coarse import Clusters
 from ._constraints import HandleGram, Handles, constraint_residuals
 from ._jacobian import BlockJacobian
+from ._linalg import normal_preconditioner
 from ._moments import PairMoments, pair_residuals
 from ._rigid import (
     RigidTransforms,
@@ -37,6 +38,7 @@ class Problem(eqx.Module):
     scale: Float[Array, ""]
     gram: HandleGram | None
     clusters: Clusters | None  # the preconditioner's coarse level
+    rest_preconditioner: object = None  # `normal_preconditioner` at rest, or None
 
     @classmethod
     def build(
@@ -58,6 +60,18 @@ class Problem(eqx.Module):
         gram = None if handles.cliques is None else HandleGram.build(handles, nodes)
         clusters = Clusters.farthest_point(nodes, num_clusters) if num_clusters else None
         return cls(moments, handles, nodes, centre, scale, gram, clusters)
+
+    def with_rest_preconditioner(self) -> Problem:
+        """This problem with the PCG preconditioner of its rest pose (every transform the
+        identity) attached: a solver carries it into the pose it is at
+        (`reddeform_jax._linalg.rotated_preconditioner`) instead of building one per
+        solve. Its handle blocks do not depend on the targets."""
+        n = self.nodes.shape[0]
+        jac = self.jacobian(RigidTransforms.identity(n, self.nodes.dtype))
+        return eqx.tree_at(
+            lambda p: p.rest_preconditioner, self, normal_preconditioner(jac),
+            is_leaf=lambda x: x is None,
+        )
 
     def with_targets(self, targets: Float[Array, "L 3"]) -> Problem:
         """The same problem with the handles' targets replaced (world units): nothing else

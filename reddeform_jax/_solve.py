@@ -385,6 +385,9 @@ def _check_init(init: RigidTransforms | None, model: ReducedModel) -> RigidTrans
 @eqx.filter_jit
 def _prepare_jit(params: _Params, support, spec: _Spec):
     problem = _problem(params, support, spec)
+    options = spec.options
+    if spec.solver == "gauss_newton" and not options.linear.use_dense(params.model.num_nodes):
+        problem = problem.with_rest_preconditioner()
     return problem, jnp.min(problem.handles.binding.raw_sum)
 
 

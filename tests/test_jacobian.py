@@ -209,3 +209,38 @@ def test_handle_block_preconditioner_absorbs_stiff_handles(setup):
     assert int(with_block.num_steps) * 2 <= int(plain.num_steps)
     exact = np.linalg.solve(np.asarray(jac.dense_normal()), np.asarray(b).reshape(-1))
     np.testing.assert_allclose(np.asarray(with_block.value).reshape(-1), exact, rtol=1e-5)
+
+
+def test_rotated_preconditioner_follows_a_global_rigid_motion(setup):
+    """Under one rigid motion of the whole shape no pair of nodes turns against another,
+    so the rest pose's preconditioner, rotated along, is the one built at the moved pose
+    (block Jacobi, the exact handle blocks and the coarse level alike); at a deformed
+    pose it is only close, and PCG still reaches the exact solution."""
+    from reddeform_jax._coarse import Clusters
+    from reddeform_jax._constraints import HandleGram
+    from reddeform_jax._linalg import normal_preconditioner, rotated_preconditioner
+
+    model, handles, pose = setup
+    gram = HandleGram.build(handles, model.nodes)
+    clusters = Clusters.farthest_point(model.nodes, 3)
+    moments = rd.energy_moments(model)
+    jac_at = lambda t: BlockJacobian.build(moments, handles, model.nodes, t, gram, clusters)
+    rest = rd.RigidTransforms.identity(model.num_nodes)
+    rotation = np.asarray(jaxlie.SO3.exp(jnp.asarray([0.9, -1.7, 0.4])).as_matrix())
+    moved = rest.left_compose_global(model.nodes, rotation, jnp.asarray([2.0, -1.0, 0.5]))
+    turn = jnp.broadcast_to(jnp.asarray(rotation), (model.num_nodes, 3, 3))
+    rotated = rotated_preconditioner(normal_preconditioner(jac_at(rest)), turn)
+
+    b = jnp.asarray(np.random.default_rng(5).normal(size=(model.num_nodes, 6)))
+    np.testing.assert_allclose(
+        np.asarray(rotated(b)), np.asarray(normal_preconditioner(jac_at(moved))(b)),
+        rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(normal_preconditioner(jac_at(moved))(b)))),
+    )  # fmt: skip
+
+    turn = pose.rotation_matrix  # every node turned its own way: an approximation only
+    jac = jac_at(pose)
+    sol = pcg(jac.normal_mv, b, rotated_preconditioner(normal_preconditioner(jac_at(rest)), turn),
+              rtol=1e-10, max_steps=2000)  # fmt: skip
+    exact = np.linalg.solve(np.asarray(jac.dense_normal()), np.asarray(b).reshape(-1))
+    assert bool(sol.converged)
+    np.testing.assert_allclose(np.asarray(sol.value).reshape(-1), exact, rtol=1e-6)

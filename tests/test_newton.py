@@ -174,8 +174,8 @@ def test_newton_steps_converge_faster_to_the_same_minimiser():
     """gauss_newton with the exact Hessian reaches the Gauss–Newton-only minimiser (a
     bend with non-zero energy at the optimum) in fewer steps, and the one of a solve run
     to the tightest tolerances. Once inexact Newton converges quadratically, the step
-    whose successor would be below `xtol` is the last one solved: the two queries after
-    it solve nothing."""
+    whose successor would be below `xtol` is the last one solved: no solve is spent on
+    finding a step below `xtol`."""
     import reddeform_jax._solvers.optimistix_gn as gn
     from reddeform_jax._demo import bar_scene
 
@@ -183,12 +183,12 @@ def test_newton_steps_converge_faster_to_the_same_minimiser():
     mesh, model = scene.mesh, scene.model
     sources = jnp.asarray(mesh.vertices[scene.handle_indices])
     targets = jnp.asarray(scene.targets)
-    solves = []
+    sizes = []  # of every step solved
     direction = gn.StructuredNewtonDescent._direction
 
     def counted(self, *args):
         out = direction(self, *args)
-        jax.debug.callback(lambda: solves.append(1))
+        jax.debug.callback(lambda d: sizes.append(float(d)), jnp.max(jnp.abs(out[0])))
         return out
 
     gn.StructuredNewtonDescent._direction = counted
@@ -202,7 +202,7 @@ def test_newton_steps_converge_faster_to_the_same_minimiser():
     tight = rd.solve(model, sources, targets, linear_solver="cg", rtol=1e-14, xtol=1e-14)
     assert bool(exact.converged) and bool(plain.converged) and bool(tight.converged)
     assert int(exact.num_steps) < int(plain.num_steps)
-    assert len(solves) == int(exact.num_steps) - 2, (len(solves), int(exact.num_steps))
+    assert 1e-9 < sizes[-1] <= 1e-3 * sizes[0], sizes  # the default xtol is 1e-9
     diag = float(np.linalg.norm(np.ptp(np.asarray(mesh.vertices), axis=0)))
     moved = lambda s: np.asarray(rd.deform(model, s.transforms, jnp.asarray(mesh.vertices)))
     assert np.max(np.abs(moved(exact) - moved(plain))) <= 1e-5 * diag

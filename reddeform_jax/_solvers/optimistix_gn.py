@@ -17,17 +17,18 @@ from collections.abc import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 from equinox.internal import ω
 from jaxtyping import Array, Bool, Float, Int
 
 from .._jacobian import BlockJacobian, curvature
-from .._linalg import normal_preconditioner, solve_normal
+from .._linalg import normal_preconditioner, rotated_preconditioner, solve_normal
 from .._problem import Problem, chart, sum_squares, tangent_to_chart
 from .._rigid import RigidTransforms
 from ._common import RawResult, SolverOptions, report_progress
 
-REBUILD_ANGLE = 0.3  # radians
+REBUILD_ANGLE = 0.6  # radians, between coupled nodes
 
 
 class _State(eqx.Module):
@@ -43,7 +44,7 @@ class _State(eqx.Module):
     objective: Float[Array, ""]  # at the last accepted point
     stalled: Int[Array, ""]  # accepted steps in a row that changed it by < rtol
     precondition: object  # the undamped PCG preconditioner (a `Partial`), or None
-    built_at: Float[Array, "n 6"]  # the chart point it was built at
+    built_at: Float[Array, "n 3 3"]  # the node rotations it was built at
     result: optx.RESULTS
 
 
@@ -61,12 +62,12 @@ class StructuredNewtonDescent(optx.AbstractDescent):
     def _linearise(self, y, residual):
         t = chart(self.base, y)
         jac = self.problem.jacobian(t)
-        return jac, jac.rmv(residual)
+        return jac, jac.rmv(residual), t.rotation_matrix
 
     def init(self, y, f_info_struct):
         del f_info_struct
         zero = jnp.zeros_like(y)
-        jac, grad = self._linearise(y, self.problem.residuals(chart(self.base, y)))
+        jac, grad, rotation = self._linearise(y, self.problem.residuals(chart(self.base, y)))
         # The first step's forcing term: from rest (the identity) the first steps are far
         # from Newton's local convergence and a loose solve serves; a warm start is
         # presumably near a minimiser, where a loose first step costs extra steps
@@ -78,27 +79,43 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         eta = eta.astype(y.dtype)
         inf = jnp.asarray(jnp.inf, y.dtype)
         false = jnp.array(False)
+        precondition, built_at = self._preconditioner(jac, rotation)
         return _State(
             y, eta, jac, grad, zero, inf, false, false, jnp.array(0), inf, jnp.array(0),
-            self._precondition(jac), y, optx.RESULTS.successful,
+            precondition, built_at, optx.RESULTS.successful,
         )  # fmt: skip
 
-    def _precondition(self, jac):
-        reuse = not self.damped and not self.options.linear.use_dense(jac.num_nodes)
-        return normal_preconditioner(jac) if reuse else None
+    def _preconditioner(self, jac, rotation):
+        """The undamped PCG preconditioner to start from and the node rotations it was
+        built at: the problem's own, built at rest, when it has one."""
+        if self.damped or self.options.linear.use_dense(jac.num_nodes):
+            return None, rotation
+        if self.problem.rest_preconditioner is not None:
+            eye = jnp.broadcast_to(jnp.eye(3, dtype=rotation.dtype), rotation.shape)
+            return self.problem.rest_preconditioner, eye
+        return normal_preconditioner(jac), rotation
 
-    def _refresh(self, y, jac, state):
-        """The preconditioner is rebuilt (its dense blocks inverted) only once some node has
-        turned by more than `REBUILD_ANGLE` since it was built; nearer, the old one serves
-        as well, and a warm-started re-solve builds it once."""
+    def _refresh(self, jac, rotation, state):
+        """The preconditioner at node rotations `rotation`: the last one built, turned
+        along (`rotated_preconditioner`), until some coupled pair of nodes has turned
+        against each other by more than `REBUILD_ANGLE` since it was built; then one built
+        anew (its dense blocks inverted). A re-solve from a smooth pose builds none.
+        Returns it with the rotations it was built at, and the one to apply now."""
         if state.precondition is None:
-            return None, state.built_at
-        turned = jnp.max(jnp.abs(y[:, 3:] - state.built_at[:, 3:]))
-        stale = turned > REBUILD_ANGLE
+            return None, state.built_at, None
+        turn = jnp.einsum("nab,ncb->nac", rotation, state.built_at)
+        pairs = [(jac.pair_j, jac.pair_k)]
+        if jac.gram is not None:
+            pairs.append((jac.gram.a, jac.gram.b))
+        # cos of the angle of turn_a^T turn_b is (tr(turn_a^T turn_b) - 1) / 2.
+        cos = [(jnp.sum(turn[a] * turn[b], axis=(-2, -1)) - 1.0) / 2.0 for a, b in pairs]
+        stale = jnp.min(jnp.concatenate(cos)) < np.cos(REBUILD_ANGLE)
         precondition = jax.lax.cond(
             stale, lambda: normal_preconditioner(jac), lambda: state.precondition
         )
-        return precondition, jnp.where(stale, y, state.built_at)
+        built_at = jnp.where(stale, rotation, state.built_at)
+        turn = jnp.where(stale, jnp.eye(3, dtype=turn.dtype), turn)
+        return precondition, built_at, rotated_preconditioner(precondition, turn)
 
     def _cg_rtol(self, state, grad):
         # Inexact Newton with Eisenstat and Walker's forcing term (their choice 2): solve
@@ -116,12 +133,12 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         return jnp.where(state.step == 0, state.eta, eta)  # the first one is set in `init`
 
     def query(self, y, f_info, state):
-        jac, grad = self._linearise(y, f_info.residual)
+        jac, grad, rotation = self._linearise(y, f_info.residual)
         objective = sum_squares(f_info.residual)
         report_progress(self.options, self.problem, state.step, objective, f_info.residual)
         # An inexact Newton step is still a descent step, so CG running out is no failure.
         rtol = self._cg_rtol(state, grad)
-        precondition, built_at = self._refresh(y, jac, state)
+        precondition, built_at, turned = self._refresh(jac, rotation, state)
         # The last step, a converging Newton step, was taken in full and left less than
         # `xtol` to go: this point is the answer.
         taken = jnp.max(jnp.abs(y - state.y - tangent_to_chart(state.y, state.newton)))
@@ -131,7 +148,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         newton, exact = jax.lax.cond(
             state.stationary | done,
             lambda: (jnp.zeros_like(grad), jnp.array(False)),
-            lambda: self._direction(jac, grad, f_info.residual, rtol, precondition),
+            lambda: self._direction(jac, grad, f_info.residual, rtol, turned),
         )
         size = jnp.max(jnp.abs(newton))
         # A Newton step below `xtol` is the answer: stop there (a zero step is accepted
