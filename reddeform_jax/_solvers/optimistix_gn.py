@@ -145,11 +145,20 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         done = state.final & (taken <= 1e-3 * state.newton_size)
         # After a step declared stationary (a zero step) optimistix queries once more
         # before its termination test sees the zero change: that query needs no solve.
+        # The first step's Hessian takes the curvature of the energy's residuals only. The
+        # handles' residuals there are mostly the jump of their targets, which this step
+        # removes: their curvature describes the start, not the minimiser the step aims
+        # at, and made it indefinite (a re-solve after a nudge fell back to Gauss–Newton
+        # every time, and its next step was 5x larger: one more solve per update).
+        first = state.step == 0
+        pairs, handles = f_info.residual
+        curved = (pairs, jnp.where(first, 0.0, handles))
         newton, exact = jax.lax.cond(
             state.stationary | done,
             lambda: (jnp.zeros_like(grad), jnp.array(False)),
-            lambda: self._direction(jac, grad, f_info.residual, rtol, turned),
+            lambda: self._direction(jac, grad, curved, rtol, turned),
         )
+        exact = exact & ~first
         size = jnp.max(jnp.abs(newton))
         # A Newton step below `xtol` is the answer: stop there (a zero step is accepted
         # and meets optimistix's Cauchy termination), rather than let a search shrink it.
@@ -274,6 +283,13 @@ class _StructuredGaussNewton(optx.AbstractGaussNewton):
     descent: StructuredNewtonDescent
     search: optx.AbstractSearch
     verbose: Callable = eqx.field(static=True, default=_quiet)
+
+    def terminate(self, fn, y, args, options, state, tags):
+        # A point the descent found stationary (its Newton step below `xtol`, the
+        # predicted last step taken in full, a stalled objective) is the answer: its zero
+        # step would only make Cauchy's test pass one linearisation later.
+        done, result = super().terminate(fn, y, args, options, state, tags)
+        return done | state.descent_state.stationary, result
 
 
 def gauss_newton(problem: Problem, init: RigidTransforms, options: SolverOptions) -> RawResult:
