@@ -39,19 +39,25 @@ from ._spd import spd_solver
 _seg = jax.ops.segment_sum
 
 
-def _point_gram(c2, a):
-    """``c^2 [I, -[a]x; [a]x, |a|^2 I - a a^T]``: the Gram block of ``c [I | -[a]x]``."""
+def _point_gram(c2, a, b=None):
+    """``c^2 [I, -[b]x; [a]x, (a . b) I - b a^T]``: the Gram block ``B_a^T B_b`` of
+    ``B = c [I | -[.]x]`` (``b = a`` by default), from ``[a]x [b]x = b a^T - (a . b) I``.
+    Built from the arms, not as products of the Jacobian's blocks: XLA's CPU backend runs
+    batches of small matrix products as loops (the pair terms' ``(12, 6)`` blocks: 14 ms
+    at 44k pairs that way, 3 ms this way)."""
+    b = a if b is None else b
     eye = jnp.eye(3, dtype=a.dtype)
-    k = skew(a)
-    rr = jnp.sum(a * a, -1)[..., None, None] * eye - a[..., :, None] * a[..., None, :]
-    top = jnp.concatenate([jnp.broadcast_to(eye, k.shape), -k], -1)
-    return c2[..., None, None] * jnp.concatenate([top, jnp.concatenate([k, rr], -1)], -2)
+    rr = jnp.sum(a * b, -1)[..., None, None] * eye - b[..., :, None] * a[..., None, :]
+    top = jnp.concatenate([jnp.broadcast_to(eye, rr.shape), -skew(b)], -1)
+    return c2[..., None, None] * jnp.concatenate([top, jnp.concatenate([skew(a), rr], -1)], -2)
 
 
-def _direction_gram(c2, f):
-    """Gram block of ``c [0 | -[f_c]x]`` summed over the columns ``f[..., :, c]``."""
-    ff = jnp.sum(f * f, axis=(-2, -1))[..., None, None] * jnp.eye(3, dtype=f.dtype)
-    rr = ff - jnp.einsum("...ac,...bc->...ab", f, f)
+def _direction_gram(c2, f, g=None):
+    """Gram block of ``c [0 | -[f_c]x]`` against ``c [0 | -[g_c]x]``, summed over the
+    columns ``f[..., :, c]`` (``g = f`` by default)."""
+    g = f if g is None else g
+    fg = jnp.sum(f * g, axis=(-2, -1))[..., None, None] * jnp.eye(3, dtype=f.dtype)
+    rr = fg - jnp.einsum("...ac,...bc->...ab", g, f)
     out = jnp.zeros(f.shape[:-2] + (6, 6), f.dtype)
     return out.at[..., 3:, 3:].set(c2[..., None, None] * rr)
 
@@ -161,11 +167,11 @@ class BlockJacobian(eqx.Module):
     def assembled(self) -> NormalBlocks:
         """``J^T J`` with its energy part assembled into 6x6 blocks (`NormalBlocks`), for
         products repeated many times at one pose (CG)."""
-        bj, bk, _ = self.dense_blocks()
-        gram = lambda a, b: jnp.einsum("tra,trb->tab", a, b)
-        n = self.num_nodes
-        diagonal = _seg(gram(bj, bj), self.pair_j, n) + _seg(gram(bk, bk), self.pair_k, n)
-        return NormalBlocks(self, diagonal, gram(bj, bk))
+        s2 = self.pair_scale**2
+        coupling = -(
+            _point_gram(s2, self.arm_j, self.arm_k) + _direction_gram(s2, self.dir_j, self.dir_k)
+        )
+        return NormalBlocks(self, self._pairs_block_diagonal(), coupling)
 
     def _pairs_mv(self, x):
         v, w = x[:, :3], x[:, 3:]
@@ -201,14 +207,17 @@ class BlockJacobian(eqx.Module):
     def block_diagonal(self) -> Float[Array, "n 6 6"]:
         """The 6x6 diagonal blocks of ``J^T J`` (the block-Jacobi preconditioner)."""
         n = self.num_nodes
-        s2 = self.pair_scale**2
-        dj = _point_gram(s2, self.arm_j) + _direction_gram(s2, self.dir_j)
-        dk = _point_gram(s2, self.arm_k) + _direction_gram(s2, self.dir_k)
-        out = _seg(dj, self.pair_j, n) + _seg(dk, self.pair_k, n)
+        out = self._pairs_block_diagonal()
         if self.gram is not None:
             return out + self.gram.block_diagonal(n)
         dh = _point_gram(self.handle_scale**2, self.handle_arm).reshape(-1, 6, 6)
         return out + _seg(dh, self.handle_nodes.reshape(-1), n)
+
+    def _pairs_block_diagonal(self):
+        n, s2 = self.num_nodes, self.pair_scale**2
+        dj = _point_gram(s2, self.arm_j) + _direction_gram(s2, self.dir_j)
+        dk = _point_gram(s2, self.arm_k) + _direction_gram(s2, self.dir_k)
+        return _seg(dj, self.pair_j, n) + _seg(dk, self.pair_k, n)
 
     def handle_block(self, damping):
         """``r_H -> (A_HH + damping I)^-1 r_H`` for the nodes ``H`` under handles, with
@@ -245,14 +254,6 @@ class BlockJacobian(eqx.Module):
         eye = jnp.eye(6 * m, dtype=mat.dtype)
         mat = mat + (damping + 1e-12 * scale + jnp.finfo(mat.dtype).tiny) * eye
         return Partial(_grouped, spd_solver(mat))
-
-    def dense_blocks(self):
-        """Explicit blocks ``(d r_t / d inc_j, d r_t / d inc_k)`` `(T, 12, 6)` and the handle
-        blocks `(L, K, 3, 6)` (for `dense_normal` and the tests)."""
-        s = self.pair_scale
-        bj = _pair_block(s, self.arm_j, self.dir_j)
-        bk = -_pair_block(s, self.arm_k, self.dir_k)
-        return bj, bk, point_block(self.handle_scale, self.handle_arm)
 
     def dense_normal(self) -> Float[Array, "6n 6n"]:
         """``J^T J`` as a dense `(6n, 6n)` matrix, assembled from blocks (small ``n`` only)."""
