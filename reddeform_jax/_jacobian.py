@@ -214,10 +214,21 @@ class BlockJacobian(eqx.Module):
         return out + _seg(dh, self.handle_nodes.reshape(-1), n)
 
     def _pairs_block_diagonal(self):
-        n, s2 = self.num_nodes, self.pair_scale**2
-        dj = _point_gram(s2, self.arm_j) + _direction_gram(s2, self.dir_j)
-        dk = _point_gram(s2, self.arm_k) + _direction_gram(s2, self.dir_k)
-        return _seg(dj, self.pair_j, n) + _seg(dk, self.pair_k, n)
+        """Per node, its pair terms' `_point_gram` plus `_direction_gram` blocks, summed:
+        ``[m0 I, -[m1]x; [m1]x, tr(M) I - M]`` with ``m0 = sum s^2``, ``m1 = sum s^2 a``
+        and ``M = sum s^2 (a a^T + f f^T)``. Those 13 sums are scattered rather than the
+        36 entries of each block (XLA's CPU scatter: 26 ms for the blocks at 44k pairs)."""
+        s2 = jnp.concatenate([self.pair_scale, self.pair_scale]) ** 2
+        a = jnp.concatenate([self.arm_j, self.arm_k])
+        f = jnp.concatenate([self.dir_j, self.dir_k])
+        m = a[:, :, None] * a[:, None, :] + jnp.einsum("tac,tbc->tab", f, f)
+        sums = jnp.concatenate([s2[:, None], s2[:, None] * a, s2[:, None] * m.reshape(-1, 9)], 1)
+        sums = _seg(sums, jnp.concatenate([self.pair_j, self.pair_k]), self.num_nodes)
+        m0, m1, mm = sums[:, 0], sums[:, 1:4], sums[:, 4:].reshape(-1, 3, 3)
+        eye = jnp.eye(3, dtype=sums.dtype)
+        top = jnp.concatenate([m0[:, None, None] * eye, -skew(m1)], -1)
+        trace = jnp.trace(mm, axis1=-2, axis2=-1)[:, None, None]
+        return jnp.concatenate([top, jnp.concatenate([skew(m1), trace * eye - mm], -1)], -2)
 
     def handle_block(self, damping):
         """``r_H -> (A_HH + damping I)^-1 r_H`` for the nodes ``H`` under handles, with
