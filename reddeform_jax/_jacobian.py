@@ -82,12 +82,21 @@ class RotatedGram(eqx.Module):
         mr = jnp.einsum("qij,qjk,qlk->qil", r[g.a], g.m, r[g.b])
         return cls(g.a, g.b, g.w, ra, rb, mr)
 
-    def mv(self, x, num_nodes: int):
-        v, w = x[self.b, :3], x[self.b, 3:]
+    def mv(self, x, num_nodes: int, symmetric: bool = False):
+        """The blocks' product with ``x`` `(n, 6)`; `symmetric`: with their transposes
+        too (block ``(b, a)``, for a symmetric matrix that stores each pair once)."""
         tr = jnp.trace(self.mr, axis1=-2, axis2=-1)[:, None]
+        v, w = x[self.b, :3], x[self.b, 3:]
         out_v = self.w[:, None] * v + jnp.cross(w, self.rb)
         out_w = jnp.cross(self.ra, v) + tr * w - jnp.einsum("qji,qj->qi", self.mr, w)
-        return _seg(jnp.concatenate([out_v, out_w], -1), self.a, num_nodes)
+        out, rows = jnp.concatenate([out_v, out_w], -1), self.a
+        if symmetric:
+            v, w = x[self.a, :3], x[self.a, 3:]
+            back_v = self.w[:, None] * v + jnp.cross(w, self.ra)
+            back_w = jnp.cross(self.rb, v) + tr * w - jnp.einsum("qij,qj->qi", self.mr, w)
+            out = jnp.concatenate([out, jnp.concatenate([back_v, back_w], -1)])
+            rows = jnp.concatenate([self.a, self.b])
+        return _seg(out, rows, num_nodes)
 
     def blocks(self) -> Float[Array, "Q 6 6"]:
         """The 6x6 block of ``J^T J`` coupling node ``a`` (rows) and ``b`` (columns)."""
@@ -167,10 +176,15 @@ class BlockJacobian(eqx.Module):
     def assembled(self) -> NormalBlocks:
         """``J^T J`` with its energy part assembled into 6x6 blocks (`NormalBlocks`), for
         products repeated many times at one pose (CG)."""
+        # The block coupling j to k is -(_point_gram(s^2, a_j, a_k) + _direction_gram(s^2,
+        # f_j, f_k)), which has `RotatedGram`'s form.
         s2 = self.pair_scale**2
-        coupling = -(
-            _point_gram(s2, self.arm_j, self.arm_k) + _direction_gram(s2, self.dir_j, self.dir_k)
-        )
+        m = self.arm_j[:, :, None] * self.arm_k[:, None, :]
+        m = m + jnp.einsum("tac,tbc->tab", self.dir_j, self.dir_k)
+        coupling = RotatedGram(
+            self.pair_j, self.pair_k, -s2, -s2[:, None] * self.arm_j,
+            -s2[:, None] * self.arm_k, -s2[:, None, None] * m,
+        )  # fmt: skip
         return NormalBlocks(self, self._pairs_block_diagonal(), coupling)
 
     def _pairs_mv(self, x):
@@ -257,8 +271,9 @@ class BlockJacobian(eqx.Module):
 
         j, k, g, nodes = self.pair_j, self.pair_k, self.gram, jnp.arange(n)
         block = add(block, nodes, nodes, normal.diagonal)
-        block = add(block, j, k, normal.coupling)
-        block = add(block, k, j, jnp.swapaxes(normal.coupling, -1, -2))
+        coupling = normal.coupling.blocks()
+        block = add(block, j, k, coupling)
+        block = add(block, k, j, jnp.swapaxes(coupling, -1, -2))
         block = add(block, g.a, g.b, g.blocks())[:num, :m, :m]
         mat = jnp.transpose(block, (0, 1, 3, 2, 4)).reshape(num, 6 * m, 6 * m)
         scale = jnp.trace(mat, axis1=-2, axis2=-1)[:, None, None] / (6 * m)
@@ -272,8 +287,9 @@ class BlockJacobian(eqx.Module):
         normal = self.assembled()
         nodes = jnp.arange(n)
         h = jnp.zeros((n, n, 6, 6), normal.diagonal.dtype).at[nodes, nodes].add(normal.diagonal)
-        h = h.at[self.pair_j, self.pair_k].add(normal.coupling)
-        h = h.at[self.pair_k, self.pair_j].add(jnp.swapaxes(normal.coupling, -1, -2))
+        coupling = normal.coupling.blocks()
+        h = h.at[self.pair_j, self.pair_k].add(coupling)
+        h = h.at[self.pair_k, self.pair_j].add(jnp.swapaxes(coupling, -1, -2))
         if self.gram is not None:  # one block per distinct node pair
             h = h.at[self.gram.a, self.gram.b].add(self.gram.blocks())
         else:
@@ -288,21 +304,21 @@ class BlockJacobian(eqx.Module):
 class NormalBlocks(eqx.Module):
     """``J^T J`` of a `BlockJacobian` with the energy pairs' part assembled: per node its
     6x6 diagonal block, per pair term the block coupling node ``j`` (rows) to ``k``
-    (columns); the handles' part keeps the Jacobian's own product (per clique pair).
+    (columns), in `RotatedGram`'s 16 numbers; the handles' part keeps the Jacobian's own
+    product (per clique pair).
 
-    A product then costs two gathers, two segment sums and 6x6 block products, where the
+    A product then costs gathers, cross products and one segment sum, where the
     Jacobian's own form (`BlockJacobian.normal_mv`) takes about twenty passes over the
-    pairs: measured at 10k nodes (44k pairs), 2.3 ms against 3.9 ms per product."""
+    pairs, and reads 16 numbers per pair where explicit 6x6 blocks, applied both ways,
+    read 72 (memory-bound at 10k nodes, 44k pairs)."""
 
     jac: BlockJacobian
     diagonal: Float[Array, "n 6 6"]
-    coupling: Float[Array, "T 6 6"]
+    coupling: RotatedGram  # one block per pair term, node j (a) to node k (b)
 
     def mv(self, x: Float[Array, "n 6"]) -> Float[Array, "n 6"]:
-        j, k, n = self.jac.pair_j, self.jac.pair_k, self.jac.num_nodes
         out = jnp.einsum("nab,nb->na", self.diagonal, x)
-        out = out + _seg(jnp.einsum("tab,tb->ta", self.coupling, x[k]), j, n)
-        out = out + _seg(jnp.einsum("tba,tb->ta", self.coupling, x[j]), k, n)
+        out = out + self.coupling.mv(x, self.jac.num_nodes, symmetric=True)
         return out + self.jac._handles_normal_mv(x)
 
 
