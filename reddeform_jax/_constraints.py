@@ -29,14 +29,15 @@ from ._weights import Binding
 
 
 class CliquePairs(eqx.Module):
-    """The distinct ordered node pairs ``(a, b)`` that share a handle, found once.
+    """The distinct unordered node pairs ``a <= b`` that share a handle, found once.
 
     Handles couple their K nodes pairwise (a K-clique each), but many handles share the
-    same pairs; the handle part of ``J^T J`` is summed per distinct pair (`handle_gram`),
+    same pairs; the handle part of ``J^T J`` is summed per distinct pair (`HandleGram`),
     which costs O(Q) per product instead of O(L K^2).
 
-    **Fields:** `pairs` `(Q, 2)` int; `index` `(L, K, K)` int, the pair of ``(l, p, q)``;
-    `nodes` `(h,)` int, the distinct nodes under some handle.
+    **Fields:** `pairs` `(Q, 2)` int, ``a <= b``; `index` `(L, K, K)` int, the pair of
+    ``(l, p, q)`` (in either order); `nodes` `(h,)` int, the distinct nodes under some
+    handle.
     """
 
     pairs: Int[Array, "Q 2"]
@@ -48,7 +49,9 @@ class CliquePairs(eqx.Module):
         """From concrete `(L, K)` handle indices (numpy work, at the Python boundary)."""
         idx = np.asarray(indices, dtype=np.int64)
         n = int(idx.max(initial=0)) + 1
-        code = (idx[:, :, None] * n + idx[:, None, :]).reshape(-1)  # (a, b) as one integer
+        lo = np.minimum(idx[:, :, None], idx[:, None, :])
+        hi = np.maximum(idx[:, :, None], idx[:, None, :])
+        code = (lo * n + hi).reshape(-1)  # (a, b) as one integer
         codes, inverse = np.unique(code, return_inverse=True)
         pairs = np.stack([codes // n, codes % n], axis=1)
         index = inverse.reshape(idx.shape + idx.shape[-1:])
@@ -132,6 +135,11 @@ class HandleGram(eqx.Module):
     ``w = sum c_la c_lb``, ``da = sum c_la c_lb d_la``, ``db = sum c_la c_lb d_lb`` and
     ``m = sum c_la c_lb d_la d_lb^T``. With the arms ``R_k d_lk`` every handle block of
     ``J^T J`` is bilinear in them, so these sums give it exactly (see `BlockJacobian`).
+
+    Each unordered pair is kept once, the block ``(b, a)`` being the transpose of ``(a,
+    b)``: the sums run over both orders of every clique entry at half weight, so the
+    handle part of ``J^T J`` is ``sum_q (C_q + C_q^T)`` (`reddeform_jax._jacobian.
+    RotatedGram`), a node's own block ``(a, a)`` included.
     """
 
     a: Int[Array, " Q"]
@@ -146,9 +154,13 @@ class HandleGram(eqx.Module):
         cl, idx = handles.cliques, handles.indices
         c = jnp.sqrt(handles.weight) * handles.binding.weights
         d = handles.sources[:, None, :] - nodes[idx]
-        cc = (c[:, :, None] * c[:, None, :]).reshape(-1)
-        da = jnp.broadcast_to(d[:, :, None, :], idx.shape + idx.shape[-1:] + (3,)).reshape(-1, 3)
-        db = jnp.broadcast_to(d[:, None, :, :], idx.shape + idx.shape[-1:] + (3,)).reshape(-1, 3)
+        cc = 0.5 * (c[:, :, None] * c[:, None, :]).reshape(-1)
+        shape = idx.shape + idx.shape[-1:] + (3,)
+        dp = jnp.broadcast_to(d[:, :, None, :], shape).reshape(-1, 3)
+        dq = jnp.broadcast_to(d[:, None, :, :], shape).reshape(-1, 3)
+        # Entry (p, q) belongs to the pair (min, max) of its nodes.
+        swapped = (idx[:, :, None] > idx[:, None, :]).reshape(-1, 1)
+        da, db = jnp.where(swapped, dq, dp), jnp.where(swapped, dp, dq)
         q, num = cl.index.reshape(-1), cl.pairs.shape[0]
         seg = lambda x: jax.ops.segment_sum(x, q, num)
         m = seg(cc[:, None, None] * da[:, :, None] * db[:, None, :])

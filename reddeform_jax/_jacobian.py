@@ -63,9 +63,14 @@ def _direction_gram(c2, f, g=None):
 
 
 class RotatedGram(eqx.Module):
-    """`HandleGram` sums turned into the current pose: ``ra = R_a da``, ``rb = R_b db``,
-    ``mr = R_a m R_b^T``. Then the handle part of ``J^T J`` maps node ``b``'s increment
-    ``(v, omega)`` to node ``a`` as ``(w v + omega x rb, ra x v + tr(mr) omega - mr^T omega)``.
+    """A symmetric block matrix ``sum_q (C_q + C_q^T)``, block ``C_q`` at ``(a, b)``, each
+    in 16 numbers: ``C = [w I, -[rb]x; [ra]x, tr(mr) I - mr^T]``. It maps node ``b``'s
+    increment ``(v, omega)`` to node ``a`` as ``(w v + omega x rb, ra x v + tr(mr) omega -
+    mr^T omega)``.
+
+    The handle part of ``J^T J`` has this form (`build`: `HandleGram` sums turned into the
+    current pose, ``ra = R_a da``, ``rb = R_b db``, ``mr = R_a m R_b^T``), and so does
+    every block coupling two pair-term nodes (`BlockJacobian.assembled`).
     """
 
     a: Int[Array, " Q"]
@@ -82,32 +87,37 @@ class RotatedGram(eqx.Module):
         mr = jnp.einsum("qij,qjk,qlk->qil", r[g.a], g.m, r[g.b])
         return cls(g.a, g.b, g.w, ra, rb, mr)
 
-    def mv(self, x, num_nodes: int, symmetric: bool = False):
-        """The blocks' product with ``x`` `(n, 6)`; `symmetric`: with their transposes
-        too (block ``(b, a)``, for a symmetric matrix that stores each pair once)."""
+    def mv(self, x, num_nodes: int):
+        """The product with ``x`` `(n, 6)`: both orientations of every block, one scatter."""
         tr = jnp.trace(self.mr, axis1=-2, axis2=-1)[:, None]
         v, w = x[self.b, :3], x[self.b, 3:]
         out_v = self.w[:, None] * v + jnp.cross(w, self.rb)
         out_w = jnp.cross(self.ra, v) + tr * w - jnp.einsum("qji,qj->qi", self.mr, w)
-        out, rows = jnp.concatenate([out_v, out_w], -1), self.a
-        if symmetric:
-            v, w = x[self.a, :3], x[self.a, 3:]
-            back_v = self.w[:, None] * v + jnp.cross(w, self.ra)
-            back_w = jnp.cross(self.rb, v) + tr * w - jnp.einsum("qij,qj->qi", self.mr, w)
-            out = jnp.concatenate([out, jnp.concatenate([back_v, back_w], -1)])
-            rows = jnp.concatenate([self.a, self.b])
-        return _seg(out, rows, num_nodes)
+        v, w = x[self.a, :3], x[self.a, 3:]
+        back_v = self.w[:, None] * v + jnp.cross(w, self.ra)
+        back_w = jnp.cross(self.rb, v) + tr * w - jnp.einsum("qij,qj->qi", self.mr, w)
+        out = jnp.concatenate([jnp.concatenate([out_v, out_w], -1),
+                               jnp.concatenate([back_v, back_w], -1)])  # fmt: skip
+        return _seg(out, jnp.concatenate([self.a, self.b]), num_nodes)
 
     def blocks(self) -> Float[Array, "Q 6 6"]:
-        """The 6x6 block of ``J^T J`` coupling node ``a`` (rows) and ``b`` (columns)."""
+        """The blocks ``C_q`` `(Q, 6, 6)`, node ``a`` (rows) by node ``b`` (columns)."""
         eye = jnp.eye(3, dtype=self.w.dtype)
         tr = jnp.trace(self.mr, axis1=-2, axis2=-1)[:, None, None]
         top = jnp.concatenate([self.w[:, None, None] * eye, -skew(self.rb)], -1)
         bottom = jnp.concatenate([skew(self.ra), tr * eye - jnp.swapaxes(self.mr, -1, -2)], -1)
         return jnp.concatenate([top, bottom], -2)
 
+    def entries(self):
+        """``(rows, cols, blocks)`` of both orientations, `(2Q,)`, `(2Q,)`, `(2Q, 6, 6)`,
+        to be scattered (added) into a dense matrix."""
+        c = self.blocks()
+        rows, cols = jnp.concatenate([self.a, self.b]), jnp.concatenate([self.b, self.a])
+        return rows, cols, jnp.concatenate([c, jnp.swapaxes(c, -1, -2)])
+
     def block_diagonal(self, num_nodes: int):
-        blocks = self.blocks() * (self.a == self.b)[:, None, None]
+        c = self.blocks()
+        blocks = (c + jnp.swapaxes(c, -1, -2)) * (self.a == self.b)[:, None, None]
         return _seg(blocks, self.a, num_nodes)
 
 
@@ -269,12 +279,10 @@ class BlockJacobian(eqx.Module):
             same = jnp.where(group[a] == group[b], group[a], num)
             return block.at[same, slot[a], slot[b]].add(blocks)
 
-        j, k, g, nodes = self.pair_j, self.pair_k, self.gram, jnp.arange(n)
+        g, nodes = self.gram, jnp.arange(n)
         block = add(block, nodes, nodes, normal.diagonal)
-        coupling = normal.coupling.blocks()
-        block = add(block, j, k, coupling)
-        block = add(block, k, j, jnp.swapaxes(coupling, -1, -2))
-        block = add(block, g.a, g.b, g.blocks())[:num, :m, :m]
+        block = add(block, *normal.coupling.entries())
+        block = add(block, *g.entries())[:num, :m, :m]
         mat = jnp.transpose(block, (0, 1, 3, 2, 4)).reshape(num, 6 * m, 6 * m)
         scale = jnp.trace(mat, axis1=-2, axis2=-1)[:, None, None] / (6 * m)
         eye = jnp.eye(6 * m, dtype=mat.dtype)
@@ -287,11 +295,11 @@ class BlockJacobian(eqx.Module):
         normal = self.assembled()
         nodes = jnp.arange(n)
         h = jnp.zeros((n, n, 6, 6), normal.diagonal.dtype).at[nodes, nodes].add(normal.diagonal)
-        coupling = normal.coupling.blocks()
-        h = h.at[self.pair_j, self.pair_k].add(coupling)
-        h = h.at[self.pair_k, self.pair_j].add(jnp.swapaxes(coupling, -1, -2))
+        rows, cols, blocks = normal.coupling.entries()
+        h = h.at[rows, cols].add(blocks)
         if self.gram is not None:  # one block per distinct node pair
-            h = h.at[self.gram.a, self.gram.b].add(self.gram.blocks())
+            rows, cols, blocks = self.gram.entries()
+            h = h.at[rows, cols].add(blocks)
         else:
             hn, hb = self.handle_nodes, point_block(self.handle_scale, self.handle_arm)
             blocks = jnp.einsum("lpab,lqac->lpqbc", hb, hb)
@@ -318,7 +326,7 @@ class NormalBlocks(eqx.Module):
 
     def mv(self, x: Float[Array, "n 6"]) -> Float[Array, "n 6"]:
         out = jnp.einsum("nab,nb->na", self.diagonal, x)
-        out = out + self.coupling.mv(x, self.jac.num_nodes, symmetric=True)
+        out = out + self.coupling.mv(x, self.jac.num_nodes)
         return out + self.jac._handles_normal_mv(x)
 
 
