@@ -39,25 +39,19 @@ from ._spd import spd_solver
 _seg = jax.ops.segment_sum
 
 
-def _point_gram(c2, a, b=None):
-    """``c^2 [I, -[b]x; [a]x, (a . b) I - b a^T]``: the Gram block ``B_a^T B_b`` of
-    ``B = c [I | -[.]x]`` (``b = a`` by default), from ``[a]x [b]x = b a^T - (a . b) I``.
-    Built from the arms, not as products of the Jacobian's blocks: XLA's CPU backend runs
-    batches of small matrix products as loops (the pair terms' ``(12, 6)`` blocks: 14 ms
-    at 44k pairs that way, 3 ms this way)."""
-    b = a if b is None else b
+def _point_gram(c2, a):
+    """``c^2 [I, -[a]x; [a]x, |a|^2 I - a a^T]``: the Gram block of ``c [I | -[a]x]``."""
     eye = jnp.eye(3, dtype=a.dtype)
-    rr = jnp.sum(a * b, -1)[..., None, None] * eye - b[..., :, None] * a[..., None, :]
-    top = jnp.concatenate([jnp.broadcast_to(eye, rr.shape), -skew(b)], -1)
-    return c2[..., None, None] * jnp.concatenate([top, jnp.concatenate([skew(a), rr], -1)], -2)
+    k = skew(a)
+    rr = jnp.sum(a * a, -1)[..., None, None] * eye - a[..., :, None] * a[..., None, :]
+    top = jnp.concatenate([jnp.broadcast_to(eye, k.shape), -k], -1)
+    return c2[..., None, None] * jnp.concatenate([top, jnp.concatenate([k, rr], -1)], -2)
 
 
-def _direction_gram(c2, f, g=None):
-    """Gram block of ``c [0 | -[f_c]x]`` against ``c [0 | -[g_c]x]``, summed over the
-    columns ``f[..., :, c]`` (``g = f`` by default)."""
-    g = f if g is None else g
-    fg = jnp.sum(f * g, axis=(-2, -1))[..., None, None] * jnp.eye(3, dtype=f.dtype)
-    rr = fg - jnp.einsum("...ac,...bc->...ab", g, f)
+def _direction_gram(c2, f):
+    """Gram block of ``c [0 | -[f_c]x]`` summed over the columns ``f[..., :, c]``."""
+    ff = jnp.sum(f * f, axis=(-2, -1))[..., None, None] * jnp.eye(3, dtype=f.dtype)
+    rr = ff - jnp.einsum("...ac,...bc->...ab", f, f)
     out = jnp.zeros(f.shape[:-2] + (6, 6), f.dtype)
     return out.at[..., 3:, 3:].set(c2[..., None, None] * rr)
 
@@ -186,8 +180,10 @@ class BlockJacobian(eqx.Module):
     def assembled(self) -> NormalBlocks:
         """``J^T J`` with its energy part assembled into 6x6 blocks (`NormalBlocks`), for
         products repeated many times at one pose (CG)."""
-        # The block coupling j to k is -(_point_gram(s^2, a_j, a_k) + _direction_gram(s^2,
-        # f_j, f_k)), which has `RotatedGram`'s form.
+        # With ``B_i = s [I, -[a_i]x; 0, -[f_ic]x (c = 0, 1, 2)]`` the block coupling j to k
+        # is ``-B_j^T B_k``, and ``[a]x [b]x = b a^T - (a . b) I`` gives it `RotatedGram`'s
+        # form. Built from the arms so, not as products of the (12, 6) blocks, which XLA's
+        # CPU backend runs as loops (44k pairs: 3 ms against 14 ms).
         s2 = self.pair_scale**2
         m = self.arm_j[:, :, None] * self.arm_k[:, None, :]
         m = m + jnp.einsum("tac,tbc->tab", self.dir_j, self.dir_k)

@@ -28,7 +28,8 @@ from .._problem import Problem, chart, sum_squares, tangent_to_chart
 from .._rigid import RigidTransforms
 from ._common import RawResult, SolverOptions, report_progress
 
-REBUILD_ANGLE = 0.6  # radians, between coupled nodes
+# Radians between coupled nodes (1k nodes: 0.3 rebuilt three times for no fewer CG steps).
+REBUILD_ANGLE = 0.6
 
 
 class _State(eqx.Module):
