@@ -234,3 +234,27 @@ def test_grouped_handle_blocks(setup, monkeypatch):
     exact = np.linalg.solve(np.asarray(jac.dense_normal()), np.asarray(b).reshape(-1))
     assert bool(out.converged)
     np.testing.assert_allclose(np.asarray(out.value).reshape(-1), exact, rtol=1e-6, atol=1e-8)
+
+
+def test_the_rest_preconditioner_changes_no_answer():
+    """`prepare` gives gauss_newton the preconditioner of the rest pose, rotated along
+    as the nodes turn; without it the first query builds one at the start (the descent's
+    placeholder is "built at" no pose at all). Both reach the same minimiser."""
+    import equinox as eqx
+
+    import reddeform_jax._solvers.optimistix_gn as gn
+    from reddeform_jax._demo import bar_scene
+
+    scene = bar_scene(num_nodes=80, edge=0.25)
+    sources = jnp.asarray(scene.mesh.vertices[scene.handle_indices])
+    prepared = rd.prepare(scene.model, sources, linear_solver="cg")
+    problem = prepared.problem.with_targets(jnp.asarray(scene.targets))
+    assert problem.rest_preconditioner is not None
+    bare = eqx.tree_at(lambda p: p.rest_preconditioner, problem, None)
+    init = rd.RigidTransforms.identity(scene.model.num_nodes)
+    options = prepared.spec.options
+    with_rest, without = (gn.gauss_newton(p, init, options) for p in (problem, bare))
+    assert bool(with_rest.converged) and bool(without.converged)
+    for a, b in zip(jax.tree_util.tree_leaves(with_rest.transforms),
+                    jax.tree_util.tree_leaves(without.transforms)):  # fmt: skip
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-8)

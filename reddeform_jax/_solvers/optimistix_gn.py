@@ -66,9 +66,11 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         return jac, jac.rmv(residual), t.rotation_matrix
 
     def init(self, y, f_info_struct):
-        del f_info_struct
+        # optimistix queries the start before any step, so nothing is linearised here:
+        # zeros of the right shapes hold the places (`_cg_rtol` ignores them at step 0).
         zero = jnp.zeros_like(y)
-        jac, grad, rotation = self._linearise(y, self.problem.residuals(chart(self.base, y)))
+        shapes = eqx.filter_eval_shape(self._linearise, y, f_info_struct.residual)
+        jac, grad, rotation = _zeros(shapes)
         # The first step's forcing term: from rest (the identity) the first steps are far
         # from Newton's local convergence and a loose solve serves; a warm start is
         # presumably near a minimiser, where a loose first step costs extra steps
@@ -88,13 +90,14 @@ class StructuredNewtonDescent(optx.AbstractDescent):
 
     def _preconditioner(self, jac, rotation):
         """The undamped PCG preconditioner to start from and the node rotations it was
-        built at: the problem's own, built at rest, when it has one."""
+        built at: the problem's own, built at rest, when it has one; else a placeholder
+        "built at" zero matrices, which no pose is near, so the first query builds one."""
         if self.damped or self.options.linear.use_dense(jac.num_nodes):
             return None, rotation
         if self.problem.rest_preconditioner is not None:
             eye = jnp.broadcast_to(jnp.eye(3, dtype=rotation.dtype), rotation.shape)
             return self.problem.rest_preconditioner, eye
-        return normal_preconditioner(jac), rotation
+        return _zeros(eqx.filter_eval_shape(normal_preconditioner, jac)), rotation
 
     def _refresh(self, jac, rotation, state):
         """The preconditioner at node rotations `rotation`: the last one built, turned
@@ -217,6 +220,10 @@ class StructuredNewtonDescent(optx.AbstractDescent):
             increment = step_size * state.newton
         increment = jnp.where(state.stationary, 0.0, increment)
         return tangent_to_chart(state.y, increment), state.result
+
+
+def _zeros(shapes):
+    return jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
 
 def _run(problem: Problem, init: RigidTransforms, options: SolverOptions, damped: bool):
