@@ -253,9 +253,10 @@ def solve(
 class PreparedSolve(eqx.Module):
     """`solve` for one model and one set of handle points, with everything that does not
     depend on the targets done once (`prepare`): the neighbour search and energy moments,
-    the handles' Gram blocks and the preconditioner's coarse clusters — what libigl's
-    `arap_precomputation` is to `arap_solve`. A pytree: pass it through `jax.jit` and
-    `jax.vmap` like any other argument.
+    the handles' Gram blocks, the preconditioner's coarse clusters and, for
+    `"gauss_newton"` with PCG, the preconditioner itself, built at rest and turned with the
+    nodes by every solve — what libigl's `arap_precomputation` is to `arap_solve`. A
+    pytree: pass it through `jax.jit` and `jax.vmap` like any other argument.
 
     `solve(targets, init=None, progress=None)` is `reddeform_jax.solve` with this model,
     these sources and these settings. Gradients w.r.t. the targets are exact; w.r.t. the
