@@ -71,15 +71,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         zero = jnp.zeros_like(y)
         shapes = eqx.filter_eval_shape(self._linearise, y, f_info_struct.residual)
         jac, grad, rotation = _zeros(shapes)
-        # The first step's forcing term: from rest (the identity) the first steps are far
-        # from Newton's local convergence and a loose solve serves; a warm start is
-        # presumably near a minimiser, where a loose first step costs extra steps
-        # (armadillo, 300 nodes, re-solve after a nudge: 8 steps with 1e-3, 6 with 1e-5).
-        base = self.base
-        rest = jnp.all(base.translation == 0) & jnp.all(jnp.abs(base.quat_wxyz[:, 0]) == 1)
-        warm = self.options.rtol**0.5
-        eta = jnp.where(rest, self.options.linear.cg_rtol, min(warm, self.options.linear.cg_rtol))
-        eta = eta.astype(y.dtype)
+        eta = jnp.asarray(self.options.linear.cg_rtol, y.dtype)
         inf = jnp.asarray(jnp.inf, y.dtype)
         false = jnp.array(False)
         precondition, built_at = self._preconditioner(jac, rotation)
@@ -121,7 +113,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         turn = jnp.where(stale, jnp.eye(3, dtype=turn.dtype), turn)
         return precondition, built_at, rotated_preconditioner(precondition, turn)
 
-    def _cg_rtol(self, state, grad):
+    def _cg_rtol(self, state, grad, residual):
         # Inexact Newton with Eisenstat and Walker's forcing term (their choice 2): solve
         # as accurately as the last step's gradient reduction says Newton's local
         # convergence can use, and no more.
@@ -134,14 +126,31 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         # the termination test cannot see more. (After the first step of a warm start the
         # stiff handles make the gradient ratio tiny and the unfloored term over-solved.)
         eta = jnp.clip(eta, 0.1 * self.options.rtol**0.5, self.options.linear.cg_rtol)
-        return jnp.where(state.step == 0, state.eta, eta)  # the first one is set in `init`
+        return jnp.where(state.step == 0, self._first_cg_rtol(residual), eta)
+
+    def _first_cg_rtol(self, residual):
+        """The first step's forcing term. From rest (the identity) the first steps are far
+        from Newton's local convergence and a loose solve (`cg_rtol`) serves. A warm start
+        is presumably near a minimiser, and its first right-hand side is mostly the
+        handles' jump to new targets: in the energy norm the energy's own modes are about
+        ``sqrt(E_energy / E)`` of it, so they are solved to `cg_rtol` only if the whole is
+        solved that much tighter (armadillo re-solve after a nudge: the share is 7e-3; at
+        ``rtol = 1e-6`` the update took 7 steps with 1e-3 there, 3 with this)."""
+        base, cg_rtol = self.base, self.options.linear.cg_rtol
+        rest = jnp.all(base.translation == 0) & jnp.all(jnp.abs(base.quat_wxyz[:, 0]) == 1)
+        pairs, handles = residual
+        energy = jnp.sum(pairs**2)
+        total = energy + jnp.sum(handles**2)
+        share = jnp.sqrt(energy / jnp.maximum(total, jnp.finfo(total.dtype).tiny))
+        warm = jnp.clip(cg_rtol * share, 1e-3 * cg_rtol, cg_rtol)
+        return jnp.where(rest, cg_rtol, warm).astype(total.dtype)
 
     def query(self, y, f_info, state):
         jac, grad, rotation = self._linearise(y, f_info.residual)
         objective = sum_squares(f_info.residual)
         report_progress(self.options, self.problem, state.step, objective, f_info.residual)
         # An inexact Newton step is still a descent step, so CG running out is no failure.
-        rtol = self._cg_rtol(state, grad)
+        rtol = self._cg_rtol(state, grad, f_info.residual)
         precondition, built_at, turned = self._refresh(jac, rotation, state)
         # The last step, a converging Newton step, was taken in full and left less than
         # `xtol` to go: this point is the answer.
