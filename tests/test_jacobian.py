@@ -232,10 +232,10 @@ def test_rotated_preconditioner_follows_a_global_rigid_motion(setup):
     rotated = rotated_preconditioner(normal_preconditioner(jac_at(rest)), turn)
 
     b = jnp.asarray(np.random.default_rng(5).normal(size=(model.num_nodes, 6)))
+    built = np.asarray(normal_preconditioner(jac_at(moved))(b))
     np.testing.assert_allclose(
-        np.asarray(rotated(b)), np.asarray(normal_preconditioner(jac_at(moved))(b)),
-        rtol=1e-9, atol=1e-9 * float(jnp.max(jnp.abs(normal_preconditioner(jac_at(moved))(b)))),
-    )  # fmt: skip
+        np.asarray(rotated(b)), built, rtol=1e-9, atol=1e-9 * np.max(np.abs(built))
+    )
 
     turn = pose.rotation_matrix  # every node turned its own way: an approximation only
     jac = jac_at(pose)

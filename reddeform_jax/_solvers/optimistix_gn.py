@@ -156,8 +156,6 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         # `xtol` to go: this point is the answer.
         taken = jnp.max(jnp.abs(y - state.y - tangent_to_chart(state.y, state.newton)))
         done = state.final & (taken <= 1e-3 * state.newton_size)
-        # After a step declared stationary (a zero step) optimistix queries once more
-        # before its termination test sees the zero change: that query needs no solve.
         # The first step's Hessian takes the curvature of the energy's residuals only. The
         # handles' residuals there are mostly the jump of their targets, which this step
         # removes: their curvature describes the start, not the minimiser the step aims
@@ -167,14 +165,14 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         pairs, handles = f_info.residual
         curved = (pairs, jnp.where(first, 0.0, handles))
         newton, exact = jax.lax.cond(
-            state.stationary | done,
+            done,
             lambda: (jnp.zeros_like(grad), jnp.array(False)),
             lambda: self._direction(jac, grad, curved, rtol, turned),
         )
         exact = exact & ~first
         size = jnp.max(jnp.abs(newton))
-        # A Newton step below `xtol` is the answer: stop there (a zero step is accepted
-        # and meets optimistix's Cauchy termination), rather than let a search shrink it.
+        # A Newton step below `xtol` is the answer: stop there
+        # (`_StructuredGaussNewton.terminate`), rather than let a search shrink it.
         # So is an objective that several accepted steps in a row changed by less than
         # `rtol`: where the residual's curvature dominates, Gauss-Newton hovers at the
         # minimiser with steps that never shrink (its local convergence needs small
@@ -227,7 +225,6 @@ class StructuredNewtonDescent(optx.AbstractDescent):
             ).value
         else:
             increment = step_size * state.newton
-        increment = jnp.where(state.stationary, 0.0, increment)
         return tangent_to_chart(state.y, increment), state.result
 
 
@@ -303,8 +300,8 @@ class _StructuredGaussNewton(optx.AbstractGaussNewton):
 
     def terminate(self, fn, y, args, options, state, tags):
         # A point the descent found stationary (its Newton step below `xtol`, the
-        # predicted last step taken in full, a stalled objective) is the answer: its zero
-        # step would only make Cauchy's test pass one linearisation later.
+        # predicted last step taken in full, a stalled objective) is the answer: the loop
+        # stops there, and the step computed after it is never evaluated.
         done, result = super().terminate(fn, y, args, options, state, tags)
         return done | state.descent_state.stationary, result
 
