@@ -15,11 +15,16 @@ from ._weights import Binding
 def blend(nodes, transforms: RigidTransforms, points, binding: Binding):
     """``D(x)`` for ``points`` `(N, 3)` already bound to the ``nodes`` `(n, 3)`: O(N K)."""
     m, b = transforms.affine(nodes)
+    table = jnp.concatenate([m.reshape(m.shape[0], 9), b], axis=-1)  # (n, 12): M_j, b_j
     idx, phi = binding.indices, binding.weights
-    # sum_k phi_k (M_k x + b_k) = (sum_k phi_k M_k) x + sum_k phi_k b_k
-    m_blend = jnp.einsum("nk,nkij->nij", phi, m[idx])
-    b_blend = jnp.einsum("nk,nki->ni", phi, b[idx])
-    return jnp.einsum("nij,nj->ni", m_blend, points) + b_blend
+    # sum_k phi_k (M_k x + b_k) = (sum_k phi_k M_k) x + sum_k phi_k b_k, with one gathered
+    # row per support slot and the sums (over K, and M x's over 3) written out: XLA's CPU
+    # backend fuses that into one pass, where an einsum over the gathered `(N, K, 3, 3)`
+    # materialises it first and small reductions run slowly (43k points, K = 8: 4.9 ->
+    # 0.9 ms).
+    blended = sum(phi[:, k, None] * table[idx[:, k]] for k in range(idx.shape[1]))
+    x, y, z = points[:, 0:1], points[:, 1:2], points[:, 2:3]
+    return blended[:, 0:9:3] * x + blended[:, 1:9:3] * y + blended[:, 2:9:3] * z + blended[:, 9:]
 
 
 def deform(
