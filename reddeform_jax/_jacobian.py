@@ -31,6 +31,7 @@ import jax.numpy as jnp
 from jax.tree_util import Partial
 from jaxtyping import Array, Float, Int
 
+from ._batched import matvec, rmatvec
 from ._constraints import HandleGram, Handles, point_block
 from ._moments import PairMoments
 from ._rigid import RigidTransforms, skew
@@ -86,10 +87,10 @@ class RotatedGram(eqx.Module):
         tr = jnp.trace(self.mr, axis1=-2, axis2=-1)[:, None]
         v, w = x[self.b, :3], x[self.b, 3:]
         out_v = self.w[:, None] * v + jnp.cross(w, self.rb)
-        out_w = jnp.cross(self.ra, v) + tr * w - jnp.einsum("qji,qj->qi", self.mr, w)
+        out_w = jnp.cross(self.ra, v) + tr * w - rmatvec(self.mr, w)
         v, w = x[self.a, :3], x[self.a, 3:]
         back_v = self.w[:, None] * v + jnp.cross(w, self.ra)
-        back_w = jnp.cross(self.rb, v) + tr * w - jnp.einsum("qij,qj->qi", self.mr, w)
+        back_w = jnp.cross(self.rb, v) + tr * w - matvec(self.mr, w)
         out = jnp.concatenate([jnp.concatenate([out_v, out_w], -1),
                                jnp.concatenate([back_v, back_w], -1)])  # fmt: skip
         return _seg(out, jnp.concatenate([self.a, self.b]), num_nodes)
@@ -146,7 +147,7 @@ class BlockJacobian(eqx.Module):
         r = transforms.rotation_matrix
         idx = handles.indices
         rel = handles.sources[:, None, :] - nodes[idx]
-        handle_arm = jnp.einsum("lkab,lkb->lka", r[idx], rel)
+        handle_arm = matvec(r[idx], rel)
         handle_scale = jnp.sqrt(handles.weight) * handles.binding.weights
         rotated = None if gram is None else RotatedGram.build(gram, r)
         centres = nodes + transforms.translation
@@ -321,7 +322,7 @@ class NormalBlocks(eqx.Module):
     coupling: RotatedGram  # one block per pair term, node j (a) to node k (b)
 
     def mv(self, x: Float[Array, "n 6"]) -> Float[Array, "n 6"]:
-        out = jnp.einsum("nab,nb->na", self.diagonal, x)
+        out = matvec(self.diagonal, x)
         out = out + self.coupling.mv(x, self.jac.num_nodes)
         return out + self.jac._handles_normal_mv(x)
 

@@ -20,6 +20,7 @@ import lineax as lx
 from jax.tree_util import Partial
 from jaxtyping import Array, Bool, Float, Int
 
+from ._batched import matvec, rmatvec
 from ._coarse import Clusters
 from ._spd import spd_solver
 
@@ -188,7 +189,7 @@ def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=No
 
 def rotation_mv(curvature, x):
     """``blockdiag(0, S) x`` for per-node 3x3 blocks ``S`` acting on the rotations."""
-    turn = jnp.einsum("nab,nb->na", curvature, x[:, 3:])
+    turn = matvec(curvature, x[:, 3:])
     return jnp.concatenate([jnp.zeros_like(turn), turn], axis=-1)
 
 
@@ -224,8 +225,8 @@ def rotated_preconditioner(precondition: Partial, turn: Float[Array, "n 3 3"]) -
 
 
 def _rotated(precondition, turn, r):
-    back = lambda x: jnp.einsum("nba,nb->na", turn, x)
-    forth = lambda x: jnp.einsum("nab,nb->na", turn, x)
+    back = lambda x: rmatvec(turn, x)
+    forth = lambda x: matvec(turn, x)
     z = precondition(jnp.concatenate([back(r[:, :3]), back(r[:, 3:])], -1))
     return jnp.concatenate([forth(z[:, :3]), forth(z[:, 3:])], -1)
 

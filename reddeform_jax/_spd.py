@@ -17,7 +17,10 @@ import jax.numpy as jnp
 from jax.tree_util import Partial
 from jaxtyping import Array, Float
 
+from ._batched import matvec
+
 _BATCHED_MAX = 32  # larger matrices are inverted one at a time (see `spd_solver`)
+_WRITTEN_MAX = 12
 
 
 def spd_solver(mats: Float[Array, "G d d"]) -> Partial:
@@ -37,4 +40,7 @@ def spd_solver(mats: Float[Array, "G d d"]) -> Partial:
 
 
 def _apply(inverse, r):
+    # Blocks of a node or two are applied written out (`reddeform_jax._batched`).
+    if inverse.shape[-1] <= _WRITTEN_MAX:
+        return matvec(inverse, r)
     return jnp.einsum("gij,gj->gi", inverse, r)

@@ -146,16 +146,25 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         return jnp.where(rest, cg_rtol, warm).astype(total.dtype)
 
     def query(self, y, f_info, state):
-        jac, grad, rotation = self._linearise(y, f_info.residual)
         objective = sum_squares(f_info.residual)
         report_progress(self.options, self.problem, state.step, objective, f_info.residual)
+        # The last step, a converging Newton step, was taken in full and left less than
+        # `xtol` to go: this point is the answer, and nothing is linearised at it.
+        taken = jnp.max(jnp.abs(y - state.y - tangent_to_chart(state.y, state.newton)))
+        done = state.final & (taken <= 1e-3 * state.newton_size)
+        answer = lambda: eqx.tree_at(
+            lambda s: (s.y, s.newton, s.newton_size, s.stationary, s.step, s.objective),
+            state,
+            (y, jnp.zeros_like(y), jnp.zeros_like(objective), jnp.array(True), state.step + 1,
+             objective),
+        )  # fmt: skip
+        return jax.lax.cond(done, answer, lambda: self._newton(y, f_info, state, objective))
+
+    def _newton(self, y, f_info, state, objective):
+        jac, grad, rotation = self._linearise(y, f_info.residual)
         # An inexact Newton step is still a descent step, so CG running out is no failure.
         rtol = self._cg_rtol(state, grad, f_info.residual)
         precondition, built_at, turned = self._refresh(jac, rotation, state)
-        # The last step, a converging Newton step, was taken in full and left less than
-        # `xtol` to go: this point is the answer.
-        taken = jnp.max(jnp.abs(y - state.y - tangent_to_chart(state.y, state.newton)))
-        done = state.final & (taken <= 1e-3 * state.newton_size)
         # The first step's Hessian takes the curvature of the energy's residuals only. The
         # handles' residuals there are mostly the jump of their targets, which this step
         # removes: their curvature describes the start, not the minimiser the step aims
@@ -164,11 +173,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         first = state.step == 0
         pairs, handles = f_info.residual
         curved = (pairs, jnp.where(first, 0.0, handles))
-        newton, exact = jax.lax.cond(
-            done,
-            lambda: (jnp.zeros_like(grad), jnp.array(False)),
-            lambda: self._direction(jac, grad, curved, rtol, turned),
-        )
+        newton, exact = self._direction(jac, grad, curved, rtol, turned)
         exact = exact & ~first
         size = jnp.max(jnp.abs(newton))
         # A Newton step below `xtol` is the answer: stop there
@@ -179,7 +184,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         # residuals).
         flat = jnp.abs(objective - state.objective) <= self.options.rtol * objective
         stalled = jnp.where(flat, state.stalled + 1, 0)
-        stationary = done | (size <= self.options.xtol) | (stalled >= 3)
+        stationary = (size <= self.options.xtol) | (stalled >= 3)
         # In inexact Newton's quadratic regime the step after this one is about
         # ``((size / last)^2 + rtol) size`` (the second term: CG's tolerance): once ten
         # times that is below `xtol`, this step is the last.
