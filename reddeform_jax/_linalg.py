@@ -56,6 +56,7 @@ def pcg(
     rtol: float | Array = 1e-6,
     max_steps: int = 500,
     energy_norm: bool = False,
+    atol: float = 0.0,
 ) -> CGResult:
     """Preconditioned conjugate gradients for ``A x = b``, stopping at
     ``|b - A x| <= rtol |b|``, after ``max_steps``, or at a direction of non-positive
@@ -67,6 +68,13 @@ def pcg(
     contributes to the quadratic model. The Euclidean norm is dominated by the stiffest
     rows (here the handles'), so a step that meets a loose Euclidean tolerance can leave
     the soft modes (the energy's) barely solved.
+
+    A positive `atol` also stops it once ``(|r| / |b|) max|x| <= atol`` (after one step):
+    the relative residual times the iterate's size estimates the iterate's error in the
+    max norm, and a caller whose answer is judged at `atol` has no use for further digits
+    (Newton's last steps are tiny, and a relative tolerance would solve them to ten
+    digits nobody reads). An estimate, not a bound: early on the iterate is short of its
+    length and the estimate low, so callers leave a margin.
 
     A `lax.while_loop`: jit-, vmap- and GPU-friendly; reverse-mode differentiation through
     it is not intended (the implicit gradient solves its own system). Running out of steps
@@ -83,9 +91,16 @@ def pcg(
         size2 = lambda r, z: jnp.sum(r * r)
     tol2 = (rtol**2) * bnorm2
 
+    def met(x, r, z, step):
+        rel2 = size2(r, z)
+        if atol <= 0:  # static: no extra reduction per step
+            return rel2 <= tol2
+        near = rel2 * jnp.max(jnp.abs(x)) ** 2 <= atol**2 * bnorm2
+        return (rel2 <= tol2) | (near & (step > 0))
+
     def cond(state):
-        _, r, z, _, _, step, indefinite = state
-        return (size2(r, z) > tol2) & (step < max_steps) & ~indefinite
+        x, r, z, _, _, step, indefinite = state
+        return ~met(x, r, z, step) & (step < max_steps) & ~indefinite
 
     def body(state):
         x, r, z, p, rz, step, _ = state
@@ -103,7 +118,7 @@ def pcg(
     rz = jnp.sum(r * z)
     init = (x, r, z, z, rz, jnp.array(0), jnp.array(False))
     x, r, z, _, _, steps, indefinite = jax.lax.while_loop(cond, body, init)
-    return CGResult(x, steps, (size2(r, z) <= tol2) & ~indefinite, indefinite)
+    return CGResult(x, steps, met(x, r, z, steps) & ~indefinite, indefinite)
 
 
 def cholesky_solve(matrix: Float[Array, "m m"], b: Float[Array, "n 6"]) -> CGResult:
@@ -147,7 +162,7 @@ class LinearSolverConfig(eqx.Module):
 
 
 def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=None,
-                 curvature=None, precondition=None, normal=None):  # fmt: skip
+                 curvature=None, precondition=None, normal=None, atol=0.0):  # fmt: skip
     """Solve ``(J^T J + damping I) x = rhs`` for the block Jacobian ``jac``: `(n, 6)`; with
     `curvature` `(n, 3, 3)` (`reddeform_jax._jacobian.curvature`), the Newton system
     ``(J^T J + blockdiag(0, S) + damping I) x = rhs`` instead, which need not be positive
@@ -159,7 +174,7 @@ def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=No
     from ``J^T J`` alone, so it stays positive definite whatever ``S``. A `precondition`
     built earlier (`normal_preconditioner`, at a nearby pose) may be passed instead, and
     so may ``normal = jac.assembled()``. PCG stops on `rtol` in the preconditioner's
-    energy norm."""
+    energy norm, or on `atol` (`pcg`)."""
     n = jac.num_nodes
     if config.use_dense(n):
         h = jac.dense_normal()
@@ -184,6 +199,7 @@ def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=No
         rtol=config.cg_rtol if rtol is None else rtol,
         max_steps=config.cg_max_steps,
         energy_norm=True,
+        atol=atol,
     )
 
 

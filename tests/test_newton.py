@@ -100,6 +100,32 @@ def test_pcg_energy_norm_stopping_rule():
     np.testing.assert_allclose(np.asarray(out.value).reshape(-1), exact, rtol=1e-6, atol=1e-9)
 
 
+def test_pcg_absolute_stopping_rule():
+    """With `atol`, PCG also stops once its relative residual times ``max|x|`` is below
+    `atol` (checked from the returned iterate): sooner than the tight relative tolerance,
+    and then near the exact solution in the max norm; without it, nothing changes."""
+    rng = np.random.default_rng(4)
+    n = 40
+    q, _ = np.linalg.qr(rng.normal(size=(6 * n, 6 * n)))
+    a = (q * rng.uniform(1.0, 1e3, 6 * n)) @ q.T
+    blocks = np.stack([a[6 * i : 6 * i + 6, 6 * i : 6 * i + 6] for i in range(n)])
+    precondition = block_jacobi(jnp.asarray(blocks))
+    matvec = lambda x: (jnp.asarray(a) @ x.reshape(-1)).reshape(n, 6)
+    b = jnp.asarray(rng.normal(size=(n, 6)))
+    exact = np.linalg.solve(a, np.asarray(b).reshape(-1)).reshape(n, 6)
+    size = lambda r: float(jnp.sqrt(jnp.sum(r * precondition(r))))
+    run = lambda **kw: pcg(matvec, b, precondition, rtol=1e-14, max_steps=2000,
+                           energy_norm=True, **kw)  # fmt: skip
+    tight, plain = run(), run(atol=0.0)
+    np.testing.assert_array_equal(np.asarray(tight.value), np.asarray(plain.value))
+    atol = 1e-6 * np.max(np.abs(exact))
+    out = run(atol=atol)
+    assert bool(out.converged) and 0 < int(out.num_steps) < int(tight.num_steps)
+    rel = size(b - matvec(out.value)) / size(b)
+    assert rel * float(jnp.max(jnp.abs(out.value))) <= atol * (1 + 1e-8)
+    assert np.max(np.abs(np.asarray(out.value) - exact)) <= 10 * atol
+
+
 def test_farthest_point_clusters(setup):
     model = setup[0]
     clusters = jax.jit(Clusters.farthest_point, static_argnums=1)(model.nodes, 4)

@@ -10,6 +10,12 @@ from jaxtyping import Array, Bool, Int
 from .._linalg import LinearSolverConfig
 from .._rigid import RigidTransforms
 
+# The solvers' CG solves a step no further than to about this fraction of `xtol` in the
+# max norm (`reddeform_jax._linalg.pcg`'s `atol`), whatever its relative tolerance: the
+# 10k-node scaling solve's last step took 206 CG iterations to meet its relative
+# tolerance, 57 so, for the same answer (the whole solve: 6.5 s -> 5.5 s).
+STEP_ATOL = 0.01
+
 
 class SolverOptions(eqx.Module):
     """Static options shared by the solvers (see `reddeform_jax.solve`)."""
