@@ -186,8 +186,8 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         stalled = jnp.where(flat, state.stalled + 1, 0)
         stationary = (size <= self.options.xtol) | (stalled >= 3)
         # In inexact Newton's quadratic regime the step after this one is about
-        # ``((size / last)^2 + rtol) size`` plus what CG's `STEP_ATOL` leaves (the other
-        # terms: CG's tolerances): once ten times that is below `xtol`, this step is the
+        # ``((size / last)^2 + rtol) size + STEP_ATOL xtol`` (the last two terms: what
+        # CG's tolerances leave): once ten times that is below `xtol`, this step is the
         # last.
         last = state.newton_size
         quadratic = exact & (size <= 0.1 * last)
