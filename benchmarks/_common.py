@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import functools
 import json
 import os
 import platform
@@ -322,8 +323,10 @@ class Scene:
     def sources(self) -> np.ndarray:
         return self.vertices[self.handle_indices]
 
-    @property
+    @functools.cached_property
     def extent(self) -> float:
+        # Cached: `nudged` runs inside both sides' timed interactive loops, and this
+        # reduction over the armadillo's vertices took 1.7 ms of each call.
         return float(np.linalg.norm(self.vertices.max(0) - self.vertices.min(0)))
 
     def nudged(self, step: int, amount: float = 0.01) -> np.ndarray:
