@@ -28,6 +28,11 @@ class SolverOptions(eqx.Module):
     progress: bool = eqx.field(static=True, default=False)
     exact_hessian: bool = eqx.field(static=True, default=True)  # gauss_newton's steps
 
+    @property
+    def step_atol(self) -> float:
+        """`pcg`'s `atol` for every step: `STEP_ATOL` of `xtol`."""
+        return STEP_ATOL * self.xtol
+
 
 class RawResult(eqx.Module):
     transforms: RigidTransforms  # normalised coordinates

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 from .._linalg import solve_normal
 from .._problem import Problem, sum_squares
 from .._rigid import RigidTransforms
-from ._common import STEP_ATOL, RawResult, SolverOptions, report_progress
+from ._common import RawResult, SolverOptions, report_progress
 
 
 def linearize_project(problem: Problem, init: RigidTransforms, options: SolverOptions):
@@ -37,9 +37,9 @@ def linearize_project(problem: Problem, init: RigidTransforms, options: SolverOp
         eta = jnp.clip(
             gnorm / jnp.maximum(g0, jnp.finfo(dtype).tiny), 1e-10, options.linear.cg_rtol
         )
-        # ... and no further than a step's accuracy can matter (`STEP_ATOL` of `xtol`).
+        # ... and no further than a step's accuracy can matter (`SolverOptions.step_atol`).
         sol = solve_normal(
-            jac, -g, lam, options.linear, x0=warm, rtol=eta, atol=STEP_ATOL * options.xtol
+            jac, -g, lam, options.linear, x0=warm, rtol=eta, atol=options.step_atol
         )
         t_new = t.retract_twist(sol.value)
         res_new = problem.residuals(t_new)

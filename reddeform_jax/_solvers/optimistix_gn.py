@@ -26,7 +26,7 @@ from .._jacobian import BlockJacobian, curvature
 from .._linalg import normal_preconditioner, rotated_preconditioner, solve_normal
 from .._problem import Problem, chart, sum_squares, tangent_to_chart
 from .._rigid import RigidTransforms
-from ._common import STEP_ATOL, RawResult, SolverOptions, report_progress
+from ._common import RawResult, SolverOptions, report_progress
 
 # Radians between coupled nodes (1k nodes: 0.3 rebuilt three times for no fewer CG steps).
 REBUILD_ANGLE = 0.6
@@ -186,12 +186,12 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         stalled = jnp.where(flat, state.stalled + 1, 0)
         stationary = (size <= self.options.xtol) | (stalled >= 3)
         # In inexact Newton's quadratic regime the step after this one is about
-        # ``((size / last)^2 + rtol) size + STEP_ATOL xtol`` (the last two terms: what
+        # ``((size / last)^2 + rtol) size + step_atol`` (the last two terms: what
         # CG's tolerances leave): once ten times that is below `xtol`, this step is the
         # last.
         last = state.newton_size
         quadratic = exact & (size <= 0.1 * last)
-        after = ((size / last) ** 2 + rtol) * size + STEP_ATOL * self.options.xtol
+        after = ((size / last) ** 2 + rtol) * size + self.options.step_atol
         final = quadratic & (10 * after <= self.options.xtol)
 
         return _State(
@@ -207,7 +207,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         linear = self.options.linear
         solve = lambda s=None, normal=None: solve_normal(
             jac, -grad, 0.0, linear, rtol=rtol, curvature=s, precondition=precondition,
-            normal=normal, atol=STEP_ATOL * self.options.xtol,
+            normal=normal, atol=self.options.step_atol,
         )  # fmt: skip
         # Small problems (the dense Cholesky path) keep Gauss–Newton steps: there, under
         # `jax.vmap`, the Newton and fallback factorisations run side by side in one XLA
@@ -228,7 +228,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
             lam = jnp.minimum(lam, jnp.finfo(state.grad.dtype).max / 1e8)
             increment = solve_normal(
                 state.jac, -state.grad, lam, self.options.linear, rtol=state.eta,
-                atol=STEP_ATOL * self.options.xtol,
+                atol=self.options.step_atol,
             ).value
         else:
             increment = step_size * state.newton
