@@ -24,7 +24,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._deform import blend
-from ._rigid import RigidTransforms, skew
+from ._rigid import RigidTransforms, matrix_to_quat_wxyz, skew
 from ._weights import Binding
 
 
@@ -85,6 +85,47 @@ def constraint_residuals(handles: Handles, nodes, transforms: RigidTransforms):
     """``sqrt(lambda) (D(u_l) - u'_l)``: `(L, 3)`."""
     d = blend(nodes, transforms, handles.sources, handles.binding)
     return jnp.sqrt(handles.weight) * (d - handles.targets)
+
+
+def fitted_start(handles: Handles, nodes: Float[Array, "n 3"]) -> RigidTransforms:
+    """The start of a solve from rest: every node that supports handles at the rigid
+    motion that best moves them (weighted by ``phi_j(u_l)``) to their targets, every other
+    node at the identity.
+
+    Per node a weighted Kabsch fit: ``R_j`` is the rotation nearest the cross-covariance
+    ``sum_l phi_j(u_l) (u'_l - ubar'_j)(u_l - ubar_j)^T + mu_j I``, and ``t_j`` takes the
+    weighted mean ``ubar_j`` to ``ubar'_j``. ``mu_j`` (1e-3 of the handles' spread, plus a
+    floor for a node under one handle point) picks the smallest rotation among those the
+    handles leave undetermined (a node under one point, or collinear points) instead of
+    an arbitrary one. From the identity, a far-moved group of handles makes the first
+    linearised steps over-rotate the nodes under it, which later steps must undo (10k
+    nodes, the scaling benchmark's bend: 11 steps from the identity, 7 from here).
+    """
+    n = nodes.shape[0]
+    idx = handles.binding.indices.reshape(-1)
+    w = handles.binding.weights.reshape(-1)
+    k = handles.binding.indices.shape[1]
+    u = jnp.repeat(handles.sources, k, axis=0)
+    v = jnp.repeat(handles.targets, k, axis=0)
+    total = lambda x: jax.ops.segment_sum(x, idx, num_segments=n)
+    mass = total(w)
+    has = mass > 0
+    safe = jnp.where(has, mass, 1.0)[:, None]
+    u_bar, v_bar = total(w[:, None] * u) / safe, total(w[:, None] * v) / safe
+    du, dv = u - u_bar[idx], v - v_bar[idx]
+    cross = total(w[:, None, None] * dv[:, :, None] * du[:, None, :])
+    spread = total(w * jnp.sum(du**2, axis=-1))
+    floor = jnp.finfo(nodes.dtype).eps * mass  # normalised units: the spread is O(1)
+    eye = jnp.eye(3, dtype=nodes.dtype)
+    cross = cross + (1e-3 * spread + floor)[:, None, None] * eye
+    left, _, right = jnp.linalg.svd(cross)
+    # The nearest rotation, not a reflection: flip the least singular direction.
+    left = left.at[:, :, 2].multiply(jnp.sign(jnp.linalg.det(left @ right))[:, None])
+    rotation = jnp.where(has[:, None, None], left @ right, eye)
+    # T_j(x) = R_j (x - g_j) + g_j + t_j takes u_bar to v_bar.
+    moved = jnp.einsum("nab,nb->na", rotation, u_bar - nodes) + nodes
+    translation = jnp.where(has[:, None], v_bar - moved, 0.0)
+    return RigidTransforms(matrix_to_quat_wxyz(rotation), translation)
 
 
 def constraint_jacobian_blocks(

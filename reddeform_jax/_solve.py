@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._constraints import CliquePairs, Handles
+from ._constraints import CliquePairs, Handles, fitted_start
 from ._jacobian import curvature
 from ._linalg import LinearSolverConfig, normal_preconditioner, pcg, rotation_mv
 from ._model import ReducedModel
@@ -115,10 +115,17 @@ def _problem(params: _Params, support, spec: _Spec) -> Problem:
 
 
 @eqx.filter_custom_vjp
-def _argmin(params: _Params, support, init: RigidTransforms, spec: _Spec, problem) -> RawResult:
+def _argmin(
+    params: _Params, support, init: RigidTransforms, spec: _Spec, problem
+) -> RawResult:
     """The solver's minimiser of ``problem`` (which is ``_problem(params, support, spec)``,
-    built by the caller, without gradients) with its implicit gradient w.r.t. ``params``."""
-    raw = _solver_fn(spec.solver)(problem, problem.to_local(init), spec.options)
+    built by the caller, without gradients) with its implicit gradient w.r.t. ``params``,
+    from `init`; from rest (every transform the identity) its first step is to the
+    handles' fitted start."""
+    start = problem.to_local(init)
+    rest = jnp.all(start.translation == 0) & jnp.all(jnp.abs(start.quat_wxyz[:, 0]) == 1)
+    start = jax.lax.cond(rest, lambda: fitted_start(problem.handles, problem.nodes), lambda: start)
+    raw = _solver_fn(spec.solver)(problem, start, spec.options)
     t = problem.to_world(raw.transforms)
     finite = jnp.all(jnp.isfinite(t.quat_wxyz)) & jnp.all(jnp.isfinite(t.translation))
     return RawResult(t, raw.converged & finite, raw.num_steps)
@@ -208,7 +215,9 @@ def solve(
       `pair_weight` and `quadrature` passed on to it.
     - `solver`: `"gauss_newton" | "levenberg_marquardt" | "linearize_project" | "jaxopt_lm"`.
     - `constraint_weight`: ``lambda`` of eq. 8; default `default_constraint_weight`.
-    - `init`: transforms to start from (a warm start); identity by default.
+    - `init`: transforms to start from (a warm start). By default each node that supports
+      handles starts at the rigid motion that best fits them, every other node at the
+      identity (`reddeform_jax._constraints.fitted_start`).
     - `max_steps`, `rtol`, `xtol`: outer iterations and tolerances (relative objective
       decrease; step size in units of the node bounding-box diagonal), each at least
       ``100 eps`` of the model's dtype.
@@ -277,7 +286,7 @@ class PreparedSolve(eqx.Module):
         progress: Callable | None = None,
     ) -> Solution:
         """Node transforms that move the prepared sources to `targets` `(L, 3)`, from
-        `init` (identity by default). See `reddeform_jax.solve`."""
+        `init` (by default the handles' fitted start). See `reddeform_jax.solve`."""
         targets = check_points(targets, "targets")
         if targets.shape != self.params.sources.shape:
             raise ValueError(

@@ -75,6 +75,75 @@ def test_rigid_consistent_handles_give_that_motion(bar, solver, energy, which):
     )
 
 
+def _fitted_start(model, sources, targets):
+    """`fitted_start` in world units, with each node's handle mass and handle count."""
+    from reddeform_jax._constraints import fitted_start
+
+    prepared = rd.prepare(model, sources)
+    problem = prepared.problem.with_targets(jnp.asarray(targets))
+    start = problem.to_world(fitted_start(problem.handles, problem.nodes))
+    binding = problem.handles.binding
+    idx = np.asarray(binding.indices).ravel()
+    w = np.asarray(binding.weights).ravel()
+    mass = np.bincount(idx, weights=w, minlength=model.num_nodes)
+    count = np.bincount(idx[w > 0], minlength=model.num_nodes)
+    return start, mass, count
+
+
+def test_fitted_start_takes_rigid_handles_to_their_motion(bar):
+    pts, model, _ = bar
+    left, right = end_handles(pts)
+    r, t = rot([1, 2, 3], 2.5), np.array([0.3, -0.2, 0.5])  # 143 degrees
+    sources = pts[right]
+    start, mass, count = _fitted_start(model, sources, sources @ r.T + t)
+    rotation = np.asarray(start.rotation_matrix)
+    g = np.asarray(model.nodes)
+    centres = g + np.asarray(start.translation)  # T_j(g_j)
+    under = count >= 4  # several points of the bar's end face: they fix a rotation
+    assert under.sum() >= 2
+    # The regularisation (1e-3 of the spread) leaves about 1e-3 of the rotation angle.
+    np.testing.assert_allclose(rotation[under], np.broadcast_to(r, (under.sum(), 3, 3)), atol=5e-3)
+    # A node's centre goes where the motion takes it, to the same accuracy.
+    np.testing.assert_allclose(centres[under], g[under] @ r.T + t, atol=5e-3 * diag(pts))
+    # Nodes under no handle start at the identity.
+    free = mass == 0
+    assert free.sum() >= 2
+    np.testing.assert_array_equal(rotation[free], np.broadcast_to(np.eye(3), (free.sum(), 3, 3)))
+    np.testing.assert_array_equal(np.asarray(start.translation)[free], 0.0)
+
+
+def test_fitted_start_of_one_handle_point_is_a_translation(bar):
+    """One point leaves the rotation undetermined: the smallest one (none) is chosen, not
+    an arbitrary one (an unregularised fit turned such a node by 180 degrees)."""
+    pts, model, _ = bar
+    sources = pts[:1]
+    start, mass, _ = _fitted_start(model, sources, sources + [0.1, 0.2, 0.3])
+    rotation = np.asarray(start.rotation_matrix)
+    np.testing.assert_allclose(rotation, np.broadcast_to(np.eye(3), rotation.shape), atol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(start.translation)[mass > 0],
+        [[0.1, 0.2, 0.3]] * int((mass > 0).sum()),
+        atol=1e-12,
+    )
+
+
+def test_solve_from_rest_is_the_solve_from_the_identity(bend_twist):
+    """``init=None`` and an explicit identity start both begin with the fitted start; a
+    solve from the fitted start reaches the same minimiser."""
+    _, model, sources, targets = bend_twist
+    rest = rd.solve(model, sources, targets)
+    identity = rd.RigidTransforms.identity(model.num_nodes)
+    again = rd.solve(model, sources, targets, init=identity)
+    np.testing.assert_array_equal(
+        np.asarray(rest.transforms.translation), np.asarray(again.transforms.translation)
+    )
+    assert int(rest.num_steps) == int(again.num_steps)
+    start, _, _ = _fitted_start(model, sources, targets)
+    fitted = rd.solve(model, sources, targets, init=start)
+    moved = lambda s: np.asarray(rd.deform(model, s.transforms, sources))
+    assert np.abs(moved(rest) - moved(fitted)).max() <= 1e-6 * diag(sources)
+
+
 @pytest.fixture(scope="module")
 def bend_twist():
     """A bar bent by 90 degrees and twisted by 170 degrees: one end fixed, one end moved."""

@@ -129,13 +129,15 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         return jnp.where(state.step == 0, self._first_cg_rtol(residual), eta)
 
     def _first_cg_rtol(self, residual):
-        """The first step's forcing term. From rest (the identity) the first steps are far
-        from Newton's local convergence and a loose solve (`cg_rtol`) serves. A warm start
-        is presumably near a minimiser, and its first right-hand side is mostly the
-        handles' jump to new targets: in the energy norm the energy's own modes are about
-        ``sqrt(E_energy / E)`` of it, so they are solved to `cg_rtol` only if the whole is
-        solved that much tighter (armadillo re-solve after a nudge: the share is 7e-3; at
-        ``rtol = 1e-6`` the update took 7 steps with 1e-3 there, 3 with this)."""
+        """The first step's forcing term. From rest the first steps are far from Newton's
+        local convergence and a loose solve (`cg_rtol`) serves. A warm start is presumably
+        near a minimiser, and its first right-hand side is mostly the handles' jump to new
+        targets: in the energy norm the energy's own modes are about ``sqrt(E_energy / E)``
+        of it, so they are solved to `cg_rtol` only if the whole is solved that much
+        tighter (armadillo re-solve after a nudge: the share is 7e-3; at ``rtol = 1e-6``
+        the update took 7 steps with 1e-3 there, 3 with this). A solve from rest starts at
+        the handles' fitted start (`reddeform_jax._constraints.fitted_start`), whose
+        handle residuals are small: the share is about 1 there, and the term `cg_rtol`."""
         base, cg_rtol = self.base, self.options.linear.cg_rtol
         rest = jnp.all(base.translation == 0) & jnp.all(jnp.abs(base.quat_wxyz[:, 0]) == 1)
         pairs, handles = residual
