@@ -224,7 +224,7 @@ def solve(
     - `linear_solver`: `"auto" | "cg" | "cholesky"` for the normal equations
       (`cg_rtol`, `cg_max_steps` for PCG: its loosest relative tolerance, in the
       preconditioner's energy norm, and its iteration cap; no step is solved further
-      than about ``xtol / 100`` in the max norm); `damping`: initial LM damping of
+      than about ``xtol / 10`` in the max norm); `damping`: initial LM damping of
       `linearize_project`.
     - `exact_hessian`: `gauss_newton` takes Newton steps with the exact Hessian (``J^T J``
       plus the residual's curvature, which converges quadratically although the

@@ -13,8 +13,10 @@ from .._rigid import RigidTransforms
 # The solvers' CG solves a step no further than to about this fraction of `xtol` in the
 # max norm (`reddeform_jax._linalg.pcg`'s `atol`), whatever its relative tolerance: the
 # 10k-node scaling solve's last step took 206 CG iterations to meet its relative
-# tolerance, 57 so, for the same answer (the whole solve: 6.5 s -> 5.5 s).
-STEP_ATOL = 0.01
+# tolerance, 57 at 0.01 xtol, for the same answer (the whole solve: 6.5 s -> 5.5 s); at
+# 0.1 xtol the whole solve is another ~8% faster and its answer still within 1e-10 of the
+# minimiser (xtol = 1e-9; `Solution` errors measured against a solve at xtol = 1e-12).
+STEP_ATOL = 0.1
 
 
 class SolverOptions(eqx.Module):

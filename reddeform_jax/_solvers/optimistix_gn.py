@@ -122,10 +122,12 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         eta = 0.9 * ratio**2
         guard = 0.9 * state.eta**2
         eta = jnp.where(guard > 0.1, jnp.maximum(eta, guard), eta)
-        # No tighter than 0.1 sqrt(rtol): the objective is quadratic in a step's error, so
+        # No tighter than sqrt(rtol): the objective is quadratic in a step's error, so
         # the termination test cannot see more. (After the first step of a warm start the
-        # stiff handles make the gradient ratio tiny and the unfloored term over-solved.)
-        eta = jnp.clip(eta, 0.1 * self.options.rtol**0.5, self.options.linear.cg_rtol)
+        # stiff handles make the gradient ratio tiny and the unfloored term over-solved;
+        # a floor of 0.1 sqrt(rtol) cost the armadillo re-solve ~10 more CG iterations per
+        # update, ~10%, for the same answer to 1e-10.)
+        eta = jnp.clip(eta, self.options.rtol**0.5, self.options.linear.cg_rtol)
         return jnp.where(state.step == 0, self._first_cg_rtol(residual), eta)
 
     def _first_cg_rtol(self, residual):
@@ -189,12 +191,12 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         stationary = (size <= self.options.xtol) | (stalled >= 3)
         # In inexact Newton's quadratic regime the step after this one is about
         # ``((size / last)^2 + rtol) size + step_atol`` (the last two terms: what
-        # CG's tolerances leave): once ten times that is below `xtol`, this step is the
-        # last.
+        # CG's tolerances leave): once that is below `xtol`, with a margin of ten on the
+        # estimated part (`step_atol` is CG's own stopping rule), this step is the last.
         last = state.newton_size
         quadratic = exact & (size <= 0.1 * last)
-        after = ((size / last) ** 2 + rtol) * size + self.options.step_atol
-        final = quadratic & (10 * after <= self.options.xtol)
+        after = ((size / last) ** 2 + rtol) * size
+        final = quadratic & (10 * after + self.options.step_atol <= self.options.xtol)
 
         return _State(
             y, rtol, jac, grad, newton, size, final, stationary, state.step + 1, objective,
