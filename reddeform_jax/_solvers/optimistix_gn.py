@@ -46,6 +46,7 @@ class _State(eqx.Module):
     stalled: Int[Array, ""]  # accepted steps in a row that changed it by < rtol
     precondition: object  # the undamped PCG preconditioner (a `Partial`), or None
     built_at: Float[Array, "n 3 3"]  # the node rotations it was built at
+    refused: Bool[Array, ""]  # the last step tried the exact Hessian and fell back
     result: optx.RESULTS
 
 
@@ -77,7 +78,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         precondition, built_at = self._preconditioner(jac, rotation)
         return _State(
             y, eta, jac, grad, zero, inf, false, false, jnp.array(0), inf, jnp.array(0),
-            precondition, built_at, optx.RESULTS.successful,
+            precondition, built_at, false, optx.RESULTS.successful,
         )  # fmt: skip
 
     def _preconditioner(self, jac, rotation):
@@ -177,7 +178,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         first = state.step == 0
         pairs, handles = f_info.residual
         curved = (pairs, jnp.where(first, 0.0, handles))
-        newton, exact = self._direction(jac, grad, curved, rtol, turned)
+        newton, exact, refused = self._direction(jac, grad, curved, rtol, turned, ~state.refused)
         exact = exact & ~first
         size = jnp.max(jnp.abs(newton))
         # A Newton step below `xtol` is the answer: stop there
@@ -200,14 +201,21 @@ class StructuredNewtonDescent(optx.AbstractDescent):
 
         return _State(
             y, rtol, jac, grad, newton, size, final, stationary, state.step + 1, objective,
-            stalled, precondition, built_at, optx.RESULTS.successful,
+            stalled, precondition, built_at, refused, optx.RESULTS.successful,
         )  # fmt: skip
 
-    def _direction(self, jac, grad, residual, rtol, precondition):
+    def _direction(self, jac, grad, residual, rtol, precondition, try_exact):
         """The Newton direction with the exact Hessian when it is positive definite along
         the CG iterates and points downhill; the Gauss–Newton direction otherwise (far
-        from a minimiser the residual curvature can make the Hessian indefinite). Also
-        whether it is the exact Newton direction, solved to the requested tolerance."""
+        from a minimiser the residual curvature can make the Hessian indefinite), or
+        at once when not `try_exact`. Also whether it is the exact Newton direction,
+        solved to the requested tolerance, and whether the exact Hessian was tried and
+        refused.
+
+        A refused attempt is the dearest CG solve of its step (it runs until the negative
+        curvature shows), so after one the next step does not try (10k nodes from the
+        fitted start: the second step's attempt took 120 CG iterations, its fallback 48;
+        the whole solve 3.3 s -> 2.8 s); the step after that tries again."""
         linear = self.options.linear
         solve = lambda s=None, normal=None: solve_normal(
             jac, -grad, 0.0, linear, rtol=rtol, curvature=s, precondition=precondition,
@@ -217,14 +225,21 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         # `jax.vmap`, the Newton and fallback factorisations run side by side in one XLA
         # CPU program, which was seen to stall (30 nodes, a batch of 5).
         dense = linear.use_dense(jac.num_nodes)
+        false = jnp.array(False)
         if not self.options.exact_hessian or self.damped or dense:
-            return solve().value, jnp.array(False)
+            return solve().value, false, false
         normal = jac.assembled()  # one assembly for the Newton solve and its fallback
-        sol = solve(curvature(jac, residual), normal)
-        downhill = jnp.sum(sol.value * grad) < 0
-        usable = ~sol.indefinite & jnp.all(jnp.isfinite(sol.value)) & downhill
-        value = jax.lax.cond(usable, lambda: sol.value, lambda: solve(None, normal).value)
-        return value, usable & sol.converged
+
+        def newton():
+            sol = solve(curvature(jac, residual), normal)
+            downhill = jnp.sum(sol.value * grad) < 0
+            usable = ~sol.indefinite & jnp.all(jnp.isfinite(sol.value)) & downhill
+            return sol.value, usable, usable & sol.converged
+
+        skip = lambda: (jnp.zeros_like(grad), false, false)
+        value, usable, exact = jax.lax.cond(try_exact, newton, skip)
+        value = jax.lax.cond(usable, lambda: value, lambda: solve(None, normal).value)
+        return value, exact, try_exact & ~usable
 
     def step(self, step_size, state):
         if self.damped:
