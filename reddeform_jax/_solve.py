@@ -215,9 +215,10 @@ def solve(
       `pair_weight` and `quadrature` passed on to it.
     - `solver`: `"gauss_newton" | "levenberg_marquardt" | "linearize_project" | "jaxopt_lm"`.
     - `constraint_weight`: ``lambda`` of eq. 8; default `default_constraint_weight`.
-    - `init`: transforms to start from (a warm start). By default each node that supports
-      handles starts at the rigid motion that best fits them, every other node at the
-      identity (`reddeform_jax._constraints.fitted_start`).
+    - `init`: transforms to start from (a warm start); identity by default. From the
+      identity the iteration begins at the handles' fitted start: each node that supports
+      handles at the rigid motion that best fits them, every other node at the identity
+      (`reddeform_jax._constraints.fitted_start`).
     - `max_steps`, `rtol`, `xtol`: outer iterations and tolerances (relative objective
       decrease; step size in units of the node bounding-box diagonal), each at least
       ``100 eps`` of the model's dtype.
@@ -286,7 +287,7 @@ class PreparedSolve(eqx.Module):
         progress: Callable | None = None,
     ) -> Solution:
         """Node transforms that move the prepared sources to `targets` `(L, 3)`, from
-        `init` (by default the handles' fitted start). See `reddeform_jax.solve`."""
+        `init` (identity by default). See `reddeform_jax.solve`."""
         targets = check_points(targets, "targets")
         if targets.shape != self.params.sources.shape:
             raise ValueError(
