@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import jaxlie
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import Array, ArrayLike, Bool, Float
 
 
 def skew(v: Float[Array, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
@@ -150,6 +150,11 @@ class RigidTransforms(eqx.Module):
     def num_nodes(self) -> int:
         """n, the number of transforms (the axis before the last of `quat_wxyz`)."""
         return self.quat_wxyz.shape[-2]
+
+    def is_identity(self) -> Bool[Array, "*batch"]:
+        """Whether every transform is exactly the identity (the rest pose)."""
+        rest = (self.translation == 0).all(-1) & (jnp.abs(self.quat_wxyz[..., 0]) == 1)
+        return rest.all(-1)
 
     @property
     def rotation_matrix(self) -> Float[Array, "*batch n 3 3"]:

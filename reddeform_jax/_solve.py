@@ -115,16 +115,14 @@ def _problem(params: _Params, support, spec: _Spec) -> Problem:
 
 
 @eqx.filter_custom_vjp
-def _argmin(
-    params: _Params, support, init: RigidTransforms, spec: _Spec, problem
-) -> RawResult:
+def _argmin(params: _Params, support, init: RigidTransforms, spec: _Spec, problem) -> RawResult:
     """The solver's minimiser of ``problem`` (which is ``_problem(params, support, spec)``,
     built by the caller, without gradients) with its implicit gradient w.r.t. ``params``,
     from `init`; from rest (every transform the identity) its first step is to the
     handles' fitted start."""
     start = problem.to_local(init)
-    rest = jnp.all(start.translation == 0) & jnp.all(jnp.abs(start.quat_wxyz[:, 0]) == 1)
-    start = jax.lax.cond(rest, lambda: fitted_start(problem.handles, problem.nodes), lambda: start)
+    fitted = lambda: fitted_start(problem.handles, problem.nodes)
+    start = jax.lax.cond(start.is_identity(), fitted, lambda: start)
     raw = _solver_fn(spec.solver)(problem, start, spec.options)
     t = problem.to_world(raw.transforms)
     finite = jnp.all(jnp.isfinite(t.quat_wxyz)) & jnp.all(jnp.isfinite(t.translation))

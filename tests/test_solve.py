@@ -140,6 +140,7 @@ def test_solve_from_rest_is_the_solve_from_the_identity(bend_twist):
     assert int(rest.num_steps) == int(again.num_steps)
     start, _, _ = _fitted_start(model, sources, targets)
     fitted = rd.solve(model, sources, targets, init=start)
+    assert int(fitted.num_steps) == int(rest.num_steps)  # the same iteration
     moved = lambda s: np.asarray(rd.deform(model, s.transforms, sources))
     assert np.abs(moved(rest) - moved(fitted)).max() <= 1e-6 * diag(sources)
 

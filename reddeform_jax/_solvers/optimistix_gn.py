@@ -142,7 +142,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         the handles' fitted start (`reddeform_jax._constraints.fitted_start`), whose
         handle residuals are small: the share is about 1 there, and the term `cg_rtol`."""
         base, cg_rtol = self.base, self.options.linear.cg_rtol
-        rest = jnp.all(base.translation == 0) & jnp.all(jnp.abs(base.quat_wxyz[:, 0]) == 1)
+        rest = base.is_identity()
         pairs, handles = residual
         energy = jnp.sum(pairs**2)
         total = energy + jnp.sum(handles**2)
