@@ -37,12 +37,14 @@ class CliquePairs(eqx.Module):
 
     **Fields:** `pairs` `(Q, 2)` int, ``a <= b``; `index` `(L, K, K)` int, the pair of
     ``(l, p, q)`` (in either order); `nodes` `(h,)` int, the distinct nodes under some
-    handle.
+    handle; `groups` `(G, m)` int, those nodes as the preconditioner inverts them
+    together (`handle_groups`), padded with -1.
     """
 
     pairs: Int[Array, "Q 2"]
     index: Int[Array, "L K K"]
     nodes: Int[Array, " h"]  # the distinct nodes that support some handle
+    groups: Int[Array, "G m"]
 
     @classmethod
     def from_indices(cls, indices) -> CliquePairs:
@@ -58,8 +60,60 @@ class CliquePairs(eqx.Module):
         nodes = np.unique(idx)
         return cls(
             jnp.asarray(pairs, jnp.int32), jnp.asarray(index, jnp.int32),
-            jnp.asarray(nodes, jnp.int32),
+            jnp.asarray(nodes, jnp.int32), jnp.asarray(handle_groups(pairs, nodes), jnp.int32),
         )  # fmt: skip
+
+
+# The nodes under handles are inverted exactly in groups (`BlockJacobian.handle_block`):
+# every connected set of them (nodes that share handles, directly or through others) of up
+# to MAX_HANDLE_BLOCK nodes is one piece, a larger one is cut into pieces of at most
+# MAX_HANDLE_GROUP neighbours, and the pieces are packed into groups as large as the
+# largest. Handles couple nothing across sets, so a group needs no more than the largest
+# set: the armadillo's 79 nodes under handles form sets of 32, 20, 19 and 8 nodes, so three
+# groups of 192 rows instead of one block of 474, for the same CG iterations (re-solve
+# -5%). Cutting sets below MAX_HANDLE_BLOCK costs iterations (the bunny's set of 76 cut in
+# two: 27 -> 41 ms per re-solve); keeping very large ones whole costs inversions (the
+# 1k-node scaling solve: 193 nodes in one factorised block of 1158 rows 0.64 s, in four
+# inverted groups 0.42 s).
+MAX_HANDLE_BLOCK = 128
+MAX_HANDLE_GROUP = 64
+
+
+def handle_groups(pairs: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+    """Groups `(G, m)` of the nodes under handles, padded with -1, from the node pairs
+    `(Q, 2)` that share a handle (see `MAX_HANDLE_BLOCK`): connected sets in reverse
+    Cuthill–McKee order (neighbours together), cut where too large, packed first-fit by
+    decreasing size."""
+    from scipy import sparse
+    from scipy.sparse import csgraph
+
+    h = len(nodes)
+    if h == 0:
+        return np.full((0, 1), -1, np.int64)
+    local = np.searchsorted(nodes, pairs)
+    graph = sparse.coo_matrix((np.ones(len(pairs)), (local[:, 0], local[:, 1])), (h, h))
+    graph = (graph + graph.T).tocsr()
+    num, label = csgraph.connected_components(graph, directed=False)
+    order = csgraph.reverse_cuthill_mckee(graph, symmetric_mode=True)
+    pieces = []
+    for c in range(num):
+        members = order[label[order] == c]
+        cuts = 1 if len(members) <= MAX_HANDLE_BLOCK else -(-len(members) // MAX_HANDLE_GROUP)
+        pieces += np.array_split(members, cuts)
+    pieces.sort(key=len, reverse=True)
+    size = len(pieces[0])
+    groups: list[list] = []
+    for piece in pieces:
+        room = [g for g in groups if sum(map(len, g)) + len(piece) <= size]
+        if room:
+            room[0].append(piece)
+        else:
+            groups.append([piece])
+    out = np.full((len(groups), size), -1, np.int64)
+    for i, g in enumerate(groups):
+        members = nodes[np.concatenate(g)]
+        out[i, : len(members)] = members
+    return out
 
 
 class Handles(eqx.Module):

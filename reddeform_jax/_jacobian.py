@@ -155,7 +155,7 @@ class BlockJacobian(eqx.Module):
         return cls(
             moments.j, moments.k, *_pair_arms(moments, nodes, r),
             idx, handle_scale, handle_arm, rotated,
-            None if rotated is None else handle_groups(nodes, handles.cliques.nodes),
+            None if rotated is None else _padded(handles.cliques.groups, nodes.shape[0]),
             coarse, nodes.shape[0],
         )  # fmt: skip
 
@@ -192,6 +192,10 @@ class BlockJacobian(eqx.Module):
             self.pair_j, self.pair_k, -s2, -s2[:, None] * self.arm_j,
             -s2[:, None] * self.arm_k, -s2[:, None, None] * m,
         )  # fmt: skip
+        if self.gram is not None:  # the handles' blocks join them: one product for both
+            coupling = jax.tree_util.tree_map(
+                lambda a, b: jnp.concatenate([a, b]), coupling, self.gram
+            )
         return NormalBlocks(self, self._pairs_block_diagonal(), coupling)
 
     def _pairs_mv(self, x):
@@ -276,10 +280,9 @@ class BlockJacobian(eqx.Module):
             same = jnp.where(group[a] == group[b], group[a], num)
             return block.at[same, slot[a], slot[b]].add(blocks)
 
-        g, nodes = self.gram, jnp.arange(n)
+        nodes = jnp.arange(n)
         block = add(block, nodes, nodes, normal.diagonal)
-        block = add(block, *normal.coupling.entries())
-        block = add(block, *g.entries())[:num, :m, :m]
+        block = add(block, *normal.coupling.entries())[:num, :m, :m]
         mat = jnp.transpose(block, (0, 1, 3, 2, 4)).reshape(num, 6 * m, 6 * m)
         scale = jnp.trace(mat, axis1=-2, axis2=-1)[:, None, None] / (6 * m)
         eye = jnp.eye(6 * m, dtype=mat.dtype)
@@ -294,10 +297,7 @@ class BlockJacobian(eqx.Module):
         h = jnp.zeros((n, n, 6, 6), normal.diagonal.dtype).at[nodes, nodes].add(normal.diagonal)
         rows, cols, blocks = normal.coupling.entries()
         h = h.at[rows, cols].add(blocks)
-        if self.gram is not None:  # one block per distinct node pair
-            rows, cols, blocks = self.gram.entries()
-            h = h.at[rows, cols].add(blocks)
-        else:
+        if self.gram is None:  # else the handles' blocks are among `coupling`'s
             hn, hb = self.handle_nodes, point_block(self.handle_scale, self.handle_arm)
             blocks = jnp.einsum("lpab,lqac->lpqbc", hb, hb)
             rows = jnp.broadcast_to(hn[:, :, None], blocks.shape[:3])
@@ -309,8 +309,9 @@ class BlockJacobian(eqx.Module):
 class NormalBlocks(eqx.Module):
     """``J^T J`` of a `BlockJacobian` with the energy pairs' part assembled: per node its
     6x6 diagonal block, per pair term the block coupling node ``j`` (rows) to ``k``
-    (columns), in `RotatedGram`'s 16 numbers; the handles' part keeps the Jacobian's own
-    product (per clique pair).
+    (columns), in `RotatedGram`'s 16 numbers, followed there by the handles' blocks (one
+    per clique pair) when the Jacobian has them; else the handles keep the Jacobian's own
+    product.
 
     A product then costs gathers, cross products and one segment sum, where the
     Jacobian's own form (`BlockJacobian.normal_mv`) takes about twenty passes over the
@@ -324,47 +325,19 @@ class NormalBlocks(eqx.Module):
     def mv(self, x: Float[Array, "n 6"]) -> Float[Array, "n 6"]:
         out = matvec(self.diagonal, x)
         out = out + self.coupling.mv(x, self.jac.num_nodes)
-        return out + self.jac._handles_normal_mv(x)
+        if self.jac.gram is None:
+            out = out + self.jac._handles_normal_mv(x)
+        return out
 
 
 def _grouped(solver, r: Float[Array, "G m 6"]) -> Float[Array, "G m 6"]:
     return solver(r.reshape(r.shape[0], -1)).reshape(r.shape)
 
 
-# Up to MAX_HANDLE_BLOCK nodes under handles form one dense block (768 x 768 at most, small
-# enough to be inverted explicitly: `reddeform_jax._spd`); more are split into groups of at
-# most MAX_HANDLE_GROUP, which keeps the inversions and the products in every CG step
-# cheap. Measured: 193 handle nodes in one block (1158 rows, factorised) made the 1k-node
-# scaling solve 0.64 s, in four inverted groups 0.42 s.
-MAX_HANDLE_BLOCK = 128
-MAX_HANDLE_GROUP = 64
-
-
-def handle_groups(nodes: Float[Array, "n 3"], under: Int[Array, " h"]) -> Int[Array, "G m"]:
-    """The nodes under handles in groups (one group up to `MAX_HANDLE_BLOCK` nodes, else
-    groups of at most `MAX_HANDLE_GROUP`), neighbours together (consecutive in Morton
-    order of their rest positions), padded with ``n``."""
-    n, h = nodes.shape[0], under.shape[0]
-    num = 1 if h <= MAX_HANDLE_BLOCK else -(-h // MAX_HANDLE_GROUP)
-    m = -(-h // num)
-    p = jax.lax.stop_gradient(nodes[under])
-    lo, hi = jnp.min(p, axis=0), jnp.max(p, axis=0)
-    cell = jnp.floor((p - lo) / jnp.maximum(hi - lo, jnp.finfo(p.dtype).tiny) * 1023.0)
-    code = _morton(jnp.clip(cell, 0, 1023).astype(jnp.uint32))
-    ordered = under[jnp.argsort(code)]
-    return jnp.concatenate([ordered, jnp.full(num * m - h, n, ordered.dtype)]).reshape(num, m)
-
-
-def _morton(cell):
-    """Interleave three 10-bit integers per row into one Morton (z-order) code."""
-
-    def spread(v):
-        v = (v | (v << 16)) & 0x030000FF
-        v = (v | (v << 8)) & 0x0300F00F
-        v = (v | (v << 4)) & 0x030C30C3
-        return (v | (v << 2)) & 0x09249249
-
-    return spread(cell[:, 0]) | (spread(cell[:, 1]) << 1) | (spread(cell[:, 2]) << 2)
+def _padded(groups, num_nodes):
+    """`CliquePairs.groups` padded with ``num_nodes`` (a zero row in `handle_block`'s
+    products) instead of -1."""
+    return jnp.where(groups < 0, num_nodes, groups)
 
 
 def curvature(jac: BlockJacobian, res) -> Float[Array, "n 3 3"]:

@@ -1,6 +1,6 @@
 """Batches of small dense symmetric positive definite matrices, inverted once and applied
 many times: the preconditioners' exact blocks, with at most ``6 * 256`` rows (the coarse
-level, `LinearSolverConfig.max_clusters`) or ``6 * 128`` (`_jacobian.MAX_HANDLE_BLOCK`).
+level, `LinearSolverConfig.max_clusters`) or ``6 * 128`` (`_constraints.MAX_HANDLE_BLOCK`).
 
 The inverse is formed explicitly, so that applying it is one matrix-vector product: two
 triangular solves on XLA's CPU backend were measured five times slower (474 rows: 105 us
@@ -22,6 +22,14 @@ from ._batched import matvec
 _BATCHED_MAX = 32  # larger matrices are inverted one at a time (see `spd_solver`)
 _WRITTEN_MAX = 12
 
+# Inverses of more than `_WRITTEN_MAX` rows are stored and applied in single precision.
+# They only precondition CG, whose own arithmetic stays in the working precision, so their
+# rounding costs some iterations, never accuracy; and applying them is the dearest part
+# of a CG iteration at a few hundred nodes, bound by reading the matrices (armadillo
+# re-solve, 300 nodes: three 192-row handle blocks and a 210-row coarse level; ~10% more
+# CG iterations, ~15% less time per update; 10k-node full solve ~15% faster).
+STORED = jnp.float32
+
 
 def spd_solver(mats: Float[Array, "G d d"]) -> Partial:
     """``r -> mats^-1 r`` for ``r`` `(G, d)`, as a `jax.tree_util.Partial` whose inverses
@@ -36,6 +44,8 @@ def spd_solver(mats: Float[Array, "G d d"]) -> Partial:
     # Batched dense factorisations of large matrices inside one XLA CPU program were seen
     # to stall; `lax.map` inverts them one at a time.
     inverses = inverse(mats) if d <= _BATCHED_MAX else jax.lax.map(inverse, mats)
+    if d > _WRITTEN_MAX:
+        inverses = inverses.astype(STORED)
     return Partial(_apply, inverses)
 
 
@@ -43,4 +53,4 @@ def _apply(inverse, r):
     # Blocks of a node or two are applied written out (`reddeform_jax._batched`).
     if inverse.shape[-1] <= _WRITTEN_MAX:
         return matvec(inverse, r)
-    return jnp.einsum("gij,gj->gi", inverse, r)
+    return jnp.einsum("gij,gj->gi", inverse, r.astype(inverse.dtype)).astype(r.dtype)

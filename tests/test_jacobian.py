@@ -211,7 +211,7 @@ def test_handle_block_preconditioner_absorbs_stiff_handles(setup):
     np.testing.assert_allclose(np.asarray(with_block.value).reshape(-1), exact, rtol=1e-5)
 
 
-def test_rotated_preconditioner_follows_a_global_rigid_motion(setup):
+def test_rotated_preconditioner_follows_a_global_rigid_motion(setup, exact_blocks):
     """Under one rigid motion of the whole shape no pair of nodes turns against another,
     so the rest pose's preconditioner, rotated along, is the one built at the moved pose
     (block Jacobi, the exact handle blocks and the coarse level alike); at a deformed

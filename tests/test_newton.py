@@ -139,7 +139,7 @@ def test_farthest_point_clusters(setup):
     assert Clusters.size_for(5, 256) == 1
 
 
-def test_coarse_level_is_the_galerkin_projection(setup):
+def test_coarse_level_is_the_galerkin_projection(setup, exact_blocks):
     """`CoarseLevel.jacobian` gives ``P^T J^T J P`` for the rigid-cluster prolongation
     ``P`` (materialised here by autodiff of `prolong`), `restrict` is ``P^T`` and
     `gram` is ``P^T P``; a global rigid motion of a cluster lies in the coarse space."""
@@ -237,22 +237,47 @@ def test_newton_steps_converge_faster_to_the_same_minimiser():
     np.testing.assert_allclose(float(exact.energy), float(tight.energy), rtol=1e-12)
 
 
+def test_handle_groups_keep_connected_sets_whole(monkeypatch):
+    """`handle_groups` puts every node under handles in exactly one group, never splits
+    a connected set of nodes (nodes that share handles) of up to `MAX_HANDLE_BLOCK`, cuts
+    larger ones, and packs small sets together."""
+    import reddeform_jax._constraints as constraints
+
+    # Sets {0, 1, 2} (a chain), {5, 6} and {9} (a node under handles of its own).
+    pairs = np.array([[0, 1], [1, 2], [0, 0], [5, 6], [9, 9]])
+    nodes = np.array([0, 1, 2, 5, 6, 9])
+    groups = constraints.handle_groups(pairs, nodes)
+    assert groups.shape == (2, 3)
+    as_sets = [set(g[g >= 0].tolist()) for g in groups]
+    assert as_sets == [{0, 1, 2}, {5, 6, 9}]
+    monkeypatch.setattr(constraints, "MAX_HANDLE_BLOCK", 2)
+    monkeypatch.setattr(constraints, "MAX_HANDLE_GROUP", 2)
+    groups = constraints.handle_groups(pairs, nodes)
+    assert groups.shape == (3, 2)
+    real = groups[groups >= 0]
+    assert sorted(real.tolist()) == nodes.tolist()
+    # The chain is cut between neighbours; {5, 6} stays whole.
+    as_sets = [set(g[g >= 0].tolist()) for g in groups]
+    assert {5, 6} in as_sets and ({0, 1} in as_sets or {1, 2} in as_sets)
+
+
 def test_grouped_handle_blocks(setup, monkeypatch):
-    """Handle nodes beyond `MAX_HANDLE_BLOCK` are split into groups of neighbours (every
-    node in exactly one group, padding aside); the grouped preconditioner still lets PCG
-    reach the exact solution."""
-    import reddeform_jax._jacobian as jacobian
+    """With the nodes under handles cut into small groups (every node in exactly one,
+    padding aside) the grouped preconditioner still lets PCG reach the exact solution."""
+    import reddeform_jax._constraints as constraints
     from reddeform_jax._linalg import normal_preconditioner
 
     model, moments, handles, pose, _ = setup
-    monkeypatch.setattr(jacobian, "MAX_HANDLE_BLOCK", 4)
-    monkeypatch.setattr(jacobian, "MAX_HANDLE_GROUP", 4)
+    monkeypatch.setattr(constraints, "MAX_HANDLE_BLOCK", 4)
+    monkeypatch.setattr(constraints, "MAX_HANDLE_GROUP", 4)
+    cliques = CliquePairs.from_indices(handles.binding.indices)
+    handles = Handles(handles.sources, handles.targets, handles.binding, handles.weight, cliques)
     jac = BlockJacobian.build(
         moments, handles, model.nodes, pose, HandleGram.build(handles, model.nodes)
     )
     groups = np.asarray(jac.handle_block_nodes)
     under = np.asarray(handles.cliques.nodes)
-    assert groups.shape[1] <= 4 and groups.shape[0] == -(-len(under) // 4)
+    assert groups.shape[1] <= 4 and groups.shape[0] >= -(-len(under) // 4)
     real = groups[groups < model.num_nodes]
     assert sorted(real) == sorted(under)
     b = jnp.asarray(np.random.default_rng(5).normal(size=(model.num_nodes, 6)))

@@ -35,7 +35,7 @@ REBUILD_ANGLE = 0.6
 class _State(eqx.Module):
     y: Float[Array, "n 6"]
     eta: Float[Array, ""]  # the last CG forcing term
-    jac: BlockJacobian
+    jac: BlockJacobian | None  # for the damped steps only (`step` solves with it)
     grad: Float[Array, "n 6"]
     newton: Float[Array, "n 6"]
     newton_size: Float[Array, ""]  # max |newton| of the last solve (inf before any)
@@ -72,12 +72,13 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         zero = jnp.zeros_like(y)
         shapes = eqx.filter_eval_shape(self._linearise, y, f_info_struct.residual)
         jac, grad, rotation = _zeros(shapes)
+        kept = jac if self.damped else None
         eta = jnp.asarray(self.options.linear.cg_rtol, y.dtype)
         inf = jnp.asarray(jnp.inf, y.dtype)
         false = jnp.array(False)
         precondition, built_at = self._preconditioner(jac, rotation)
         return _State(
-            y, eta, jac, grad, zero, inf, false, false, jnp.array(0), inf, jnp.array(0),
+            y, eta, kept, grad, zero, inf, false, false, jnp.array(0), inf, jnp.array(0),
             precondition, built_at, false, optx.RESULTS.successful,
         )  # fmt: skip
 
@@ -199,8 +200,9 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         after = ((size / last) ** 2 + rtol) * size
         final = quadratic & (10 * after + self.options.step_atol <= self.options.xtol)
 
+        kept = jac if self.damped else None
         return _State(
-            y, rtol, jac, grad, newton, size, final, stationary, state.step + 1, objective,
+            y, rtol, kept, grad, newton, size, final, stationary, state.step + 1, objective,
             stalled, precondition, built_at, refused, optx.RESULTS.successful,
         )  # fmt: skip
 
