@@ -24,6 +24,9 @@ COLUMNS = [
     "interactive_handle_error_rel", "interactive_energy_excess",
 ]
 MESHES = ("bunny.off", "armadillo.obj", "skull.obj")
+# Interactive updates: rounds of blocks of consecutive timed updates per side (`_interleaved`;
+# quick runs: one round of ctx.repeats).
+INTERACTIVE_ROUNDS, INTERACTIVE_BLOCK = 3, 5
 
 
 def run(ctx: C.Context):
@@ -48,15 +51,24 @@ def run(ctx: C.Context):
         # (the row says so), its handle error and quality are reported beside it.
         configs.append(("max_steps=2 per update", {"max_steps": 2}))
     rows, targets = [], []
+    rounds, block = ctx.pick(INTERACTIVE_ROUNDS, 1), ctx.pick(INTERACTIVE_BLOCK, ctx.repeats)
     for scene in scenes:
         ctx.advance(scene.name)
-        igl_row = _igl(ctx, igl, scene)
-        rows.append(igl_row)
+        igl_row, igl_update = _igl(ctx, igl, scene)
+        sides = []  # (label, row, update, finish) of each reddeform_jax configuration
         for label, kw in configs:
             if kw and scene.name != "armadillo.obj":
                 continue  # the looser tolerance only where the target is set
             ctx.advance(f"{scene.name} reddeform_jax {label}")
-            row = _rd(ctx, scene, num_nodes, kw, label, full=(label == "defaults"))
+            full = label == "defaults"
+            sides.append((label, *_rd(ctx, scene, num_nodes, kw, label, full=full)))
+        ctx.advance(f"{scene.name} interactive updates")
+        timings = _interleaved(ctx, [igl_update] + [update for _, _, update, _ in sides])
+        igl_row.update(**C.stats_row("interactive", timings[0]))
+        rows.append(igl_row)
+        for (label, row, _, finish), t in zip(sides, timings[1:]):
+            row.update(**C.stats_row("interactive", t))
+            finish(t["out"])
             row["interactive_ratio_vs_igl"] = (
                 row["interactive_median_s"] / igl_row["interactive_median_s"])
             if row.get("full_solve_median_s") is not None:
@@ -84,6 +96,9 @@ def run(ctx: C.Context):
              "Interactive: each timed call moves the top handles by 1% of the diagonal from "
              "the previous call's targets, warm-started from the previous result, and deforms "
              "all vertices; every configuration starts that loop from a converged solve. "
+             f"The updates are timed in {rounds} interleaved rounds; per round each side "
+             f"runs {block + 1} consecutive updates, the first untimed (it re-warms the "
+             "caches), so that every side sees the same swings of the machine's load. "
              "interactive_handle_error_rel / interactive_energy_excess: the last update's "
              "handle miss (of the diagonal) and its objective above a converged solve of the "
              "same update (relative). The max_steps=2 row is a fixed budget per update, like "
@@ -134,15 +149,13 @@ def _igl(ctx, igl, scene):
         state["u"] = igl.arap_solve(scene.nudged(state["step"]), data, state["u"])
         return state["u"]
 
-    interactive()  # warm-up, as for the other side
-    inter = _timed_np(interactive, ctx.repeats)
-    return {
+    row = {
         "mesh": scene.name, "vertices": len(v), "handles": len(b), "side": "libigl",
         "config": f"arap, max_iter={data.max_iter}",
         **C.stats_row("setup", setup_t), "cold_solve_s": cold,
-        **C.stats_row("full_solve", full), **C.stats_row("interactive", inter),
-        **_quality(scene, out), "iterations": data.max_iter,
+        **C.stats_row("full_solve", full), **_quality(scene, out), "iterations": data.max_iter,
     }
+    return row, interactive
 
 
 def _rd(ctx, scene, num_nodes, kw, label, full=True):
@@ -200,17 +213,41 @@ def _rd(ctx, scene, num_nodes, kw, label, full=True):
         state["steps"].append(s.num_steps)
         return s, o
 
-    inter = C.timed(interactive, repeats=ctx.repeats, warmup=1)
-    row.update(**C.stats_row("interactive", inter))
-    row["interactive_iterations_median"] = float(np.median([int(s) for s in state["steps"]]))
-    # The last update against a converged solve of the same step from the same start.
-    last, out = inter["out"]
-    goal = scene.nudged(state["step"])
-    ref = rd.solve(model, src, jnp.asarray(goal), init=state["prev"])
-    miss = np.max(np.linalg.norm(np.asarray(out)[scene.handle_indices] - goal, axis=1))
-    row.update(
-        interactive_converged=bool(last.converged),
-        interactive_handle_error_rel=float(miss / scene.extent),
-        interactive_energy_excess=float(last.energy / ref.energy - 1.0),
-    )
-    return row
+    def finish(last):
+        """The row's interactive columns from the last update (``(solution, vertices)``),
+        against a converged solve of the same update from the same start."""
+        steps = state["steps"][1:]  # the warm-up's aside
+        row["interactive_iterations_median"] = float(np.median([int(s) for s in steps]))
+        sol, out = last
+        goal = scene.nudged(state["step"])
+        ref = rd.solve(model, src, jnp.asarray(goal), init=state["prev"])
+        miss = np.max(np.linalg.norm(np.asarray(out)[scene.handle_indices] - goal, axis=1))
+        row.update(
+            interactive_converged=bool(sol.converged),
+            interactive_handle_error_rel=float(miss / scene.extent),
+            interactive_energy_excess=float(sol.energy / ref.energy - 1.0),
+        )
+
+    return row, interactive, finish
+
+
+def _interleaved(ctx, updates):
+    """Time interactive updates of several sides in interleaved rounds: per round, each
+    side runs a block of consecutive updates, as an interactive session would, the first
+    of them untimed (it re-warms the caches the other sides used). Minute-scale swings of
+    a shared machine's speed then fall on every side alike. Returns one `C.timed`-like
+    dict (with the last output) per update."""
+    import jax
+
+    rounds, block = ctx.pick(INTERACTIVE_ROUNDS, 1), ctx.pick(INTERACTIVE_BLOCK, ctx.repeats)
+    times: list[list[float]] = [[] for _ in updates]
+    outs = [None] * len(updates)
+    for _ in range(rounds):
+        for i, update in enumerate(updates):
+            outs[i] = jax.block_until_ready(update())
+            for _ in range(block):
+                t = time.perf_counter()
+                outs[i] = jax.block_until_ready(update())
+                times[i].append(time.perf_counter() - t)
+    return [{"median": float(np.median(ts)), "min": min(ts), "max": max(ts), "n": len(ts),
+             "out": out} for ts, out in zip(times, outs)]  # fmt: skip
