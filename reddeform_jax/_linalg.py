@@ -83,27 +83,29 @@ def pcg(
     x = jnp.zeros_like(b) if x0 is None else x0
     r = b - matvec(x)
     z = precondition(r)
-    if energy_norm:
+    if energy_norm:  # the size of `r` is sqrt(r^T z), z = M^-1 r: CG's own `rz`
         bnorm2 = jnp.sum(r * z) if x0 is None else jnp.sum(b * precondition(b))
-        size2 = lambda r, z: jnp.sum(r * z)
+        size2 = lambda r, rz: rz
     else:
         bnorm2 = jnp.sum(b * b)
-        size2 = lambda r, z: jnp.sum(r * r)
+        size2 = lambda r, rz: jnp.sum(r * r)
     tol2 = (rtol**2) * bnorm2
 
-    def met(x, r, z, step):
-        rel2 = size2(r, z)
+    # The stopping test reads scalars that the body computes with its other reductions
+    # (the squared residual size, the iterate's max norm): the loop's condition then
+    # launches no kernels of its own.
+    def met(rel2, xmax, step):
         if atol <= 0:  # static: no extra reduction per step
             return rel2 <= tol2
-        near = rel2 * jnp.max(jnp.abs(x)) ** 2 <= atol**2 * bnorm2
+        near = rel2 * xmax**2 <= atol**2 * bnorm2
         return (rel2 <= tol2) | (near & (step > 0))
 
     def cond(state):
-        x, r, z, _, _, step, indefinite = state
-        return ~met(x, r, z, step) & (step < max_steps) & ~indefinite
+        *_, rel2, xmax, step, indefinite = state
+        return ~met(rel2, xmax, step) & (step < max_steps) & ~indefinite
 
     def body(state):
-        x, r, z, p, rz, step, _ = state
+        x, r, p, rz, _, _, step, _ = state
         ap = matvec(p)
         pap = jnp.sum(p * ap)
         indefinite = ~(pap > 0)
@@ -113,12 +115,14 @@ def pcg(
         z = precondition(r)
         rz_new = jnp.sum(r * z)
         beta = jnp.where(rz > 0, rz_new / jnp.where(rz > 0, rz, 1.0), 0.0)
-        return x, r, z, z + beta * p, rz_new, step + 1, indefinite
+        xmax = jnp.max(jnp.abs(x)) if atol > 0 else jnp.zeros_like(rz)
+        return x, r, z + beta * p, rz_new, size2(r, rz_new), xmax, step + 1, indefinite
 
     rz = jnp.sum(r * z)
-    init = (x, r, z, z, rz, jnp.array(0), jnp.array(False))
-    x, r, z, _, _, steps, indefinite = jax.lax.while_loop(cond, body, init)
-    return CGResult(x, steps, met(x, r, z, steps) & ~indefinite, indefinite)
+    xmax = jnp.max(jnp.abs(x))
+    init = (x, r, z, rz, size2(r, rz), xmax, jnp.array(0), jnp.array(False))
+    x, _, _, _, rel2, xmax, steps, indefinite = jax.lax.while_loop(cond, body, init)
+    return CGResult(x, steps, met(rel2, xmax, steps) & ~indefinite, indefinite)
 
 
 def cholesky_solve(matrix: Float[Array, "m m"], b: Float[Array, "n 6"]) -> CGResult:
