@@ -141,6 +141,18 @@ def constraint_residuals(handles: Handles, nodes, transforms: RigidTransforms):
     return jnp.sqrt(handles.weight) * (d - handles.targets)
 
 
+def target_moments(handles: Handles, nodes: Float[Array, "n 3"]) -> Float[Array, "n 3 4"]:
+    """``B_k = lambda sum_l phi_lk u'_l [u_l - g_k; 1]^T`` per node `(n, 3, 4)`: what the
+    targets contribute to the handles' gradient (`reddeform_jax._jacobian.handle_sums`),
+    gathered once per set of targets."""
+    idx, phi = handles.indices, handles.binding.weights
+    rel = handles.sources[:, None, :] - nodes[idx]
+    h = jnp.concatenate([rel, jnp.ones_like(rel[..., :1])], -1)  # (L, K, 4)
+    goal = (handles.weight * phi)[..., None] * handles.targets[:, None, :]  # (L, K, 3)
+    outer = goal[..., :, None] * h[..., None, :]
+    return jax.ops.segment_sum(outer.reshape(-1, 3, 4), idx.reshape(-1), nodes.shape[0])
+
+
 def fitted_start(handles: Handles, nodes: Float[Array, "n 3"]) -> RigidTransforms:
     """The start of a solve from rest: every node that supports handles at the rigid
     motion that best moves them (weighted by ``phi_j(u_l)``) to their targets, every other

@@ -163,10 +163,11 @@ class BlockJacobian(eqx.Module):
         """``J x`` as ``(pair residuals (T, 12), handle residuals (L, 3))``."""
         return self._pairs_mv(x), self._handles_mv(x)
 
-    def rmv(self, res) -> Float[Array, "n 6"]:
-        """``J^T r`` for ``r = (pair (T, 12), handle (L, 3))``, scattered by `segment_sum`."""
+    def rmv(self, res, handles=None) -> Float[Array, "n 6"]:
+        """``J^T r`` for ``r = (pair (T, 12), handle (L, 3))``, scattered by `segment_sum`;
+        `handles`: the handles' part, summed already (`handle_gradient`), instead."""
         rp, rh = res
-        return self._pairs_rmv(rp) + self._handles_rmv(rh)
+        return self._pairs_rmv(rp) + (self._handles_rmv(rh) if handles is None else handles)
 
     def normal_mv(self, x: Float[Array, "n 6"]) -> Float[Array, "n 6"]:
         """``J^T J x`` without forming ``J^T J``; the handle part per clique pair when the
@@ -340,11 +341,44 @@ def _padded(groups, num_nodes):
     return jnp.where(groups < 0, num_nodes, groups)
 
 
-def curvature(jac: BlockJacobian, res) -> Float[Array, "n 3 3"]:
+def handle_sums(gram: RotatedGram, centres, rotation, targets) -> tuple:
+    """``(sum_l c_lk r_l, sum_l c_lk r_l a_lk^T)`` per node `(n, 3)`, `(n, 3, 3)`: the
+    handles' residuals ``r_l`` against their scales ``c_lk`` and arms ``a_lk =
+    R_k (u_l - g_k)`` (`BlockJacobian`), which give the handles' part of ``J^T r``
+    (`gradient`) and of the curvature (`curvature`'s `handles`), from the Gram blocks in
+    O(Q) instead of O(L K).
+
+    With ``X_k = [R_k | p_k]`` (``p_k`` the node centres `centres`) and ``h_lk = [u_l -
+    g_k; 1]``, ``r_l = sum_k c_lk X_k h_lk - sqrt(lambda) u'_l``, so ``sum_l c_lk r_l
+    h_lk^T = sum_j X_j G_jk - B_k``: ``G`` the handles' Gram sums and ``B`` the
+    `targets` moments (`reddeform_jax._constraints.target_moments`)."""
+    n = centres.shape[0]
+    pa, pb = centres[gram.a], centres[gram.b]
+    w = gram.w[:, None]
+    outer = lambda p, q: p[:, :, None] * q[:, None, :]
+    to_b = jnp.concatenate([gram.ra + w * pa, (gram.mr + outer(pa, gram.rb)).reshape(-1, 9)], 1)
+    mr_t = jnp.swapaxes(gram.mr, -1, -2)
+    to_a = jnp.concatenate([gram.rb + w * pb, (mr_t + outer(pb, gram.ra)).reshape(-1, 9)], 1)
+    sums = _seg(jnp.concatenate([to_b, to_a]), jnp.concatenate([gram.b, gram.a]), n)
+    force = sums[:, :3] - targets[:, :, 3]
+    moment = sums[:, 3:].reshape(n, 3, 3) - jnp.einsum("nac,nbc->nab", targets[:, :, :3], rotation)
+    return force, moment
+
+
+def handle_gradient(force, moment) -> Float[Array, "n 6"]:
+    """The handles' part of ``J^T r`` from `handle_sums`: ``(sum c r, sum c a x r)``."""
+    skew_part = moment - jnp.swapaxes(moment, -1, -2)  # sum c (r a^T - a r^T)
+    torque = jnp.stack([skew_part[:, 2, 1], skew_part[:, 0, 2], skew_part[:, 1, 0]], -1)
+    return jnp.concatenate([force, torque], -1)
+
+
+def curvature(jac: BlockJacobian, res, handles=None) -> Float[Array, "n 3 3"]:
     """The residual-curvature blocks ``S_i`` `(n, 3, 3)` at residuals ``res`` (see the module
     docstring): ``J^T J + blockdiag(0, S_i)`` is the exact Hessian of ``|r|^2 / 2`` for the
     exponential update, so Newton's method converges quadratically where Gauss–Newton,
-    with a residual that does not vanish at the optimum, converges only linearly."""
+    with a residual that does not vanish at the optimum, converges only linearly.
+    `handles`: the handles' ``sum c r a^T`` `(n, 3, 3)` (`handle_sums`), used instead of
+    summing over the handle residuals ``res[1]``."""
     rp, rh = res
     s = jac.pair_scale[:, None, None]
     cols = rp[:, 3:].reshape(-1, 3, 3)  # (T, a, c): residual column c of F
@@ -353,8 +387,10 @@ def curvature(jac: BlockJacobian, res) -> Float[Array, "n 3 3"]:
     )
     m = _seg(outer(jac.arm_j, jac.dir_j), jac.pair_j, jac.num_nodes)
     m = m - _seg(outer(jac.arm_k, jac.dir_k), jac.pair_k, jac.num_nodes)
-    mh = jac.handle_scale[..., None, None] * rh[:, None, :, None] * jac.handle_arm[..., None, :]
-    m = m + _seg(mh.reshape(-1, 3, 3), jac.handle_nodes.reshape(-1), jac.num_nodes)
+    if handles is None:
+        mh = jac.handle_scale[..., None, None] * rh[:, None, :, None] * jac.handle_arm[..., None, :]
+        handles = _seg(mh.reshape(-1, 3, 3), jac.handle_nodes.reshape(-1), jac.num_nodes)
+    m = m + handles
     eye = jnp.eye(3, dtype=m.dtype)
     trace = jnp.trace(m, axis1=-2, axis2=-1)[:, None, None]
     return 0.5 * (m + jnp.swapaxes(m, -1, -2)) - trace * eye

@@ -16,8 +16,8 @@ import jaxlie
 from jaxtyping import Array, Float
 
 from ._coarse import Clusters
-from ._constraints import HandleGram, Handles, constraint_residuals
-from ._jacobian import BlockJacobian
+from ._constraints import HandleGram, Handles, constraint_residuals, target_moments
+from ._jacobian import BlockJacobian, handle_gradient, handle_sums
 from ._linalg import normal_preconditioner
 from ._moments import PairMoments, pair_residuals
 from ._rigid import (
@@ -39,6 +39,8 @@ class Problem(eqx.Module):
     gram: HandleGram | None
     clusters: Clusters | None  # the preconditioner's coarse level
     rest_preconditioner: object = None  # `normal_preconditioner` at rest, or None
+    # With `gram`: the targets' moments (`target_moments`), for `gradient`.
+    target_moments: Float[Array, "n 3 4"] | None = None
 
     @classmethod
     def build(
@@ -59,7 +61,8 @@ class Problem(eqx.Module):
         nodes = to(nodes)
         gram = None if handles.cliques is None else HandleGram.build(handles, nodes)
         clusters = Clusters.farthest_point(nodes, num_clusters) if num_clusters else None
-        return cls(moments, handles, nodes, centre, scale, gram, clusters)
+        targets = None if gram is None else target_moments(handles, nodes)
+        return cls(moments, handles, nodes, centre, scale, gram, clusters, None, targets)
 
     def with_rest_preconditioner(self) -> Problem:
         """This problem with the PCG preconditioner of its rest pose (every transform the
@@ -77,7 +80,11 @@ class Problem(eqx.Module):
         """The same problem with the handles' targets replaced (world units): nothing else
         in it depends on them."""
         local = (targets - self.centre) / self.scale
-        return eqx.tree_at(lambda p: p.handles.targets, self, local)
+        problem = eqx.tree_at(lambda p: p.handles.targets, self, local)
+        if self.gram is None:
+            return problem
+        moments = target_moments(problem.handles, self.nodes)
+        return eqx.tree_at(lambda p: p.target_moments, problem, moments)
 
     def to_local(self, t: RigidTransforms) -> RigidTransforms:
         return RigidTransforms(t.quat_wxyz, t.translation / self.scale)
@@ -96,6 +103,22 @@ class Problem(eqx.Module):
         return BlockJacobian.build(
             self.moments, self.handles, self.nodes, t, self.gram, self.clusters
         )
+
+    def gradient(self, jac: BlockJacobian, t: RigidTransforms, res):
+        """``J^T r`` at ``t`` (`jac` its Jacobian, `res` its residuals) and the handles'
+        curvature sums for `reddeform_jax._jacobian.curvature` (None without `gram`).
+        With `gram` the handles' part comes from the Gram blocks and the targets'
+        moments (`handle_sums`), not from the L handle residuals: at the armadillo's
+        3,559 handles on 8 nodes each, a scatter of 28k rows per step becomes one of
+        1.2k. That form subtracts sums of size ``lambda |u|^2`` to get the residuals'
+        share, so it loses about ``|u| / |D(u) - u'|`` ulps: in float64 solutions move
+        by ~1e-12 of the diagonal (the armadillo), in float32 it would swamp the
+        gradient near a minimiser, which therefore keeps the sum over the handles."""
+        if self.gram is None or jnp.finfo(self.nodes.dtype).eps > 1e-10:
+            return jac.rmv(res), None
+        centres = self.nodes + t.translation
+        force, moment = handle_sums(jac.gram, centres, t.rotation_matrix, self.target_moments)
+        return jac.rmv(res, handles=handle_gradient(force, moment)), moment
 
 
 def sum_squares(res) -> Float[Array, ""]:

@@ -244,3 +244,34 @@ def test_rotated_preconditioner_follows_a_global_rigid_motion(setup, exact_block
     exact = np.linalg.solve(np.asarray(jac.dense_normal()), np.asarray(b).reshape(-1))
     assert bool(sol.converged)
     np.testing.assert_allclose(np.asarray(sol.value).reshape(-1), exact, rtol=1e-6)
+
+
+def test_handle_sums_give_the_handles_gradient_and_curvature():
+    """`Problem.gradient` takes the handles' part of ``J^T r`` and of the curvature from
+    the Gram blocks and the targets' moments (`handle_sums`), not from the handle
+    residuals: it equals autodiff's gradient of the objective, and its curvature sums
+    equal those summed over the handles, at a deformed pose with targets replaced by
+    `with_targets` (which must refresh the moments)."""
+    from reddeform_jax._jacobian import curvature
+    from reddeform_jax._problem import chart, sum_squares
+
+    mesh = trimesh.creation.box(extents=[3.0, 1.0, 1.0]).subdivide().subdivide()
+    pts = np.asarray(mesh.vertices)
+    model = rd.ReducedModel.from_points(pts, num_nodes=30, seed=0)
+    rng = np.random.default_rng(3)
+    sources = jnp.asarray(pts[np.abs(pts[:, 0]) > 1.2])
+    prepared = rd.prepare(model, sources, linear_solver="cg")
+    targets = sources + jnp.asarray(rng.normal(size=sources.shape) * 0.2)
+    problem = prepared.problem.with_targets(targets)
+    assert problem.gram is not None
+    pose = rd.RigidTransforms.identity(model.num_nodes).retract_exp(
+        jnp.asarray(rng.normal(size=(model.num_nodes, 6)) * 0.4)
+    )
+    jac, res = problem.jacobian(pose), problem.residuals(pose)
+    grad, handle_turn = problem.gradient(jac, pose, res)
+    y0 = jnp.zeros((model.num_nodes, 6))
+    auto = jax.grad(lambda y: 0.5 * sum_squares(problem.residuals(chart(pose, y))))(y0)
+    np.testing.assert_allclose(grad, auto, rtol=1e-10, atol=1e-12 * np.max(np.abs(auto)))
+    summed = curvature(jac, res)
+    np.testing.assert_allclose(curvature(jac, res, handle_turn), summed, rtol=1e-10,
+                               atol=1e-12 * np.max(np.abs(summed)))  # fmt: skip

@@ -62,16 +62,19 @@ class StructuredNewtonDescent(optx.AbstractDescent):
     damped: bool = eqx.field(static=True)
 
     def _linearise(self, y, residual):
+        """The Jacobian, the gradient ``J^T r``, the handles' curvature sums (or None;
+        `Problem.gradient`) and the node rotations at ``y``."""
         t = chart(self.base, y)
         jac = self.problem.jacobian(t)
-        return jac, jac.rmv(residual), t.rotation_matrix
+        grad, handle_turn = self.problem.gradient(jac, t, residual)
+        return jac, grad, handle_turn, t.rotation_matrix
 
     def init(self, y, f_info_struct):
         # optimistix queries the start before any step, so nothing is linearised here:
         # zeros of the right shapes hold the places (`_cg_rtol` ignores them at step 0).
         zero = jnp.zeros_like(y)
         shapes = eqx.filter_eval_shape(self._linearise, y, f_info_struct.residual)
-        jac, grad, rotation = _zeros(shapes)
+        jac, grad, _, rotation = _zeros(shapes)
         kept = jac if self.damped else None
         eta = jnp.asarray(self.options.linear.cg_rtol, y.dtype)
         inf = jnp.asarray(jnp.inf, y.dtype)
@@ -167,7 +170,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         return jax.lax.cond(done, answer, lambda: self._newton(y, f_info, state, objective))
 
     def _newton(self, y, f_info, state, objective):
-        jac, grad, rotation = self._linearise(y, f_info.residual)
+        jac, grad, handle_turn, rotation = self._linearise(y, f_info.residual)
         # An inexact Newton step is still a descent step, so CG running out is no failure.
         rtol = self._cg_rtol(state, grad, f_info.residual)
         precondition, built_at, turned = self._refresh(jac, rotation, state)
@@ -179,7 +182,11 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         first = state.step == 0
         pairs, handles = f_info.residual
         curved = (pairs, jnp.where(first, 0.0, handles))
-        newton, exact, refused = self._direction(jac, grad, curved, rtol, turned, ~state.refused)
+        if handle_turn is not None:
+            handle_turn = jnp.where(first, 0.0, handle_turn)
+        newton, exact, refused = self._direction(
+            jac, grad, curved, rtol, turned, ~state.refused, handle_turn
+        )
         exact = exact & ~first
         size = jnp.max(jnp.abs(newton))
         # A Newton step below `xtol` is the answer: stop there
@@ -206,13 +213,13 @@ class StructuredNewtonDescent(optx.AbstractDescent):
             stalled, precondition, built_at, refused, optx.RESULTS.successful,
         )  # fmt: skip
 
-    def _direction(self, jac, grad, residual, rtol, precondition, try_exact):
+    def _direction(self, jac, grad, residual, rtol, precondition, try_exact, handle_turn=None):
         """The Newton direction with the exact Hessian when it is positive definite along
         the CG iterates and points downhill; the Gauss–Newton direction otherwise (far
         from a minimiser the residual curvature can make the Hessian indefinite), or
         at once when not `try_exact`. Also whether it is the exact Newton direction,
         solved to the requested tolerance, and whether the exact Hessian was tried and
-        refused.
+        refused. `handle_turn`: the handles' curvature sums (`Problem.gradient`), if known.
 
         A refused attempt is the dearest CG solve of its step (it runs until the negative
         curvature shows), so after one the next step does not try (10k nodes from the
@@ -233,7 +240,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         normal = jac.assembled()  # one assembly for the Newton solve and its fallback
 
         def newton():
-            sol = solve(curvature(jac, residual), normal)
+            sol = solve(curvature(jac, residual, handle_turn), normal)
             downhill = jnp.sum(sol.value * grad) < 0
             usable = ~sol.indefinite & jnp.all(jnp.isfinite(sol.value)) & downhill
             return sol.value, usable, usable & sol.converged
