@@ -341,17 +341,18 @@ def _padded(groups, num_nodes):
     return jnp.where(groups < 0, num_nodes, groups)
 
 
-def handle_sums(gram: RotatedGram, centres, rotation, targets) -> tuple:
+def handle_sums(gram: RotatedGram, centres, rotation, moments) -> tuple:
     """``(sum_l c_lk r_l, sum_l c_lk r_l a_lk^T)`` per node `(n, 3)`, `(n, 3, 3)`: the
     handles' residuals ``r_l`` against their scales ``c_lk`` and arms ``a_lk =
     R_k (u_l - g_k)`` (`BlockJacobian`), which give the handles' part of ``J^T r``
-    (`gradient`) and of the curvature (`curvature`'s `handles`), from the Gram blocks in
-    O(Q) instead of O(L K).
+    (`handle_gradient`) and of the curvature (`curvature`'s `handles`), from the Gram
+    blocks in O(Q) instead of O(L K) (`reddeform_jax._problem.Problem.gradient`).
 
     With ``X_k = [R_k | p_k]`` (``p_k`` the node centres `centres`) and ``h_lk = [u_l -
     g_k; 1]``, ``r_l = sum_k c_lk X_k h_lk - sqrt(lambda) u'_l``, so ``sum_l c_lk r_l
-    h_lk^T = sum_j X_j G_jk - B_k``: ``G`` the handles' Gram sums and ``B`` the
-    `targets` moments (`reddeform_jax._constraints.target_moments`)."""
+    h_lk^T = sum_j X_j G_jk - B_k``: ``G`` the handles' Gram sums (here turned into the
+    pose, `gram`) and ``B`` the targets' `moments` `(n, 3, 4)`
+    (`reddeform_jax._constraints.target_moments`)."""
     n = centres.shape[0]
     pa, pb = centres[gram.a], centres[gram.b]
     w = gram.w[:, None]
@@ -360,8 +361,8 @@ def handle_sums(gram: RotatedGram, centres, rotation, targets) -> tuple:
     mr_t = jnp.swapaxes(gram.mr, -1, -2)
     to_a = jnp.concatenate([gram.rb + w * pb, (mr_t + outer(pb, gram.ra)).reshape(-1, 9)], 1)
     sums = _seg(jnp.concatenate([to_b, to_a]), jnp.concatenate([gram.b, gram.a]), n)
-    force = sums[:, :3] - targets[:, :, 3]
-    moment = sums[:, 3:].reshape(n, 3, 3) - jnp.einsum("nac,nbc->nab", targets[:, :, :3], rotation)
+    force = sums[:, :3] - moments[:, :, 3]
+    moment = sums[:, 3:].reshape(n, 3, 3) - jnp.einsum("nac,nbc->nab", moments[:, :, :3], rotation)
     return force, moment
 
 
