@@ -216,7 +216,7 @@ def _rd(ctx, scene, num_nodes, kw, label, full=True):
     def finish(last):
         """The row's interactive columns from the last update (``(solution, vertices)``),
         against a converged solve of the same update from the same start."""
-        steps = state["steps"][1:]  # the warm-up's aside
+        steps = state["steps"]  # every update, the untimed ones of each round included
         row["interactive_iterations_median"] = float(np.median([int(s) for s in steps]))
         sol, out = last
         goal = scene.nudged(state["step"])

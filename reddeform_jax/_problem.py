@@ -39,7 +39,7 @@ class Problem(eqx.Module):
     gram: HandleGram | None
     clusters: Clusters | None  # the preconditioner's coarse level
     rest_preconditioner: object = None  # `normal_preconditioner` at rest, or None
-    # With `gram`: the targets' moments (`target_moments`), for `gradient`.
+    # Where `sums_handles`: the targets' moments (`target_moments`), for `gradient`.
     target_moments: Float[Array, "n 3 4"] | None = None
 
     @classmethod
@@ -61,8 +61,7 @@ class Problem(eqx.Module):
         nodes = to(nodes)
         gram = None if handles.cliques is None else HandleGram.build(handles, nodes)
         clusters = Clusters.farthest_point(nodes, num_clusters) if num_clusters else None
-        targets = None if gram is None else target_moments(handles, nodes)
-        return cls(moments, handles, nodes, centre, scale, gram, clusters, None, targets)
+        return cls(moments, handles, nodes, centre, scale, gram, clusters)._with_moments()
 
     def with_rest_preconditioner(self) -> Problem:
         """This problem with the PCG preconditioner of its rest pose (every transform the
@@ -77,14 +76,23 @@ class Problem(eqx.Module):
         )
 
     def with_targets(self, targets: Float[Array, "L 3"]) -> Problem:
-        """The same problem with the handles' targets replaced (world units): nothing else
-        in it depends on them."""
+        """The same problem with the handles' targets replaced (world units); of the rest
+        only `target_moments` depends on them, and is refreshed."""
         local = (targets - self.centre) / self.scale
-        problem = eqx.tree_at(lambda p: p.handles.targets, self, local)
-        if self.gram is None:
-            return problem
-        moments = target_moments(problem.handles, self.nodes)
-        return eqx.tree_at(lambda p: p.target_moments, problem, moments)
+        return eqx.tree_at(lambda p: p.handles.targets, self, local)._with_moments()
+
+    def _with_moments(self) -> Problem:
+        """This problem with `target_moments` of its targets, where `gradient` uses them."""
+        if not self.sums_handles:
+            return self
+        moments = target_moments(self.handles, self.nodes)
+        return eqx.tree_at(lambda p: p.target_moments, self, moments, is_leaf=lambda x: x is None)
+
+    @property
+    def sums_handles(self) -> bool:
+        """Whether `gradient` takes the handles' part from the Gram blocks and the targets'
+        moments: with `gram`, in float64 (see `gradient`)."""
+        return self.gram is not None and jnp.finfo(self.nodes.dtype).eps < 1e-10
 
     def to_local(self, t: RigidTransforms) -> RigidTransforms:
         return RigidTransforms(t.quat_wxyz, t.translation / self.scale)
@@ -114,7 +122,7 @@ class Problem(eqx.Module):
         share, so it loses about ``|u| / |D(u) - u'|`` ulps: in float64 solutions move
         by ~1e-12 of the diagonal (the armadillo), in float32 it would swamp the
         gradient near a minimiser, which therefore keeps the sum over the handles."""
-        if self.gram is None or jnp.finfo(self.nodes.dtype).eps > 1e-10:
+        if not self.sums_handles:
             return jac.rmv(res), None
         centres = self.nodes + t.translation
         force, moment = handle_sums(jac.gram, centres, t.rotation_matrix, self.target_moments)
