@@ -11,6 +11,7 @@ from ._energy import (
 )
 from ._model import (
     DisconnectedGraphWarning as DisconnectedGraphWarning,
+    PrecisionWarning as PrecisionWarning,
     ReducedModel as ReducedModel,
 )
 from ._moments import PairMoments as PairMoments, pair_residuals as pair_residuals

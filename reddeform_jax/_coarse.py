@@ -28,6 +28,8 @@ from ._jacobian import BlockJacobian, RotatedGram, _point_gram
 from ._spd import spd_solver
 
 NODES_PER_CLUSTER = 8
+# `CoarseLevel._rigid_floor`'s share of a cluster's energy stiffness.
+RIGID_FLOOR = 1e-3
 
 
 class Clusters(eqx.Module):
@@ -68,9 +70,11 @@ class Clusters(eqx.Module):
 
 
 class CoarseLevel(eqx.Module):
-    """The clusters with every node's offset ``d_i = p_i - c`` from its cluster centre."""
+    """The clusters with their centres ``c`` `(num, 3)` and every node's offset
+    ``d_i = p_i - c`` from its cluster's centre."""
 
     clusters: Clusters
+    centre: Float[Array, "c 3"]
     offset: Float[Array, "n 3"]
 
     @classmethod
@@ -78,7 +82,7 @@ class CoarseLevel(eqx.Module):
         lab, num = clusters.labels, clusters.num
         count = jax.ops.segment_sum(jnp.ones_like(centres[:, 0]), lab, num)
         mean = jax.ops.segment_sum(centres, lab, num) / count[:, None]
-        return cls(clusters, centres - mean[lab])
+        return cls(clusters, mean, centres - mean[lab])
 
     def prolong(self, xc: Float[Array, "c 6"]) -> Float[Array, "n 6"]:
         """``P xc``: every node moved by its cluster's rigid increment."""
@@ -127,11 +131,36 @@ class CoarseLevel(eqx.Module):
             damping * self.gram()
         )
         mat = mat + jnp.transpose(damp, (0, 2, 1, 3)).reshape(6 * num, 6 * num)
+        mat = mat + self._rigid_floor(jac)
         # Clusters that nothing constrains (or a rank-deficient cluster) keep it invertible.
         scale = jnp.trace(mat) / mat.shape[0]
         eye = jnp.eye(6 * num, dtype=mat.dtype)
         mat = mat + (1e-10 * scale + jnp.finfo(mat.dtype).tiny) * eye
         return Partial(_correct, self, spd_solver(mat[None]))
+
+
+    def _rigid_floor(self, jac: BlockJacobian) -> Float[Array, "6c 6c"]:
+        """``nu Q Q^T`` for ``Q`` an orthonormal basis of the global rigid motions in the
+        coarse space and ``nu`` `RIGID_FLOOR` of a cluster's energy stiffness.
+
+        Handles that pin fewer than three independent points leave some global rigid
+        motions free: the coarse matrix is singular there but for the steps' tiny
+        regularisation, and its inverse, stored in single precision (`spd_solver`),
+        would round every other mode away against the ``1 / mu`` of those. Lifting them
+        to about the energy's stiffness keeps the inverse accurate; where the handles pin
+        them their stiffness is far above ``nu`` and the floor changes little. The rhs
+        of a step has no component along a free motion, so CG need not resolve it."""
+        num, dtype = self.clusters.num, self.offset.dtype
+        eye = jnp.eye(3, dtype=dtype)
+        c = self.centre - jnp.mean(self.centre, axis=0)
+        # Translations: (e_a, 0) in every cluster; rotations: (e_a x c, e_a).
+        eyes = jnp.broadcast_to(eye, (num, 3, 3))
+        arms = jnp.swapaxes(jnp.cross(eye[None], c[:, None, :]), 1, 2)  # [:, :, a] = e_a x c
+        move = jnp.concatenate([eyes, jnp.zeros_like(eyes)], 1)
+        turn = jnp.concatenate([arms, eyes], 1)
+        q, _ = jnp.linalg.qr(jnp.concatenate([move, turn], -1).reshape(6 * num, 6))
+        nu = RIGID_FLOOR * jac.stiffness() * (jac.num_nodes / num)
+        return nu * (q @ q.T)
 
 
 def _correct(level: CoarseLevel, solver, r):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -13,18 +14,29 @@ from ._weights import Binding
 
 
 def blend(nodes, transforms: RigidTransforms, points, binding: Binding):
-    """``D(x)`` for ``points`` `(N, 3)` already bound to the ``nodes`` `(n, 3)`: O(N K)."""
-    m, b = transforms.affine(nodes)
-    table = jnp.concatenate([m.reshape(m.shape[0], 9), b], axis=-1)  # (n, 12): M_j, b_j
+    """``D(x)`` for ``points`` `(N, 3)` already bound to the ``nodes`` `(n, 3)`: O(N K).
+
+    Written as ``x + (sum_k phi_k (M_k - I)) (x - c) + sum_k phi_k b'_k`` about the node
+    centroid ``c`` (exactly the blend, for any ``c``), so that no term is of the size of
+    the coordinates themselves: far from the origin (float32 at 1e6) the affine form
+    ``M x + b`` cancels large numbers and lost several ulps of the result, this one
+    rounds once, where ``x`` is added."""
+    centre = jax.lax.stop_gradient(jnp.mean(nodes, axis=0))
+    r = transforms.rotation_matrix
+    # T_k(x) - x = (R_k - I)(x - c) + b'_k, with b'_k = (R_k - I)(c - g_k) + t_k.
+    turn = r - jnp.eye(3, dtype=r.dtype)
+    shift = jnp.einsum("...ij,...j->...i", turn, centre - nodes) + transforms.translation
+    table = jnp.concatenate([turn.reshape(turn.shape[0], 9), shift], axis=-1)  # (n, 12)
     idx, phi = binding.indices, binding.weights
-    # sum_k phi_k (M_k x + b_k) = (sum_k phi_k M_k) x + sum_k phi_k b_k, with one gathered
-    # row per support slot and the sums (over K, and M x's over 3) written out: XLA's CPU
-    # backend fuses that into one pass, where an einsum over the gathered `(N, K, 3, 3)`
-    # materialises it first and small reductions run slowly (43k points, K = 8: 4.9 ->
-    # 0.9 ms).
+    # One gathered row per support slot and the sums (over K, and the matrix product's
+    # over 3) written out: XLA's CPU backend fuses that into one pass, where an einsum
+    # over the gathered `(N, K, 3, 3)` materialises it first and small reductions run
+    # slowly (43k points, K = 8: 4.9 -> 0.9 ms).
     blended = sum(phi[:, k, None] * table[idx[:, k]] for k in range(idx.shape[1]))
-    x, y, z = points[:, 0:1], points[:, 1:2], points[:, 2:3]
-    return blended[:, 0:9:3] * x + blended[:, 1:9:3] * y + blended[:, 2:9:3] * z + blended[:, 9:]
+    rel = points - centre
+    x, y, z = rel[:, 0:1], rel[:, 1:2], rel[:, 2:3]
+    moved = blended[:, 0:9:3] * x + blended[:, 1:9:3] * y + blended[:, 2:9:3] * z
+    return points + (moved + blended[:, 9:])
 
 
 def deform(

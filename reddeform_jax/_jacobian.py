@@ -39,6 +39,9 @@ from ._spd import spd_solver
 
 _seg = jax.ops.segment_sum
 
+# `BlockJacobian.regularisation`'s share of the energy's stiffness (at least 1e6 eps).
+REGULARISATION = 1e-10
+
 
 def _point_gram(c2, a):
     """``c^2 [I, -[a]x; [a]x, |a|^2 I - a a^T]``: the Gram block of ``c [I | -[a]x]``."""
@@ -229,6 +232,30 @@ class BlockJacobian(eqx.Module):
         hr = self.handle_scale[..., None] * rh[:, None, :]
         gh = jnp.concatenate([hr, jnp.cross(self.handle_arm, hr)], -1)
         return _seg(gh.reshape(-1, 6), self.handle_nodes.reshape(-1), self.num_nodes)
+
+    def regularisation(self) -> Float[Array, ""]:
+        """The shift ``mu`` that every step's system ``J^T J + mu I`` (and its
+        preconditioner) carries: `REGULARISATION` of the energy's mean translational
+        stiffness per node (pose-independent, so a preconditioner built at rest has it).
+
+        Handles that pin fewer than three independent points leave rigid motions of the
+        whole shape free (one point: the rotations about it), a null space of ``J^T J``.
+        The gradient has no component there, but round-off does, and an unshifted solve
+        (a singular Cholesky, or CG through a preconditioner with a near-singular coarse
+        level or handle block) amplified it into steps of huge spurious rotation, so the
+        solver never moved. The shift bounds those components by ``eps / REGULARISATION``
+        of the step; it vanishes with the gradient, so the minimiser is unchanged, and it
+        slows convergence only on modes softer than ``mu``."""
+        finfo = jnp.finfo(self.pair_scale.dtype)
+        return max(REGULARISATION, 1e6 * float(finfo.eps)) * self.stiffness() + finfo.tiny
+
+    def stiffness(self) -> Float[Array, ""]:
+        """The energy's mean translational stiffness per node, ``2 sum_t s_t^2 / n``
+        (the mean of ``m0`` in `block_diagonal`'s pair part); pose-independent. A model
+        without pairs (a single node) takes the handles' instead."""
+        energy = 2.0 * jnp.sum(self.pair_scale**2)
+        handles = jnp.sum(self.handle_scale**2)
+        return jnp.where(energy > 0, energy, handles) / self.num_nodes
 
     def block_diagonal(self) -> Float[Array, "n 6 6"]:
         """The 6x6 diagonal blocks of ``J^T J`` (the block-Jacobi preconditioner)."""

@@ -22,6 +22,30 @@ class DisconnectedGraphWarning(UserWarning):
     component can move rigidly on its own (extra null space) unless handles pin it."""
 
 
+class PrecisionWarning(UserWarning):
+    """The points' coordinates are so large against the shape's extent that their dtype
+    resolves the shape coarsely (float32 far from the origin): every result is as coarse,
+    however well the solve converges."""
+
+
+# `PrecisionWarning` when one ulp of the coordinates exceeds this share of the extent.
+RESOLUTION = 1e-4
+
+
+def _check_resolution(points: np.ndarray, dtype) -> None:
+    extent = float(np.linalg.norm(points.max(0) - points.min(0)))
+    ulp = float(np.spacing(np.asarray(np.abs(points).max(), dtype=dtype)))
+    if extent > 0 and ulp > RESOLUTION * extent:
+        warnings.warn(
+            f"{np.dtype(dtype).name} coordinates of size {np.abs(points).max():.3g} resolve "
+            f"only {ulp:.3g}, {ulp / extent:.1e} of the shape's extent {extent:.3g}: "
+            "results are no more accurate; centre the points or use float64 "
+            "(jax.config.update('jax_enable_x64', True))",
+            PrecisionWarning,
+            stacklevel=3,
+        )
+
+
 class _StaticArray:
     """A read-only numpy array usable as static pytree data (hashed once, by content)."""
 
@@ -170,6 +194,7 @@ class ReducedModel(eqx.Module):
             )
 
         dtype = checked.dtype
+        _check_resolution(pts, dtype)
         components = _graph.connected_components(len(nodes), pairs)
         model = cls(
             jnp.asarray(nodes, dtype=dtype),

@@ -44,13 +44,18 @@ class Problem(eqx.Module):
 
     @classmethod
     def build(
-        cls, nodes, moments: PairMoments, handles: Handles, num_clusters: int = 0
+        cls, nodes, moments: PairMoments, handles: Handles, num_clusters: int = 0, sigma=None
     ) -> Problem:
-        """`num_clusters`: clusters of the preconditioner's coarse level (0: none)."""
+        """`num_clusters`: clusters of the preconditioner's coarse level (0: none).
+        `sigma` `(n,)`: the node widths, whose largest is the length scale of a model whose
+        nodes span no length (a single node)."""
         # The normalisation does not change the minimiser, so it carries no gradient.
         centre = jax.lax.stop_gradient(jnp.mean(nodes, axis=0))
         extent = jax.lax.stop_gradient(jnp.max(nodes, axis=0) - jnp.min(nodes, axis=0))
-        scale = jnp.maximum(jnp.linalg.norm(extent), jnp.finfo(nodes.dtype).tiny)
+        scale = jnp.linalg.norm(extent)
+        if sigma is not None:
+            scale = jnp.where(scale > 0, scale, jax.lax.stop_gradient(jnp.max(sigma)))
+        scale = jnp.maximum(scale, jnp.finfo(nodes.dtype).tiny)
         to = lambda x: (x - centre) / scale
         moments = eqx.tree_at(
             lambda m: (m.mean, m.chol), moments, (to(moments.mean), moments.chol / scale)
@@ -71,7 +76,8 @@ class Problem(eqx.Module):
         n = self.nodes.shape[0]
         jac = self.jacobian(RigidTransforms.identity(n, self.nodes.dtype))
         return eqx.tree_at(
-            lambda p: p.rest_preconditioner, self, normal_preconditioner(jac),
+            lambda p: p.rest_preconditioner, self,
+            normal_preconditioner(jac, jac.regularisation()),
             is_leaf=lambda x: x is None,
         )
 

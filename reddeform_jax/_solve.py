@@ -60,8 +60,9 @@ class Solution(eqx.Module):
 
     **Fields:**
     - `transforms`: the solved `RigidTransforms` (differentiable, see `solve`).
-    - `converged`: bool, the solver met its tolerance within `max_steps` and the result is
-      finite.
+    - `converged`: bool, the solver met its tolerance within `max_steps`, the result is
+      finite, and every handle point lies inside some node's support (traced sources
+      outside every support are reported here, since they cannot raise).
     - `num_steps`: int, outer iterations taken.
     - `energy`: scalar, deformation energy + constraint energy at the solution.
     - `energy_terms`: ``{"deformation": ..., "constraint": ...}``, the split of `energy`.
@@ -111,7 +112,7 @@ def _problem(params: _Params, support, spec: _Spec) -> Problem:
     binding = bind(m.weight, m.nodes, m.sigma, params.sources, m.k_support, indices)
     handles = Handles(params.sources, params.targets, binding, params.weight, cliques)
     num_clusters = spec.options.linear.num_clusters(m.num_nodes)
-    return Problem.build(m.nodes, moments, handles, num_clusters)
+    return Problem.build(m.nodes, moments, handles, num_clusters, m.sigma)
 
 
 @eqx.filter_custom_vjp
@@ -277,6 +278,9 @@ class PreparedSolve(eqx.Module):
     support: tuple
     spec: _Spec
     problem: Problem
+    # Rows of the sources that repeat an earlier row, and those rows `(2, R)`: their
+    # targets must agree (`_repeated_sources`).
+    repeated: _StaticIndex | None = eqx.field(static=True, default=None)
 
     def solve(
         self,
@@ -286,11 +290,12 @@ class PreparedSolve(eqx.Module):
     ) -> Solution:
         """Node transforms that move the prepared sources to `targets` `(L, 3)`, from
         `init` (identity by default). See `reddeform_jax.solve`."""
-        targets = check_points(targets, "targets")
+        targets = check_points(targets, "targets", dtype=self.params.sources.dtype)
         if targets.shape != self.params.sources.shape:
             raise ValueError(
                 f"sources {self.params.sources.shape} and targets {targets.shape} must match"
             )
+        _check_repeated(self.repeated, targets)
         init = _check_init(init, self.params.model)
         params = eqx.tree_at(lambda p: p.targets, self.params, targets)
         if progress is None:
@@ -339,7 +344,7 @@ def prepare(
     ```
     """
     check_choice(solver, "solver", SOLVERS)
-    sources = check_points(sources, "sources")
+    sources = check_points(sources, "sources", dtype=model.nodes.dtype)
     if constraint_weight is None:
         num_terms = _num_terms(model, energy, method, pair_weight, quadrature)
         constraint_weight = default_constraint_weight(num_terms, sources.shape[0])
@@ -378,18 +383,56 @@ def prepare(
             "some handle points (sources) lie outside every node's support; add nodes or "
             "widen sigma"
         )
-    return PreparedSolve(params, support, spec, problem)
+    return PreparedSolve(params, support, spec, problem, _repeated_sources(sources))
+
+
+def _repeated_sources(sources) -> np.ndarray | None:
+    """``(2, R)`` pairs (row, earlier row) of `sources` that are the same point, or None
+    (also for traced sources, which cannot be compared)."""
+    if is_traced(sources):
+        return None
+    points = np.asarray(sources)
+    _, first, inverse = np.unique(points, axis=0, return_index=True, return_inverse=True)
+    rows = np.flatnonzero(first[inverse.reshape(-1)] != np.arange(len(points)))
+    if not len(rows):
+        return None
+    return _StaticIndex(np.stack([rows, first[inverse.reshape(-1)][rows]]))
+
+
+def _check_repeated(repeated, targets) -> None:
+    """A handle point listed twice must have one target: the solve cannot meet two."""
+    if repeated is None or is_traced(targets):
+        return
+    rows, earlier = repeated.value
+    t = np.asarray(targets)
+    differ = np.flatnonzero(np.any(t[rows] != t[earlier], axis=1))
+    if len(differ):
+        i = differ[0]
+        raise ValueError(
+            f"sources {earlier[i]} and {rows[i]} are the same point with different targets "
+            f"({len(differ)} such pairs); a point can be sent to one place only"
+        )
+
+
+class _StaticIndex:
+    """A numpy array as a hashable static field (compared by identity)."""
+
+    def __init__(self, value: np.ndarray):
+        self.value = value
 
 
 def _check_init(init: RigidTransforms | None, model: ReducedModel) -> RigidTransforms:
     if init is None:
         return RigidTransforms.identity(model.num_nodes, model.nodes.dtype)
+    if not isinstance(init, RigidTransforms):
+        raise TypeError(f"init must be RigidTransforms, got {type(init).__name__}")
     if init.quat_wxyz.shape != (model.num_nodes, 4):
         raise ValueError(
             f"init has transforms of shape {init.quat_wxyz.shape[:-1]}, the model has "
             f"{model.num_nodes} nodes"
         )
-    return init
+    dtype = model.nodes.dtype
+    return RigidTransforms(init.quat_wxyz.astype(dtype), init.translation.astype(dtype))
 
 
 @eqx.filter_jit
@@ -448,9 +491,12 @@ def _solve_jit(params: _Params, support, init: RigidTransforms, spec: _Spec, pro
     handle_error = (
         jnp.max(jnp.linalg.norm(handle_res, axis=-1)) * problem.scale / jnp.sqrt(params.weight)
     )
+    # Sources outside every support (possible only when traced: `prepare` refuses
+    # concrete ones) have no deformation to move: the solve has failed, whatever it says.
+    supported = jnp.all(problem.handles.binding.raw_sum > 0)
     return Solution(
         raw.transforms,
-        raw.converged,
+        raw.converged & supported,
         raw.num_steps,
         terms["deformation"] + terms["constraint"],
         terms,

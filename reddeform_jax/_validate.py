@@ -11,12 +11,13 @@ def is_traced(x) -> bool:
     return isinstance(x, jax.core.Tracer)
 
 
-def check_points(x, name: str, *, allow_empty: bool = False) -> jax.Array:
-    """``x`` as a float array of shape `(N, 3)`; finite when concrete."""
+def check_points(x, name: str, *, allow_empty: bool = False, dtype=None) -> jax.Array:
+    """``x`` as a float array of shape `(N, 3)`; finite when concrete. With `dtype` (the
+    model's), cast to it, so that a float32 model takes float64 targets and the like."""
     if is_traced(x):
         if x.ndim != 2 or x.shape[-1] != 3:
             raise ValueError(f"{name} must have shape (N, 3), got {tuple(x.shape)}")
-        return x
+        return x if dtype is None else x.astype(dtype)
     try:
         arr = np.asarray(x)
     except Exception as e:  # ragged lists and the like
@@ -33,8 +34,9 @@ def check_points(x, name: str, *, allow_empty: bool = False) -> jax.Array:
         bad = int(np.sum(~np.all(np.isfinite(arr), axis=1)))
         raise ValueError(f"{name} contains NaN or inf ({bad} of {arr.shape[0]} rows)")
     # The widest float JAX allows here (float64 arrays become float32 without x64).
-    kind = arr.dtype if np.issubdtype(arr.dtype, np.floating) else np.dtype(float)
-    dtype = jax.dtypes.canonicalize_dtype(kind)
+    if dtype is None:
+        kind = arr.dtype if np.issubdtype(arr.dtype, np.floating) else np.dtype(float)
+        dtype = jax.dtypes.canonicalize_dtype(kind)
     return jnp.asarray(x, dtype=dtype)
 
 

@@ -6,6 +6,7 @@ import sys
 import textwrap
 
 import numpy as np
+import pytest
 
 import reddeform_jax as rd
 from reddeform_jax._demo import bar_scene
@@ -47,3 +48,29 @@ def test_float32_solve_matches_float64():
     # (the soft bending modes are resolved only to sqrt(eps) of the stiff handle term).
     np.testing.assert_allclose(f32["energy"], float(sol.energy), rtol=1e-4)
     assert np.abs(np.asarray(f32["points"]) - ref).max() <= 1e-2 * diag
+
+
+def test_float32_far_from_the_origin_is_as_accurate_as_its_coordinates():
+    # The blend is written about the node centroid, so a shape at 1e6 deforms to within
+    # about an ulp of its coordinates (0.0625 there) instead of several.
+    import trimesh
+
+    pts = np.asarray(trimesh.creation.box(extents=(4, 1, 1)).subdivide_to_size(0.5).vertices)
+    ends = np.flatnonzero(np.abs(pts[:, 0]) > 1.99)
+    targets = pts[ends].copy()
+    targets[pts[ends, 0] > 0, 2] += 1.0
+    near = rd.ReducedModel.from_points(pts.astype(np.float32), 20)
+    ref = rd.deform(near, rd.solve(near, pts[ends], targets).transforms, pts.astype(np.float32))
+    offset = np.array([1e6, -1e6, 1e6])
+    far_pts = (pts + offset).astype(np.float32)
+    with pytest.warns(rd.PrecisionWarning, match="resolve only"):
+        far = rd.ReducedModel.from_points(far_pts, 20)
+    sol = rd.solve(far, (pts[ends] + offset), targets + offset)
+    out = np.asarray(rd.deform(far, sol.transforms, far_pts), np.float64) - offset
+    assert bool(sol.converged)
+    assert np.abs(out - np.asarray(ref)).max() <= 1.0 * np.spacing(np.float32(1e6))
+
+
+def test_float32_near_the_origin_does_not_warn():
+    pts = np.random.default_rng(0).normal(size=(200, 3)).astype(np.float32) + 100.0
+    rd.ReducedModel.from_points(pts, 10)  # warnings are errors in this suite

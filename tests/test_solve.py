@@ -417,3 +417,105 @@ def test_prepared_solve_under_jit_compiles_once_and_differentiates(smooth):
     once = jax.jit(eqx.debug.assert_max_traces(loss, max_traces=1))
     for shift in (0.0, 0.1, -0.2):
         jax.block_until_ready(once(prepared, targets + shift))
+
+
+# --- Handles that leave rigid motions free, and other hostile inputs --------------------
+
+
+@pytest.fixture(scope="module")
+def coarse_bar():
+    """The 4 x 1 x 1 box at edge 0.5, its end-cap vertices and a lift of the right cap."""
+    pts = np.asarray(trimesh.creation.box(extents=(4, 1, 1)).subdivide_to_size(0.5).vertices)
+    ends = np.flatnonzero(np.abs(pts[:, 0]) > 1.99)
+    targets = pts[ends].copy()
+    targets[pts[ends, 0] > 0, 2] += 1.0
+    return pts, ends, targets
+
+
+@pytest.mark.parametrize("num_nodes", [20, 80])  # the dense path, and PCG with a coarse level
+@pytest.mark.parametrize("drag", ["pin_and_drag", "drag_one", "translate_one"])
+def test_one_or_two_handle_points_converge(coarse_bar, num_nodes, drag):
+    # One handle point leaves the rotations about it free, two the rotation about their
+    # line: a null space of J^T J that used to stall Gauss-Newton at the start.
+    pts, _, _ = coarse_bar
+    model = rd.ReducedModel.from_points(pts, num_nodes)
+    left, right = pts[:, 0].argmin(), pts[:, 0].argmax()
+    if drag == "pin_and_drag":
+        src = pts[[left, right]]
+        tg = src + [[0, 0, 0], [0, 0, 1.0]]
+    elif drag == "drag_one":
+        src, tg = pts[[right]], pts[[right]] + [0, 0, 1.0]
+    else:
+        src, tg = pts[:1], pts[:1] + 0.5
+    sol = rd.solve(model, src, tg)
+    ref = rd.solve(model, src, tg, solver="levenberg_marquardt")
+    assert bool(sol.converged) and int(sol.num_steps) < 60
+    assert float(sol.max_handle_error) < 1e-3 * diag(pts)
+    # The energy LM finds (dragging one point or translating is rigid: energy 0).
+    assert float(sol.energy) <= float(ref.energy) + 1e-6
+    if drag != "pin_and_drag":
+        assert float(sol.energy) < 1e-12
+
+
+def test_free_motions_are_removed_from_a_step():
+    from reddeform_jax._linalg import without_free_motions
+
+    pts = bar_points()
+    model = rd.ReducedModel.from_points(pts, num_nodes=30)
+    prepared = rd.prepare(model, pts[:1])
+    problem = prepared.problem.with_targets(jnp.asarray(pts[:1] + 0.1))
+    t = rd.RigidTransforms.identity(30)
+    jac = problem.jacobian(t)
+    centres = problem.nodes
+    # A rotation about the handle point (in normalised units), and an arbitrary step.
+    u = problem.handles.sources[0]
+    omega = jnp.array([0.3, -0.2, 0.5])
+    spin = jnp.concatenate([jnp.cross(omega, centres - u), jnp.broadcast_to(omega, (30, 3))], 1)
+    step = jax.random.normal(jax.random.PRNGKey(0), (30, 6))
+    kept = without_free_motions(jac, centres, step + spin)
+    np.testing.assert_allclose(kept, without_free_motions(jac, centres, step), atol=1e-12)
+    assert jnp.max(jnp.abs(without_free_motions(jac, centres, spin))) < 1e-12
+    # What J sees of the step is unchanged.
+    seen = lambda x: jnp.concatenate([r.reshape(-1) for r in jac.mv(x)])
+    np.testing.assert_allclose(seen(kept), seen(step + spin), atol=1e-6)
+
+
+def test_a_single_node_is_one_rigid_transform(coarse_bar):
+    pts, ends, targets = coarse_bar
+    model = rd.ReducedModel.from_points(pts, 1)
+    rigid = pts[ends] @ rot([0, 0, 1], 0.5).T + [1.0, 2.0, 3.0]
+    for solver in SOLVERS:
+        sol = rd.solve(model, pts[ends], rigid, solver=solver)
+        assert bool(sol.converged), solver
+        assert float(sol.max_handle_error) < 1e-9, solver
+        lifted = rd.solve(model, pts[ends], targets, solver=solver)
+        assert bool(lifted.converged) and np.isfinite(float(lifted.energy)), solver
+
+
+def test_mixed_dtypes_take_the_models(coarse_bar):
+    pts, ends, targets = coarse_bar
+    model = rd.ReducedModel.from_points(pts.astype(np.float32), 20)
+    sol = rd.solve(model, pts[ends], targets, init=rd.RigidTransforms.identity(20))
+    assert sol.transforms.translation.dtype == jnp.float32 and bool(sol.converged)
+    with pytest.raises(TypeError, match="init must be RigidTransforms"):
+        rd.solve(model, pts[ends], targets, init=np.zeros((20, 7)))
+
+
+def test_traced_sources_outside_every_support_do_not_converge(coarse_bar):
+    pts, ends, targets = coarse_bar
+    model = rd.ReducedModel.from_points(pts, 20)
+    solve = jax.jit(lambda src, tg: rd.solve(model, src, tg))
+    outside = pts[ends].copy()
+    outside[0] = [1e4, 0.0, 0.0]
+    assert not bool(solve(outside, targets).converged)
+    assert bool(solve(pts[ends], targets).converged)
+
+
+def test_a_point_sent_to_two_places_is_refused(coarse_bar):
+    pts, ends, targets = coarse_bar
+    model = rd.ReducedModel.from_points(pts, 20)
+    src = np.vstack([pts[ends], pts[ends[:1]]])
+    with pytest.raises(ValueError, match="same point with different targets"):
+        rd.solve(model, src, np.vstack([targets, targets[:1] + 1.0]))
+    # The same point twice with the same target is one handle counted twice: fine.
+    assert bool(rd.solve(model, src, np.vstack([targets, targets[:1]])).converged)

@@ -39,7 +39,8 @@ def linearize_project(problem: Problem, init: RigidTransforms, options: SolverOp
         )
         # ... and no further than a step's accuracy can matter (`SolverOptions.step_atol`).
         sol = solve_normal(
-            jac, -g, lam, options.linear, x0=warm, rtol=eta, atol=options.step_atol
+            jac, -g, lam + jac.regularisation(), options.linear, x0=warm, rtol=eta,
+            atol=options.step_atol,
         )
         t_new = t.retract_twist(sol.value)
         res_new = problem.residuals(t_new)

@@ -23,7 +23,12 @@ from equinox.internal import ω
 from jaxtyping import Array, Bool, Float, Int
 
 from .._jacobian import BlockJacobian, curvature
-from .._linalg import normal_preconditioner, rotated_preconditioner, solve_normal
+from .._linalg import (
+    normal_preconditioner,
+    rotated_preconditioner,
+    solve_normal,
+    without_free_motions,
+)
 from .._problem import Problem, chart, sum_squares, tangent_to_chart
 from .._rigid import RigidTransforms
 from ._common import RawResult, SolverOptions, report_progress
@@ -94,7 +99,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         if self.problem.rest_preconditioner is not None:
             eye = jnp.broadcast_to(jnp.eye(3, dtype=rotation.dtype), rotation.shape)
             return self.problem.rest_preconditioner, eye
-        return _zeros(eqx.filter_eval_shape(normal_preconditioner, jac)), rotation
+        return _zeros(eqx.filter_eval_shape(_preconditioner_of, jac)), rotation
 
     def _refresh(self, jac, rotation, state):
         """The preconditioner at node rotations `rotation`: the last one built, turned
@@ -112,7 +117,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         cos = [(jnp.sum(turn[a] * turn[b], axis=(-2, -1)) - 1.0) / 2.0 for a, b in pairs]
         stale = jnp.min(jnp.concatenate(cos)) < np.cos(REBUILD_ANGLE)
         precondition = jax.lax.cond(
-            stale, lambda: normal_preconditioner(jac), lambda: state.precondition
+            stale, lambda: _preconditioner_of(jac), lambda: state.precondition
         )
         built_at = jnp.where(stale, rotation, state.built_at)
         turn = jnp.where(stale, jnp.eye(3, dtype=turn.dtype), turn)
@@ -188,6 +193,8 @@ class StructuredNewtonDescent(optx.AbstractDescent):
             jac, grad, curved, rtol, turned, ~state.refused, handle_turn
         )
         exact = exact & ~first
+        centres = self.problem.nodes + chart(self.base, y).translation
+        newton = without_free_motions(jac, centres, newton)
         size = jnp.max(jnp.abs(newton))
         # A Newton step below `xtol` is the answer: stop there
         # (`_StructuredGaussNewton.terminate`), rather than let a search shrink it.
@@ -227,7 +234,8 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         the whole solve 3.3 s -> 2.8 s); the step after that tries again."""
         linear = self.options.linear
         solve = lambda s=None, normal=None: solve_normal(
-            jac, -grad, 0.0, linear, rtol=rtol, curvature=s, precondition=precondition,
+            jac, -grad, jac.regularisation(), linear, rtol=rtol, curvature=s,
+            precondition=precondition,
             normal=normal, atol=self.options.step_atol,
         )  # fmt: skip
         # Small problems (the dense Cholesky path) keep Gauss–Newton steps: there, under
@@ -255,12 +263,18 @@ class StructuredNewtonDescent(optx.AbstractDescent):
             lam = jnp.where(step_size > 0, 1.0 / jnp.where(step_size > 0, step_size, 1.0), jnp.inf)
             lam = jnp.minimum(lam, jnp.finfo(state.grad.dtype).max / 1e8)
             increment = solve_normal(
-                state.jac, -state.grad, lam, self.options.linear, rtol=state.eta,
+                state.jac, -state.grad, lam + state.jac.regularisation(), self.options.linear,
+                rtol=state.eta,
                 atol=self.options.step_atol,
             ).value
         else:
             increment = step_size * state.newton
         return tangent_to_chart(state.y, increment), state.result
+
+
+def _preconditioner_of(jac: BlockJacobian):
+    """The undamped steps' PCG preconditioner: of ``J^T J`` with its regularisation."""
+    return normal_preconditioner(jac, jac.regularisation())
 
 
 def _zeros(shapes):
