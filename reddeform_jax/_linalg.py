@@ -24,7 +24,6 @@ from ._batched import matvec, rmatvec
 from ._coarse import Clusters
 from ._spd import spd_solver
 
-
 # `without_free_motions`: a motion is free when ``J`` sees it at most this many times the
 # regularisation (per unit length of the motion).
 FREE_MOTION = 1e3
