@@ -24,10 +24,6 @@ from ._batched import matvec, rmatvec
 from ._coarse import Clusters
 from ._spd import spd_solver
 
-# `without_free_motions`: a motion is free when ``J`` sees it at most this many times the
-# regularisation (per unit length of the motion).
-FREE_MOTION = 1e3
-
 
 class CGResult(eqx.Module):
     value: Float[Array, "n 6"]
@@ -266,32 +262,3 @@ def _with_block(fine, groups, block, r):
 def _additive(fine, coarse, r):
     return fine(r) + coarse(r)
 
-
-def without_free_motions(jac, centres: Float[Array, "n 3"], x: Float[Array, "n 6"]):
-    """The step ``x`` `(n, 6)` less its part along the global rigid motions that the
-    objective leaves free, found as those that ``J`` barely sees (``|J m|^2`` below
-    `FREE_MOTION` times `BlockJacobian.regularisation` per unit ``|m|^2``).
-
-    Handles that pin one point leave the rotations about it free, two points the rotation
-    about their line. There ``J^T J`` is singular but for the residuals' own turning (of
-    order the objective) and the regularisation ``mu``: the solve divides whatever
-    misalignment of the gradient there is by ``mu`` and returns a step that mostly spins
-    the whole shape. The objective does not change along such a motion, so removing it
-    from the step loses no descent, and the steps shrink as the solver converges.
-    `centres` `(n, 3)`: the node centres ``p_i`` at the current pose."""
-    n = centres.shape[0]
-    arm = centres - jnp.mean(centres, axis=0)
-    eye = jnp.broadcast_to(jnp.eye(3, dtype=x.dtype), (n, 3, 3))
-    # Per node and motion: a translation e_a moves by (e_a, 0); a rotation about e_a by
-    # (e_a x arm, e_a).
-    move = jnp.concatenate([eye, jnp.zeros_like(eye)], -1)
-    turn = jnp.concatenate([jnp.cross(eye, arm[:, None, :]), eye], -1)
-    basis, _ = jnp.linalg.qr(jnp.concatenate([move, turn], 1).transpose(1, 0, 2).reshape(6, -1).T)
-    motions = basis.T.reshape(6, n, 6)
-    seen = jax.vmap(lambda m: jnp.concatenate([r.reshape(-1) for r in jac.mv(m)]))(motions)
-    gram = seen @ seen.T
-    value, vector = jnp.linalg.eigh(gram)
-    free = value <= FREE_MOTION * jac.regularisation()
-    directions = jnp.einsum("mk,mnc->knc", vector, motions)  # orthonormal, (6, n, 6)
-    along = jnp.where(free, jnp.einsum("knc,nc->k", directions, x), 0.0)
-    return x - jnp.einsum("k,knc->nc", along, directions)

@@ -23,9 +23,14 @@ from ._moments import PairMoments, pair_residuals
 from ._rigid import (
     RigidTransforms,
     quat_wxyz_multiply,
+    skew,
     so3_left_jacobian_inverse,
     twist_rotation_vector,
 )
+
+# `without_free_motions`: a global rigid motion is free when ``J`` sees it at most this
+# many times the steps' regularisation (per unit length of the motion).
+FREE_MOTION = 1e3
 
 
 class Problem(eqx.Module):
@@ -41,14 +46,18 @@ class Problem(eqx.Module):
     rest_preconditioner: object = None  # `normal_preconditioner` at rest, or None
     # Where `sums_handles`: the targets' moments (`target_moments`), for `gradient`.
     target_moments: Float[Array, "n 3 4"] | None = None
+    # The handle points span a plane, so no global rigid motion is free and the steps
+    # skip `without_free_motions` (known only for concrete sources; False when traced).
+    pinned: bool = eqx.field(static=True, default=False)
 
     @classmethod
     def build(
-        cls, nodes, moments: PairMoments, handles: Handles, num_clusters: int = 0, sigma=None
+        cls, nodes, moments: PairMoments, handles: Handles, num_clusters: int = 0, sigma=None,
+        pinned: bool = False,
     ) -> Problem:
         """`num_clusters`: clusters of the preconditioner's coarse level (0: none).
         `sigma` `(n,)`: the node widths, whose largest is the length scale of a model whose
-        nodes span no length (a single node)."""
+        nodes span no length (a single node). `pinned`: see the field."""
         # The normalisation does not change the minimiser, so it carries no gradient.
         centre = jax.lax.stop_gradient(jnp.mean(nodes, axis=0))
         extent = jax.lax.stop_gradient(jnp.max(nodes, axis=0) - jnp.min(nodes, axis=0))
@@ -66,7 +75,8 @@ class Problem(eqx.Module):
         nodes = to(nodes)
         gram = None if handles.cliques is None else HandleGram.build(handles, nodes)
         clusters = Clusters.farthest_point(nodes, num_clusters) if num_clusters else None
-        return cls(moments, handles, nodes, centre, scale, gram, clusters)._with_moments()
+        problem = cls(moments, handles, nodes, centre, scale, gram, clusters, pinned=pinned)
+        return problem._with_moments()
 
     def with_rest_preconditioner(self) -> Problem:
         """This problem with the PCG preconditioner of its rest pose (every transform the
@@ -133,6 +143,61 @@ class Problem(eqx.Module):
         centres = self.nodes + t.translation
         force, moment = handle_sums(jac.gram, centres, t.rotation_matrix, self.target_moments)
         return jac.rmv(res, handles=handle_gradient(force, moment)), moment
+
+
+def without_free_motions(
+    problem: Problem, t: RigidTransforms, residual, mu, x: Float[Array, "n 6"]
+) -> Float[Array, "n 6"]:
+    """The step ``x`` `(n, 6)` at pose ``t`` less its part along the global rigid motions
+    that the objective leaves free: those whose ``|J m|^2`` is at most `FREE_MOTION`
+    times the steps' regularisation ``mu`` per unit ``|m|^2``.
+
+    Handles that pin one point leave the rotations about it free, two points the rotation
+    about their line. There ``J^T J`` is singular but for the residuals' own turning and
+    ``mu``, and the solve divides whatever misalignment of the gradient there is by ``mu``:
+    steps that mostly spin the whole shape, which never shrink. The objective does not
+    change along such a motion, so removing it loses no descent.
+
+    ``J m`` of a global motion ``(v, omega)`` about the node centroid ``c`` needs no
+    product with ``J``: it turns every 3-vector of a pair residual (``e`` and the columns
+    of ``F``) by ``omega x``, and moves each handle point's ``D(u)`` by ``v + omega x
+    (D(u) - c)``; so ``J^T J`` on the six motions is a sum over the residuals, O(terms).
+    A `Problem.pinned` problem returns ``x`` as it is."""
+    if problem.pinned:
+        return x
+    pairs, handles = residual
+    centres = problem.nodes + t.translation
+    n, dtype = centres.shape[0], x.dtype
+    c = jnp.mean(centres, axis=0)
+    eye = jnp.eye(3, dtype=dtype)
+
+    def spin_gram(w):  # sum of [w]x^T [w]x = |w|^2 I - w w^T over 3-vectors w `(m, 3)`
+        return jnp.sum(w * w) * eye - w.T @ w
+
+    # |J m|^2 on the motions (translations, then rotations about c).
+    root = jnp.sqrt(problem.handles.weight)
+    arm = handles / root + problem.handles.targets - c  # D(u_l) - c
+    cross = -root**2 * jnp.sum(skew(arm), axis=0)
+    columns = jnp.swapaxes(pairs[:, 3:].reshape(-1, 3, 3), -1, -2).reshape(-1, 3)  # of F
+    turned = spin_gram(pairs[:, :3]) + spin_gram(columns) + root**2 * spin_gram(arm)
+    seen = jnp.block([[root**2 * arm.shape[0] * eye, cross], [cross.T, turned]])
+    # The motions' own Gram |m|^2, and the motions as steps `(6, n, 6)`.
+    offset = centres - c
+    zero = jnp.zeros_like(eye)
+    length = jnp.block([[n * eye, zero], [zero, n * eye + spin_gram(offset)]])
+    ones = jnp.broadcast_to(eye, (n, 3, 3))
+    moves = jnp.concatenate([ones, jnp.zeros_like(ones)], -1)  # (n, a, 6)
+    turns = jnp.concatenate([skew(offset), ones], -1)  # rows a: (e_a x offset, e_a)
+    motions = jnp.concatenate([moves, turns], 1).transpose(1, 0, 2)
+    # Orthonormal motions diagonalising |J m|^2: a generalised eigenproblem.
+    lower = jnp.linalg.cholesky(length)
+    inv = jax.scipy.linalg.solve_triangular(lower, jnp.eye(6, dtype=dtype), lower=True)
+    value, vector = jnp.linalg.eigh(inv @ seen @ inv.T)
+    coefficients = inv.T @ vector  # columns: motions of unit length
+    free = value <= FREE_MOTION * mu
+    along = coefficients.T @ jnp.einsum("mnc,nc->m", motions, x)
+    along = jnp.where(free, along, 0.0)
+    return x - jnp.einsum("m,mnc->nc", coefficients @ along, motions)
 
 
 def sum_squares(res) -> Float[Array, ""]:

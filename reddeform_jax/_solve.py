@@ -85,6 +85,7 @@ class _Spec(eqx.Module):
     pair_weight: object = eqx.field(static=True)
     solver: str = eqx.field(static=True)
     options: SolverOptions
+    pinned: bool = eqx.field(static=True, default=False)  # `Problem.pinned`
 
 
 class _Params(eqx.Module):
@@ -112,7 +113,7 @@ def _problem(params: _Params, support, spec: _Spec) -> Problem:
     binding = bind(m.weight, m.nodes, m.sigma, params.sources, m.k_support, indices)
     handles = Handles(params.sources, params.targets, binding, params.weight, cliques)
     num_clusters = spec.options.linear.num_clusters(m.num_nodes)
-    return Problem.build(m.nodes, moments, handles, num_clusters, m.sigma)
+    return Problem.build(m.nodes, moments, handles, num_clusters, m.sigma, spec.pinned)
 
 
 @eqx.filter_custom_vjp
@@ -372,7 +373,7 @@ def prepare(
         linear=linear,
         exact_hessian=exact_hessian,
     )
-    spec = _Spec(energy, method, pair_weight, solver, options)
+    spec = _Spec(energy, method, pair_weight, solver, options, _spans_plane(sources))
     weight = jnp.asarray(constraint_weight, model.nodes.dtype)
     # The targets are filled in by each solve; nothing prepared depends on them.
     params = _Params(model, sources, sources, weight, quadrature)
@@ -384,6 +385,16 @@ def prepare(
             "widen sigma"
         )
     return PreparedSolve(params, support, spec, problem, _repeated_sources(sources))
+
+
+def _spans_plane(sources) -> bool:
+    """Whether concrete `sources` `(L, 3)` span a plane (are not all on one line), to
+    round-off of their extent: then handles pin every global rigid motion."""
+    if is_traced(sources):
+        return False
+    points = np.asarray(sources, np.float64)
+    spread = np.linalg.svd(points - points.mean(0), compute_uv=False)
+    return len(spread) > 1 and bool(spread[1] > 1e-6 * spread[0])
 
 
 def _repeated_sources(sources) -> np.ndarray | None:

@@ -458,26 +458,41 @@ def test_one_or_two_handle_points_converge(coarse_bar, num_nodes, drag):
 
 
 def test_free_motions_are_removed_from_a_step():
-    from reddeform_jax._linalg import without_free_motions
+    from reddeform_jax._problem import without_free_motions
 
     pts = bar_points()
     model = rd.ReducedModel.from_points(pts, num_nodes=30)
     prepared = rd.prepare(model, pts[:1])
     problem = prepared.problem.with_targets(jnp.asarray(pts[:1] + 0.1))
+    assert not problem.pinned
     t = rd.RigidTransforms.identity(30)
+    res = problem.residuals(t)
     jac = problem.jacobian(t)
-    centres = problem.nodes
-    # A rotation about the handle point (in normalised units), and an arbitrary step.
-    u = problem.handles.sources[0]
+    drop = lambda x: without_free_motions(problem, t, res, jac.regularisation(), x)
+    # A rotation about the handle point's target (normalised units), and a random step.
+    u = problem.handles.targets[0]
     omega = jnp.array([0.3, -0.2, 0.5])
+    centres = problem.nodes
     spin = jnp.concatenate([jnp.cross(omega, centres - u), jnp.broadcast_to(omega, (30, 3))], 1)
     step = jax.random.normal(jax.random.PRNGKey(0), (30, 6))
-    kept = without_free_motions(jac, centres, step + spin)
-    np.testing.assert_allclose(kept, without_free_motions(jac, centres, step), atol=1e-12)
-    assert jnp.max(jnp.abs(without_free_motions(jac, centres, spin))) < 1e-12
-    # What J sees of the step is unchanged.
+    assert jnp.max(jnp.abs(drop(spin))) < 1e-12
+    np.testing.assert_allclose(drop(step + spin), drop(step), atol=1e-12)
+    # Only free motions go: what J sees of the step is unchanged, and a translation stays.
     seen = lambda x: jnp.concatenate([r.reshape(-1) for r in jac.mv(x)])
-    np.testing.assert_allclose(seen(kept), seen(step + spin), atol=1e-6)
+    np.testing.assert_allclose(seen(drop(step)), seen(step), atol=1e-9)
+    move = jnp.zeros((30, 6)).at[:, 0].set(1.0)
+    np.testing.assert_allclose(drop(move), move, atol=1e-12)
+
+
+def test_handles_spanning_a_plane_pin_every_rigid_motion():
+    pts = bar_points()
+    model = rd.ReducedModel.from_points(pts, num_nodes=30)
+    assert rd.prepare(model, pts[:3]).problem.pinned == (
+        np.linalg.matrix_rank(pts[1:3] - pts[0]) == 2
+    )
+    assert not rd.prepare(model, pts[:2]).problem.pinned
+    left, right = end_handles(pts)
+    assert rd.prepare(model, pts[np.concatenate([left, right])]).problem.pinned
 
 
 def test_a_single_node_is_one_rigid_transform(coarse_bar):

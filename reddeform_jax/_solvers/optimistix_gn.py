@@ -23,13 +23,8 @@ from equinox.internal import ω
 from jaxtyping import Array, Bool, Float, Int
 
 from .._jacobian import BlockJacobian, curvature
-from .._linalg import (
-    normal_preconditioner,
-    rotated_preconditioner,
-    solve_normal,
-    without_free_motions,
-)
-from .._problem import Problem, chart, sum_squares, tangent_to_chart
+from .._linalg import normal_preconditioner, rotated_preconditioner, solve_normal
+from .._problem import Problem, chart, sum_squares, tangent_to_chart, without_free_motions
 from .._rigid import RigidTransforms
 from ._common import RawResult, SolverOptions, report_progress
 
@@ -193,8 +188,9 @@ class StructuredNewtonDescent(optx.AbstractDescent):
             jac, grad, curved, rtol, turned, ~state.refused, handle_turn
         )
         exact = exact & ~first
-        centres = self.problem.nodes + chart(self.base, y).translation
-        newton = without_free_motions(jac, centres, newton)
+        newton = without_free_motions(
+            self.problem, chart(self.base, y), f_info.residual, jac.regularisation(), newton
+        )
         size = jnp.max(jnp.abs(newton))
         # A Newton step below `xtol` is the answer: stop there
         # (`_StructuredGaussNewton.terminate`), rather than let a search shrink it.
