@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -35,22 +36,40 @@ def deform(
 ) -> Float[Array, "N 3"]:
     """Deform ``points`` `(N, 3)` by the blend of the node-centred ``transforms``.
 
-    Each point is bound to its ``model.k_support`` nearest nodes (a KD-tree outside jit or
-    for closed-over constants, an exact top-k inside a trace); pass ``binding`` from
-    `ReducedModel.bind` to reuse it. Cost O(N K) after binding. Pure, jit-able,
-    vmap-able over transform sets, and differentiable in the transforms, the points and
-    the model's ``nodes`` and ``sigma``. Points outside every node's support are an error.
+    Each point is bound to its ``model.k_support`` nearest nodes by a KD-tree: at once when
+    the points and the model are not traced (closed over by a `jax.jit` included: then
+    the compiled function only blends), through a host callback when they are (on CPU;
+    see `nearest_nodes`); pass ``binding`` from `ReducedModel.bind` to reuse one. Cost
+    O(N K) after binding. Pure, jit-able, vmap-able over transform sets, and differentiable
+    in the transforms, the points and the model's ``nodes`` and ``sigma``. Points outside
+    every node's support are an error.
     """
     if transforms.quat_wxyz.shape[-2] != model.num_nodes:
         raise ValueError(
             f"transforms are for {transforms.quat_wxyz.shape[-2]} nodes, the model has "
             f"{model.num_nodes}"
         )
-    points = check_points(points, "points")
+    points, binding = _points_and_binding(model, points, binding)
     if not (is_traced(transforms.quat_wxyz) or is_traced(transforms.translation)):
         if not (np.all(np.isfinite(transforms.quat_wxyz))
                 and np.all(np.isfinite(transforms.translation))):
             raise ValueError("transforms contain NaN or inf")
-    if binding is None:
-        binding = model.bind(points)
     return blend(model.nodes, transforms, points, binding)
+
+
+def _points_and_binding(model: ReducedModel, points, binding: Binding | None):
+    """Checked ``points`` `(N, 3)` and their binding (``binding`` when given).
+
+    Whatever is not a tracer on entry is kept concrete: inside a `jax.jit`, a jnp op on a
+    closed-over numpy array returns a tracer, which would hide from the neighbour search
+    that the points are constants. With points, nodes and widths all constants the whole
+    binding is computed once, while tracing, and the compiled function only blends.
+    """
+    if is_traced(points):
+        points = check_points(points, "points")
+    else:
+        with jax.ensure_compile_time_eval():
+            points = check_points(points, "points")
+            if binding is None and not (is_traced(model.nodes) or is_traced(model.sigma)):
+                binding = model.bind(points)
+    return points, model.bind(points) if binding is None else binding

@@ -16,11 +16,11 @@ the widths. What ``sigma`` means depends on the family:
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
-import numpy as np
-import scipy.spatial
 from jaxtyping import Array, Float, Int
+
+# The neighbour search has its own module; importers of this one find it here too.
+from ._neighbours import nearest_nodes as nearest_nodes
 
 WEIGHT_FAMILIES = ("gaussian", "wendland", "embedded", "cells")
 
@@ -82,38 +82,6 @@ def raw_weights(weight, nodes, sigma, points, indices, d_max=None):
     if weight == "cells":
         return cell_indicator(offset, width)
     raise ValueError(f"unknown weight {weight!r}; choose one of {WEIGHT_FAMILIES}")
-
-
-def _is_concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in xs)
-
-
-def nearest_nodes(nodes, points, k: int) -> Int[Array, "N k"]:
-    """Indices of the ``k`` nearest nodes of every point, nearest first.
-
-    A KD-tree when the inputs are concrete (outside jit, or closed-over constants);
-    inside a trace, an exact brute-force top-k in chunks of points, O(N n) time.
-    Indices are piecewise constant, so gradients never flow through them.
-    """
-    n = nodes.shape[0]
-    if k > n:
-        raise ValueError(f"asked for {k} nearest nodes but the model has only {n}")
-    if _is_concrete(nodes, points):
-        tree = scipy.spatial.cKDTree(np.asarray(nodes, dtype=np.float64))
-        _, idx = tree.query(np.asarray(points, dtype=np.float64), k=k)
-        return jnp.asarray(np.asarray(idx).reshape(len(points), k), dtype=jnp.int32)
-    nodes = jax.lax.stop_gradient(nodes)
-    points = jax.lax.stop_gradient(points)
-    chunk = max(1, min(points.shape[0], 2**22 // max(n, 1)))
-    num = -(-points.shape[0] // chunk)
-    padded = jnp.pad(points, ((0, num * chunk - points.shape[0]), (0, 0)))
-
-    def one(block):
-        d2 = jnp.sum((block[:, None, :] - nodes[None]) ** 2, axis=-1)
-        return jax.lax.top_k(-d2, k)[1]
-
-    idx = jax.lax.map(one, padded.reshape(num, chunk, 3))
-    return idx.reshape(-1, k)[: points.shape[0]].astype(jnp.int32)
 
 
 def support_size(weight: str, k_support: int, num_nodes: int) -> int:
