@@ -28,6 +28,11 @@ def blend(nodes, transforms: RigidTransforms, points, binding: Binding):
     return blended[:, 0:9:3] * x + blended[:, 1:9:3] * y + blended[:, 2:9:3] * z + blended[:, 9:]
 
 
+# Compiled once per shape: called outside a trace, the blend op by op took 30x the
+# compiled time (43k points, K = 8: 31 ms against 1 ms); inside one, this inlines.
+_compiled_blend = jax.jit(blend)
+
+
 def deform(
     model: ReducedModel,
     transforms: RigidTransforms,
@@ -54,7 +59,7 @@ def deform(
         if not (np.all(np.isfinite(transforms.quat_wxyz))
                 and np.all(np.isfinite(transforms.translation))):
             raise ValueError("transforms contain NaN or inf")
-    return blend(model.nodes, transforms, points, binding)
+    return _compiled_blend(model.nodes, transforms, points, binding)
 
 
 def _points_and_binding(model: ReducedModel, points, binding: Binding | None):
