@@ -1,0 +1,361 @@
+"""`deform` and `energy` called the ways users write them (inside `jax.jit` closing over the
+model and points, with points or model as traced arguments, under `jax.vmap`, through
+`jax.value_and_grad`), each against the tuned call: a pre-computed binding
+(``rd.deform(model, T, points, binding=b)``), or for `energy` the jit closing over the model.
+
+Rows are `ROWS`, a list of ``(name, setup)``: ``setup(fixture)`` returns a `Case` (what to
+call, the tuned counterpart it is measured against, and how to compare their outputs). To
+add a row (e.g. a `solve` called naturally), append an entry.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import numpy as np
+
+from . import _common as C
+
+TITLE = "Natural calls: deform and energy as users write them, against the tuned call"
+COLUMNS = ["call", "time_median_s", "time_min_s", "time_max_s", "time_runs", "tuned",
+           "tuned_median_s", "ratio_vs_tuned", "compile_s", "max_diff"]
+MESH = "armadillo.obj"
+NUM_NODES = 300
+BATCH = 16
+
+
+@dataclasses.dataclass
+class Fixture:
+    """What every row may use: a model on a mesh and transforms for it."""
+
+    model: object  # rd.ReducedModel
+    points: np.ndarray  # (N, 3) float64, the mesh vertices
+    points_jax: object  # the same as a jax Array
+    transforms: object  # rd.RigidTransforms for the model's nodes
+    batch: object  # BATCH transform sets, stacked along a leading axis
+    binding: object  # model.bind(points), the tuned call's binding
+    diag: float  # bounding-box diagonal of the points
+
+
+@dataclasses.dataclass
+class Case:
+    """``call()`` and ``tuned()`` return comparable pytrees; ``tuned_name`` names the tuned
+    call (``tuned`` None: the row has no tuned counterpart, only its time). ``scale``:
+    what a difference is relative to (``"diag"``: the points' diagonal; ``"max"``: the
+    largest entry of the tuned output)."""
+
+    call: Callable
+    tuned: Callable | None
+    tuned_name: str
+    scale: str = "diag"
+
+
+def _loss(out):
+    import jax.numpy as jnp
+
+    return jnp.sum(jnp.sin(3.0 * out))
+
+
+# ---------------------------------------------------------------------------------------
+# deform
+# ---------------------------------------------------------------------------------------
+
+
+def _tuned_deform(f: Fixture) -> Callable:
+    import jax
+
+    import reddeform_jax as rd
+
+    fn = jax.jit(lambda T: rd.deform(f.model, T, f.points, binding=f.binding))
+    return lambda: fn(f.transforms)
+
+
+def _deform_closed_numpy(f: Fixture) -> Case:
+    import jax
+
+    import reddeform_jax as rd
+
+    fn = jax.jit(lambda T: rd.deform(f.model, T, f.points))
+    return Case(lambda: fn(f.transforms), _tuned_deform(f), "deform, binding given")
+
+
+def _deform_closed_jax(f: Fixture) -> Case:
+    import jax
+
+    import reddeform_jax as rd
+
+    fn = jax.jit(lambda T: rd.deform(f.model, T, f.points_jax))
+    return Case(lambda: fn(f.transforms), _tuned_deform(f), "deform, binding given")
+
+
+def _deform_points_traced(f: Fixture) -> Case:
+    import jax
+
+    import reddeform_jax as rd
+
+    fn = jax.jit(lambda T, x: rd.deform(f.model, T, x))
+    return Case(lambda: fn(f.transforms, f.points_jax), _tuned_deform(f),
+                "deform, binding given")
+
+
+def _deform_points_traced_new(f: Fixture) -> Case:
+    import jax
+    import jax.numpy as jnp
+
+    import reddeform_jax as rd
+
+    # Two point sets, alternated: every call searches afresh (the callback's memory of
+    # its last query never matches).
+    sets = [f.points_jax, f.points_jax + jnp.asarray(1e-9 * f.diag)]
+    fn = jax.jit(lambda T, x: rd.deform(f.model, T, x))
+    step = iter(range(10**9))
+    # Not compared: shifting the points may change which node is a point's K-th nearest.
+    return Case(lambda: fn(f.transforms, sets[next(step) % 2]), _tuned_deform(f),
+                "deform, binding given", "none")
+
+
+def _deform_model_traced(f: Fixture) -> Case:
+    import jax
+
+    import reddeform_jax as rd
+
+    fn = jax.jit(lambda m, T: rd.deform(m, T, f.points))
+    return Case(lambda: fn(f.model, f.transforms), _tuned_deform(f), "deform, binding given")
+
+
+def _deform_all_traced(f: Fixture) -> Case:
+    import jax
+
+    import reddeform_jax as rd
+
+    fn = jax.jit(rd.deform)
+    return Case(lambda: fn(f.model, f.transforms, f.points_jax), _tuned_deform(f),
+                "deform, binding given")
+
+
+def _deform_eager(f: Fixture) -> Case:
+    import reddeform_jax as rd
+
+    return Case(lambda: rd.deform(f.model, f.transforms, f.points),
+                lambda: rd.deform(f.model, f.transforms, f.points, binding=f.binding),
+                "deform eager, binding given")
+
+
+def _deform_vmap(f: Fixture) -> Case:
+    import jax
+
+    import reddeform_jax as rd
+
+    fn = jax.jit(jax.vmap(lambda T: rd.deform(f.model, T, f.points)))
+    tuned = jax.jit(jax.vmap(lambda T: rd.deform(f.model, T, f.points, binding=f.binding)))
+    return Case(lambda: fn(f.batch), lambda: tuned(f.batch),
+                f"vmap over {BATCH} transform sets, binding given")
+
+
+def _deform_grad_transforms(f: Fixture) -> Case:
+    import jax
+
+    import reddeform_jax as rd
+
+    fn = jax.jit(jax.value_and_grad(lambda T: _loss(rd.deform(f.model, T, f.points))))
+    tuned = jax.jit(jax.value_and_grad(
+        lambda T: _loss(rd.deform(f.model, T, f.points, binding=f.binding))))
+    return Case(lambda: fn(f.transforms), lambda: tuned(f.transforms),
+                "value_and_grad(T), binding given", "max")
+
+
+def _fixed_search_bind(m, x, f: Fixture):
+    """The binding of ``x`` to the nodes of ``m`` with the tuned call's indices: the
+    weights (and their gradients) are recomputed, the search is not."""
+    from reddeform_jax._weights import bind
+
+    return bind(m.weight, m.nodes, m.sigma, x, m.k_support, f.binding.indices)
+
+
+def _deform_grad_points_model(f: Fixture) -> Case:
+    import jax
+
+    import reddeform_jax as rd
+
+    def natural(T, x, m):
+        return _loss(rd.deform(m, T, x))
+
+    def tuned(T, x, m):
+        return _loss(rd.deform(m, T, x, binding=_fixed_search_bind(m, x, f)))
+
+    fn = jax.jit(jax.value_and_grad(natural, argnums=(0, 1, 2)))
+    ref = jax.jit(jax.value_and_grad(tuned, argnums=(0, 1, 2)))
+    args = (f.transforms, f.points_jax, f.model)
+    return Case(lambda: fn(*args), lambda: ref(*args),
+                "value_and_grad(T, points, model), search given", "max")
+
+
+# ---------------------------------------------------------------------------------------
+# energy
+# ---------------------------------------------------------------------------------------
+
+
+def _tuned_energy(f: Fixture, kind: str) -> Callable:
+    import jax
+
+    import reddeform_jax as rd
+
+    fn = jax.jit(lambda T: rd.energy(f.model, T, kind=kind))
+    return lambda: fn(f.transforms)
+
+
+def _energy_eager(kind: str):
+    def setup(f: Fixture) -> Case:
+        import reddeform_jax as rd
+
+        return Case(lambda: rd.energy(f.model, f.transforms, kind=kind),
+                    _tuned_energy(f, kind), f"energy {kind}, jit closing over the model", "max")
+
+    return setup
+
+
+def _energy_model_traced(kind: str):
+    def setup(f: Fixture) -> Case:
+        import jax
+
+        import reddeform_jax as rd
+
+        fn = jax.jit(lambda m, T: rd.energy(m, T, kind=kind))
+        return Case(lambda: fn(f.model, f.transforms), _tuned_energy(f, kind),
+                    f"energy {kind}, jit closing over the model", "max")
+
+    return setup
+
+
+def _energy_grad(kind: str):
+    def setup(f: Fixture) -> Case:
+        import jax
+
+        import reddeform_jax as rd
+
+        fn = jax.jit(jax.value_and_grad(lambda m, T: rd.energy(m, T, kind=kind),
+                                        argnums=(0, 1)))
+        out = jax.jit(lambda m, T: rd.energy(m, T, kind=kind))
+        return Case(lambda: fn(f.model, f.transforms), lambda: out(f.model, f.transforms),
+                    f"energy {kind}, model traced (value only)", "none")
+
+    return setup
+
+
+def _energy_point_set(f: Fixture) -> Case:
+    import jax
+
+    import reddeform_jax as rd
+
+    # Quadrature over the mesh's vertices: the rule binds its points to the nodes inside
+    # the energy's trace, so it exercises the traced neighbour search.
+    rule = rd.PointSet(f.points_jax)
+    fn = jax.jit(lambda T: rd.energy(f.model, T, method="quadrature", quadrature=rule))
+    return Case(lambda: fn(f.transforms), None, "", "none")
+
+
+ROWS: list[tuple[str, Callable[[Fixture], Case]]] = [
+    ("deform: jit closing over model and numpy points", _deform_closed_numpy),
+    ("deform: jit closing over model and jax points", _deform_closed_jax),
+    ("deform: jit, points traced (same points each call)", _deform_points_traced),
+    ("deform: jit, points traced (new points each call)", _deform_points_traced_new),
+    ("deform: jit, model traced, points closed over", _deform_model_traced),
+    ("deform: jax.jit(rd.deform), model and points traced", _deform_all_traced),
+    ("deform: eager, no binding", _deform_eager),
+    (f"deform: jit(vmap over {BATCH} transform sets), points closed over", _deform_vmap),
+    ("deform: jit(value_and_grad w.r.t. T), points closed over", _deform_grad_transforms),
+    ("deform: jit(value_and_grad w.r.t. T, points, model)", _deform_grad_points_model),
+    ("energy generalized: eager", _energy_eager("generalized")),
+    ("energy generalized: jit, model traced", _energy_model_traced("generalized")),
+    ("energy generalized: jit(value_and_grad w.r.t. model, T)", _energy_grad("generalized")),
+    ("energy sumner: jit, model traced", _energy_model_traced("sumner")),
+    ("energy generalized_neighbor: jit, model traced",
+     _energy_model_traced("generalized_neighbor")),
+    ("energy generalized: jit, PointSet quadrature over the vertices", _energy_point_set),
+]
+
+
+def _fixture(ctx: C.Context) -> tuple[Fixture, str] | None:
+    import jax.numpy as jnp
+
+    import reddeform_jax as rd
+
+    if ctx.smoke:
+        scene, num_nodes = C.bar_scene(edge=0.2), 30
+    else:
+        scene, num_nodes = C.mesh_scene(MESH), NUM_NODES
+        if scene is None:
+            return None
+    pts = scene.vertices
+    model = rd.ReducedModel.from_points(pts, num_nodes=num_nodes, seed=0)
+    rng = np.random.default_rng(0)
+
+    def transforms(seed):
+        r = np.random.default_rng(seed)
+        q = r.normal(size=(num_nodes, 4)) * np.array([1.0, 0.1, 0.1, 0.1])
+        q[:, 0] = np.abs(q[:, 0]) + 1.0
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        t = 0.01 * scene.extent * r.normal(size=(num_nodes, 3))
+        return rd.RigidTransforms(jnp.asarray(q), jnp.asarray(t))
+
+    sets = [transforms(int(s)) for s in rng.integers(0, 2**31, BATCH)]
+    batch = rd.RigidTransforms(jnp.stack([s.quat_wxyz for s in sets]),
+                               jnp.stack([s.translation for s in sets]))
+    fx = Fixture(model, pts, jnp.asarray(pts), transforms(1), batch, model.bind(pts),
+                 scene.extent)
+    return fx, scene.name
+
+
+def _max_diff(out, ref, scale: str, diag: float):
+    import jax
+
+    if scale == "none":
+        return None
+    a, b = jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(ref)
+    if len(a) != len(b):
+        return float("inf")
+    diff = max(float(np.max(np.abs(np.asarray(x) - np.asarray(y)))) for x, y in zip(a, b))
+    if scale == "diag":
+        return diff / diag
+    return diff / max(max(float(np.max(np.abs(np.asarray(y)))) for y in b), 1e-300)
+
+
+def run(ctx: C.Context):
+    made = _fixture(ctx)
+    if made is None:
+        return [], [], f"Skipped: {C.MESH_DIR / MESH} is absent."
+    fx, mesh = made
+    repeats = max(ctx.repeats, 2 if ctx.smoke else 15)
+    rows = []
+    for name, setup in ROWS:
+        ctx.advance(name)
+        case = setup(fx)
+        # Tuned first, then the natural call, back to back, so that the shared machine's
+        # slow minutes fall on both.
+        tuned = None if case.tuned is None else C.timed(case.tuned, repeats=repeats)
+        t = C.timed(case.call, repeats=repeats)
+        row = {"call": name, "mesh": mesh, "points": len(fx.points),
+               "nodes": fx.model.num_nodes, **C.stats_row("time", t),
+               "compile_s": t["first"] - t["median"]}
+        if tuned is not None:
+            row.update(tuned=case.tuned_name, tuned_median_s=tuned["median"],
+                       ratio_vs_tuned=t["median"] / tuned["median"],
+                       max_diff=_max_diff(t["out"], tuned["out"], case.scale, fx.diag))
+        rows.append(row)
+    by_name = {r["call"]: r for r in rows}
+    targets = []
+    for name in ("deform: jit closing over model and numpy points",
+                 "deform: jit, points traced (same points each call)",
+                 "deform: jit, model traced, points closed over"):
+        r = by_name[name]
+        targets.append(C.target(f"{name} vs binding given", "<= 1.5x",
+                                f"{r['ratio_vs_tuned']:.2f}x", r["ratio_vs_tuned"] <= 1.5))
+    notes = (f"{mesh}: {len(fx.points)} vertices, {fx.model.num_nodes} nodes, K = "
+             f"{fx.model.k_support}, float64; per-call medians of {repeats} warm calls, each "
+             "row's tuned call timed just before it. max_diff: largest difference from the "
+             "tuned call's output, over the points' diagonal (deform) or the output's largest "
+             "entry (gradients). Rows with traced points or model re-evaluate the binding's "
+             "weights (O(N K), gathers) every call, which the tuned call does not; the search "
+             "itself is a host KD-tree that repeats answer from memory.")
+    return rows, targets, notes
