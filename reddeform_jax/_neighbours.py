@@ -51,8 +51,9 @@ class _HostSearch:
 
     It keeps its last inputs (copies: the buffers it is handed are not its own) and
     result, and answers a repeated query from them; that is what makes a compiled function
-    with traced points as cheap as one with a pre-computed binding when the points do not
-    change between calls. One instance belongs to one traced call site, never shared.
+    with traced points skip the search when the points do not change between calls (the
+    memory costs one copy of the last inputs and indices). One instance belongs to one
+    traced call site, never shared.
     """
 
     def __init__(self, k: int):
