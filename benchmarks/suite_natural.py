@@ -321,20 +321,41 @@ def _max_diff(out, ref, scale: str, diag: float):
     return diff / max(max(float(np.max(np.abs(np.asarray(y)))) for y in b), 1e-300)
 
 
+def _timed_pair(call: Callable, tuned: Callable | None, repeats: int):
+    """`C.timed` of ``call`` and ``tuned``, their timed calls interleaved one by one so
+    that the shared machine's slow seconds fall on both alike."""
+    import statistics
+    import time
+
+    import jax
+
+    fns = [call] if tuned is None else [call, tuned]
+    first, out, times = [], [None] * len(fns), [[] for _ in fns]
+    for fn in fns:  # warm-up: compiles
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        first.append(time.perf_counter() - start)
+    for _ in range(repeats):
+        for i, fn in enumerate(fns):
+            start = time.perf_counter()
+            out[i] = jax.block_until_ready(fn())
+            times[i].append(time.perf_counter() - start)
+    stats = [{"median": statistics.median(ts), "min": min(ts), "max": max(ts), "first": f,
+              "n": len(ts), "out": o} for ts, f, o in zip(times, first, out)]
+    return stats[0], (stats[1] if tuned is not None else None)
+
+
 def run(ctx: C.Context):
     made = _fixture(ctx)
     if made is None:
         return [], [], f"Skipped: {C.MESH_DIR / MESH} is absent."
     fx, mesh = made
-    repeats = max(ctx.repeats, 2 if ctx.smoke else 15)
+    repeats = max(ctx.repeats, 2 if ctx.smoke else 21)
     rows = []
     for name, setup in ROWS:
         ctx.advance(name)
         case = setup(fx)
-        # Tuned first, then the natural call, back to back, so that the shared machine's
-        # slow minutes fall on both.
-        tuned = None if case.tuned is None else C.timed(case.tuned, repeats=repeats)
-        t = C.timed(case.call, repeats=repeats)
+        t, tuned = _timed_pair(case.call, case.tuned, repeats)
         row = {"call": name, "mesh": mesh, "points": len(fx.points),
                "nodes": fx.model.num_nodes, **C.stats_row("time", t),
                "compile_s": t["first"] - t["median"]}
@@ -352,10 +373,11 @@ def run(ctx: C.Context):
         targets.append(C.target(f"{name} vs binding given", "<= 1.5x",
                                 f"{r['ratio_vs_tuned']:.2f}x", r["ratio_vs_tuned"] <= 1.5))
     notes = (f"{mesh}: {len(fx.points)} vertices, {fx.model.num_nodes} nodes, K = "
-             f"{fx.model.k_support}, float64; per-call medians of {repeats} warm calls, each "
-             "row's tuned call timed just before it. max_diff: largest difference from the "
-             "tuned call's output, over the points' diagonal (deform) or the output's largest "
-             "entry (gradients). Rows with traced points or model re-evaluate the binding's "
-             "weights (O(N K), gathers) every call, which the tuned call does not; the search "
-             "itself is a host KD-tree that repeats answer from memory.")
+             f"{fx.model.k_support}, float64; per-call medians of {repeats} warm calls, "
+             "interleaved one by one with those of the row's tuned call. max_diff: largest "
+             "difference from the tuned call's output, over the points' diagonal (deform) or "
+             "the output's largest entry (gradients). Rows with traced points or model "
+             "re-evaluate the binding's weights (O(N K), with gathers) every call, which the "
+             "tuned call does not; their search is a host KD-tree callback that answers a "
+             "repeated query from memory (the 'new points' row searches every call).")
     return rows, targets, notes
