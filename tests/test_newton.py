@@ -160,12 +160,40 @@ def test_coarse_level_is_the_galerkin_projection(setup, exact_blocks):
     for c, block in enumerate(np.asarray(level.gram())):
         gram[6 * c : 6 * c + 6, 6 * c : 6 * c + 6] = block
     np.testing.assert_allclose(gram, p.T @ p, atol=1e-12)
-    # The correction solves the coarse system exactly: P^T A (P A_c^-1 P^T r) = P^T r.
+    # The correction solves the coarse system exactly, with its floor on the global rigid
+    # motions: (P^T A P + F) x_c = P^T r for x = P x_c.
     damping = 0.3
     apply = level.correction(jac, damping)
     a = normal + damping * np.eye(6 * n)
     x = np.asarray(apply(r)).reshape(-1)
-    np.testing.assert_allclose(p.T @ a @ x, p.T @ np.asarray(r).reshape(-1), rtol=1e-7)
+    xc = np.linalg.lstsq(p, x, rcond=None)[0]
+    floor = np.asarray(level._rigid_floor(jac))
+    np.testing.assert_allclose(
+        p.T @ a @ x + floor @ xc, p.T @ np.asarray(r).reshape(-1), rtol=1e-7
+    )
+
+
+def test_coarse_floor_lifts_exactly_the_global_rigid_motions(setup):
+    """`CoarseLevel._rigid_floor` is ``nu`` on the coarse images of global rigid motions
+    (prolonged, they move every node rigidly with the shape) and zero on their complement."""
+    model, _, _, pose, jac = setup
+    clusters = Clusters.farthest_point(model.nodes, 3)
+    centres = model.nodes + pose.translation
+    level = CoarseLevel.build(clusters, centres)
+    floor = np.asarray(level._rigid_floor(jac))
+    value, vector = np.linalg.eigh(floor)
+    lifted = vector[:, value > 1e-9 * value.max()]
+    assert lifted.shape[1] == 6
+    nu = value.max()
+    np.testing.assert_allclose(value[value > 1e-9 * nu], nu, rtol=1e-10)
+    # Each lifted coarse vector prolongs to one rigid motion of all the nodes:
+    # (v + omega x (p_i - c), omega) with the same (v, omega) everywhere.
+    for xc in lifted.T:
+        x = np.asarray(level.prolong(jnp.asarray(xc.reshape(3, 6))))
+        omega = x[:, 3:]
+        np.testing.assert_allclose(omega, np.broadcast_to(omega[0], omega.shape), atol=1e-12)
+        v = x[:, :3] - np.cross(omega, np.asarray(centres))
+        np.testing.assert_allclose(v, np.broadcast_to(v[0], v.shape), atol=1e-12)
 
 
 def test_coarse_level_cuts_cg_iterations():

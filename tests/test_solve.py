@@ -469,19 +469,19 @@ def test_free_motions_are_removed_from_a_step():
     res = problem.residuals(t)
     jac = problem.jacobian(t)
     drop = lambda x: without_free_motions(problem, t, res, jac.regularisation(), x)
-    # A rotation about the handle point's target (normalised units), and a random step.
-    u = problem.handles.targets[0]
+    # A rotation about where the handle point is now (at rest: its source; normalised
+    # units), and a random step.
+    u = problem.handles.sources[0]
     omega = jnp.array([0.3, -0.2, 0.5])
     centres = problem.nodes
     spin = jnp.concatenate([jnp.cross(omega, centres - u), jnp.broadcast_to(omega, (30, 3))], 1)
     step = jax.random.normal(jax.random.PRNGKey(0), (30, 6))
     assert jnp.max(jnp.abs(drop(spin))) < 1e-12
     np.testing.assert_allclose(drop(step + spin), drop(step), atol=1e-12)
-    # Only free motions go: what J sees of the step is unchanged, and a translation stays.
+    # Only free motions go: what J sees of the step is unchanged; dropping is a projection.
     seen = lambda x: jnp.concatenate([r.reshape(-1) for r in jac.mv(x)])
     np.testing.assert_allclose(seen(drop(step)), seen(step), atol=1e-9)
-    move = jnp.zeros((30, 6)).at[:, 0].set(1.0)
-    np.testing.assert_allclose(drop(move), move, atol=1e-12)
+    np.testing.assert_allclose(drop(drop(step)), drop(step), atol=1e-12)
 
 
 def test_handles_spanning_a_plane_pin_every_rigid_motion():
