@@ -2,10 +2,13 @@
 
 Shading is Lambert (``ambient + diffuse * max(0, n . l)``) with one light fixed relative to
 the camera, so both panels are lit the same way whatever the pose. The projection is
-orthographic with equal axes over the union of both meshes' bounding boxes, so the two
-panels share one scale. Meshes with consistent winding are drawn with back faces culled
-(which also keeps matplotlib's painter's sort from showing hidden faces); others are shaded
-two-sided.
+orthographic with equal axes; the two panels of a before/after picture share one scale
+(one box size, one zoom), each centred on its own shape. The zoom is fitted: every vertex
+and target, projected with the panel's own camera, lands inside the panel with a margin
+(matplotlib draws a 3D Axes in the largest square of its rectangle and clips there, so a
+fixed zoom crops long shapes seen at an angle). Meshes with consistent winding are drawn
+with back faces culled (which also keeps matplotlib's painter's sort from showing hidden
+faces); others are shaded two-sided.
 """
 
 from __future__ import annotations
@@ -23,17 +26,21 @@ if not os.environ.get("MPLBACKEND", "").startswith("module://"):
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from mpl_toolkits.mplot3d import proj3d  # noqa: E402
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 
 from ._mesh import atomic_write_bytes  # noqa: E402
 
 __all__ = [
     "render_before_after",
+    "png_before_after",
     "figure_before_after",
     "draw_mesh",
     "scene_bounds",
     "lambert_shade",
     "view_frame",
+    "projected_pixels",
+    "fit_zoom",
 ]
 
 BEFORE_RGB = (0.62, 0.70, 0.80)
@@ -41,6 +48,9 @@ AFTER_RGB = (0.90, 0.62, 0.38)
 HANDLE_FACE_RGB = (0.85, 0.12, 0.16)
 TARGET_RGB = "#111111"
 MAX_TARGET_MARKS = 120
+#: Free space kept between the drawn shape and the panel's edges, as fractions of the
+#: panel: on the left, right and bottom, and at the top (where the panel's label goes).
+MARGIN, TOP_MARGIN = 0.04, 0.10
 
 
 def view_frame(elev: float, azim: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -122,6 +132,60 @@ def scene_bounds(*point_sets, pad: float = 0.02) -> tuple[np.ndarray, np.ndarray
     return lo - pad * span, hi + pad * span
 
 
+def _centred_bounds(points: np.ndarray, span: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A box of size ``span`` `(3,)` centred on the bounding box of ``points``."""
+    centre = 0.5 * (points.min(axis=0) + points.max(axis=0))
+    return centre - 0.5 * span, centre + 0.5 * span
+
+
+def projected_pixels(ax, points) -> np.ndarray:
+    """`(N, 2)` display (pixel) coordinates of ``points`` `(N, 3)` seen through the 3D
+    Axes ``ax``'s current camera, limits and zoom: where matplotlib draws them."""
+    ax.apply_aspect()  # the square "active" box that matplotlib draws a 3D Axes in
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    x, y, _ = proj3d.proj_transform(p[:, 0], p[:, 1], p[:, 2], ax.get_proj())
+    return ax.transData.transform(np.column_stack([x, y]))
+
+
+def _room_factor(ax, points, margin: float, top_margin: float) -> float:
+    """By how much the current zoom can grow (> 1) or must shrink (< 1) for ``points`` to
+    fill ``ax`` up to the margins. The projection scales about the panel's centre."""
+    px = projected_pixels(ax, points)
+    box = ax.bbox
+    cx, cy = 0.5 * (box.x0 + box.x1), 0.5 * (box.y0 + box.y1)
+    room = np.array([  # from the centre to each usable edge: left, right, bottom, top
+        (0.5 - margin) * box.width, (0.5 - margin) * box.width,
+        (0.5 - margin) * box.height, (0.5 - top_margin) * box.height,
+    ])
+    reach = np.array([cx - px[:, 0].min(), px[:, 0].max() - cx,
+                      cy - px[:, 1].min(), px[:, 1].max() - cy])
+    reach = np.maximum(reach, 1e-9 * max(box.width, box.height))
+    return float(np.min(room / reach))
+
+
+def fit_zoom(ax, points, *, margin: float = MARGIN, top_margin: float = TOP_MARGIN) -> float:
+    """The largest zoom of the 3D Axes ``ax`` (its limits and box aspect already set) at
+    which every one of ``points`` `(N, 3)` projects inside the panel, ``margin`` of its
+    size from the left, right and bottom edges and ``top_margin`` from the top. Leaves
+    ``ax`` at that zoom and returns it."""
+    zoom = 1.0
+    aspect = _aspect_of(ax)
+    for _ in range(3):  # linear in the zoom: the second pass only absorbs round-off
+        ax.set_box_aspect(aspect, zoom=zoom)
+        factor = _room_factor(ax, points, margin, top_margin)
+        if abs(factor - 1.0) < 1e-3:
+            break
+        zoom *= factor
+    ax.set_box_aspect(aspect, zoom=zoom)
+    return zoom
+
+
+def _aspect_of(ax) -> tuple[float, float, float]:
+    """The box aspect that gives equal scale on all three axes: the limits' extents."""
+    return tuple(float(np.diff(lim)[0]) for lim in (ax.get_xlim(), ax.get_ylim(),
+                                                    ax.get_zlim()))
+
+
 def draw_mesh(
     ax,
     vertices,
@@ -134,7 +198,7 @@ def draw_mesh(
     label: str | None = None,
     elev: float = 24.0,
     azim: float = -58.0,
-    zoom: float = 1.25,
+    zoom: float | None = None,
 ):
     """Draw one shaded mesh into the 3D matplotlib Axes ``ax`` and return ``ax``.
 
@@ -151,8 +215,13 @@ def draw_mesh(
       default the mesh's own (and the targets') bounding box.
     - `label`: a caption at the top of the panel. `elev`, `azim`: the camera in degrees
       (matplotlib's convention); the light is fixed relative to the camera.
+    - `zoom`: matplotlib's 3D zoom; `None` (default) fits it (`fit_zoom`) so that the
+      whole mesh and its targets are inside the panel with a margin, or, when `bounds` are
+      given, the whole box of `bounds` (so panels that share `bounds` share the zoom too).
 
     The projection is orthographic with equal scale on all three axes; axes are hidden.
+    Fitting reads the Axes' size in the figure, so make the figure and place the Axes
+    first (as ``fig.add_subplot`` does).
     """
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
@@ -173,7 +242,10 @@ def draw_mesh(
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_zlim(lo[2], hi[2])
-    ax.set_box_aspect(tuple(hi - lo), zoom=zoom)  # equal scale on all three axes
+    ax.set_box_aspect(tuple(hi - lo), zoom=1.0 if zoom is None else zoom)  # equal scale
+    if zoom is None:
+        corners = np.stack(np.meshgrid(*zip(lo, hi), indexing="ij"), -1).reshape(-1, 3)
+        fit_zoom(ax, corners if bounds is not None else np.concatenate([vertices, *extra]))
     ax.set_axis_off()
     if label:
         ax.text2D(0.5, 0.97, label, transform=ax.transAxes, ha="center", va="top",
@@ -204,8 +276,12 @@ def figure_before_after(
     faces = np.asarray(faces, dtype=np.int64)
     before = np.asarray(before, dtype=np.float64)
     after = np.asarray(after, dtype=np.float64)
-    extra = [np.asarray(targets, dtype=np.float64)] if targets is not None else []
-    bounds = scene_bounds(before, after, *extra)
+    extra = [np.asarray(targets, dtype=np.float64).reshape(-1, 3)] if targets is not None else []
+    # One box size for both panels (the larger extent on each axis), each panel's box
+    # centred on its own shape: one scale, and neither shape pushed to a corner.
+    shown = [before, np.concatenate([after, *extra])]
+    lo, hi = zip(*(scene_bounds(p) for p in shown))
+    span = np.max(np.array(hi) - np.array(lo), axis=0)
 
     has_note = handles is not None and len(handles) > 0
     lines = (summary.count("\n") + 1 if summary else 0) + has_note
@@ -214,10 +290,16 @@ def figure_before_after(
     bottom = 0.02 + 0.032 * lines
     top = 0.90 if title else 0.96
     panels = [(before, BEFORE_RGB, labels[0], None), (after, AFTER_RGB, labels[1], targets)]
+    axes = []
     for i, (verts, rgb, label, marks) in enumerate(panels):
         ax = fig.add_axes([0.005 + 0.5 * i, bottom, 0.49, top - bottom], projection="3d")
-        draw_mesh(ax, verts, faces, color=rgb, handles=handles, targets=marks, bounds=bounds,
-                  label=label, elev=elev, azim=azim)
+        draw_mesh(ax, verts, faces, color=rgb, handles=handles, targets=marks,
+                  bounds=_centred_bounds(shown[i], span), label=label, elev=elev,
+                  azim=azim, zoom=1.0)
+        axes.append(ax)
+    zoom = min(fit_zoom(ax, points) for ax, points in zip(axes, shown))  # one scale
+    for ax in axes:
+        ax.set_box_aspect(_aspect_of(ax), zoom=zoom)
     if title:
         fig.suptitle(title, fontsize=13, y=0.985)
     if has_note:
@@ -251,11 +333,21 @@ def render_before_after(
     ``targets`` `(L, 3)` are marked in the right panel (black dots, at most
     `MAX_TARGET_MARKS` of them), so a reader can see whether the handles landed.
     ``title`` goes on top, ``summary`` (monospace, a few lines) at the bottom. The file
-    is written atomically. `figure_before_after` returns the same picture as a Figure.
+    is written atomically. `figure_before_after` returns the same picture as a Figure,
+    `png_before_after` as PNG bytes.
     """
-    fig = figure_before_after(faces, before, after, handles=handles, targets=targets,
-                              title=title, summary=summary, elev=elev, azim=azim, dpi=dpi)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, facecolor="white")
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_write_bytes(path, png_before_after(
+        faces, before, after, handles=handles, targets=targets, title=title,
+        summary=summary, elev=elev, azim=azim, dpi=dpi,
+    ))
+
+
+def png_before_after(faces, before, after, *, dpi: int = 110, **kwargs) -> bytes:
+    """The picture of `render_before_after` as PNG bytes (same arguments, no path)."""
+    fig = figure_before_after(faces, before, after, dpi=dpi, **kwargs)
+    try:
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=dpi, facecolor="white")
+    finally:
+        plt.close(fig)
+    return buf.getvalue()
