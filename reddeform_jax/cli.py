@@ -1,22 +1,56 @@
 """The ``reddeform`` command line: ``reddeform demo`` and ``reddeform deform``.
 
 Exit status: 0 done; 2 bad input (one line on stderr, no traceback); 3 the solve did not
-converge. On any non-zero exit no output file is created and an existing one is untouched:
-every output is checked before the work starts and written atomically after it succeeds.
+converge; 130 interrupted (Ctrl-C or SIGINT; one line on stderr). On any non-zero exit no
+output file is created and an existing one is untouched: every destination is checked
+before the work starts (its suffix, that its folder exists and takes new files, that it
+is neither an input nor the other output), and the outputs are committed together after
+the work succeeds: each is written to a temporary file beside its destination, then all
+are renamed into place; a failure or an interrupt on the way removes the temporary files
+and undoes the renames already done.
+
+Compilation cache: the command line (not the library on import) turns on JAX's
+persistent compilation cache, so that the XLA programs of a solve are compiled once per
+machine (and per mesh and settings: the programs depend on the sizes and the node graph)
+instead of once per run. The folder is ``$REDDEFORM_CACHE_DIR`` if set, else
+``$XDG_CACHE_HOME/reddeform_jax/jax``, else ``~/.cache/reddeform_jax/jax``;
+``REDDEFORM_CACHE_DIR=off`` or ``--no-cache`` leaves JAX's cache settings alone (off,
+unless JAX's own ``JAX_COMPILATION_CACHE_DIR`` is set). Every program is cached, however
+small or quick to compile. The folder only grows; deleting it is always safe.
+
+Progress: one line per long phase on stdout (unless ``--quiet``), completed with its time
+and, when it compiled programs, how long that took and whether they are now cached.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
+import os
+import secrets
 import sys
+import tempfile
 import time
+import warnings
 from pathlib import Path
 
-import numpy as np
-
-EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_CONVERGED = 0, 2, 3
+EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_CONVERGED, EXIT_INTERRUPTED = 0, 2, 3, 130
 ENERGIES = ("sumner", "botsch", "generalized", "generalized_neighbor")
 SOLVERS = ("gauss_newton", "levenberg_marquardt", "linearize_project", "jaxopt_lm")
+WEIGHTS = ("gaussian", "wendland", "embedded", "cells")
+METHODS = ("analytic", "quadrature")
+CACHE_ENV = "REDDEFORM_CACHE_DIR"
+
+_EPILOG = f"""\
+exit status: 0 done; 2 bad input (one line on stderr); 3 the solve did not converge;
+130 interrupted (Ctrl-C). On a non-zero exit no output file is written and an existing
+one is left untouched.
+
+compilation cache: compiled solver programs are kept in ${CACHE_ENV} if set, else
+$XDG_CACHE_HOME/reddeform_jax/jax, else ~/.cache/reddeform_jax/jax, so that only the
+first run with a given mesh and settings pays for compilation. {CACHE_ENV}=off or
+--no-cache turns that off; deleting the folder is always safe."""
 
 
 class BadInput(Exception):
@@ -29,50 +63,80 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="reddeform", description="Reduced deformable models (Chang 2007) in JAX.")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--quiet", action="store_true", help="print nothing on success")
+    common.add_argument("--no-cache", action="store_true",
+                        help=f"do not use the compilation cache (same as {CACHE_ENV}=off)")
+    p = _Parser(prog="reddeform", description="Reduced deformable models (Chang 2007) in JAX.",
+                epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    kw = dict(parents=[common], epilog=_EPILOG,
+              formatter_class=argparse.RawDescriptionHelpFormatter)
 
-    demo = sub.add_parser("demo", help="bend and twist a generated bar; write OBJ + PNG")
+    demo = sub.add_parser("demo", help="bend and twist a generated bar; write OBJ + PNG", **kw)
     demo.add_argument("--out", default="out", metavar="DIR",
                       help="folder for deformed.obj and before_after.png (default: ./out)")
-    demo.add_argument("--quiet", action="store_true", help="print nothing on success")
 
-    d = sub.add_parser("deform", help="deform a mesh from handle constraints")
+    d = sub.add_parser("deform", help="deform a mesh from handle constraints", **kw)
     d.add_argument("mesh", metavar="MESH", help="any mesh trimesh reads (OBJ, OFF, PLY, STL, GLB)")
     d.add_argument("--handles", required=True, metavar="HANDLES.json", help="handle file")
     d.add_argument("--out", required=True, metavar="OUT.obj", help="deformed mesh to write")
     d.add_argument("--nodes", type=int, default=None, metavar="N",
                    help="number of nodes (default: 200, or every distinct vertex if fewer)")
-    d.add_argument("--weight", default="gaussian",
-                   choices=("gaussian", "wendland", "embedded", "cells"))
-    d.add_argument("--energy", default="generalized", choices=ENERGIES)
+    d.add_argument("--weight", default="gaussian", choices=WEIGHTS)
+    d.add_argument("--energy", default=None, choices=ENERGIES,
+                   help="default: generalized (botsch for --weight cells, whose cells do "
+                        "not overlap)")
+    d.add_argument("--method", default=None, choices=METHODS,
+                   help="closed-form moments or quadrature; default: analytic where the "
+                        "energy has a closed form for the weight family, else quadrature "
+                        "(for embedded weights: over the mesh's vertices, area-weighted)")
     d.add_argument("--solver", default="gauss_newton", choices=SOLVERS)
     d.add_argument("--png", default=None, metavar="PICTURE.png",
                    help="also draw before/after side by side")
-    d.add_argument("--quiet", action="store_true", help="no progress or summary on stdout")
     return p
 
 
 def main(argv=None) -> int:
-    """Entry point of ``reddeform`` and ``python -m reddeform_jax``; returns the exit status."""
+    """Entry point of ``reddeform`` and ``python -m reddeform_jax``; returns the exit status.
+
+    Configures JAX for this process (float64; the compilation cache unless it is off).
+    """
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("reddeform: interrupted", file=sys.stderr, flush=True)
+        return EXIT_INTERRUPTED
+
+
+def _main(argv) -> int:
     try:
         args = _parser().parse_args(argv)
     except SystemExit as e:  # --help, or a usage error already reported on one line
         return e.code if isinstance(e.code, int) else EXIT_BAD_INPUT
-    import jax
+    with warnings.catch_warnings():
+        warnings.showwarning = _show_warning
+        try:
+            cache = _configure_jax(no_cache=args.no_cache)
+            if args.command == "demo":
+                return demo(args.out, quiet=args.quiet, cache=cache)
+            return deform_command(args, cache=cache)
+        except (BadInput, ValueError, TypeError, OSError) as e:
+            print(f"reddeform: error: {_one_line(e)}", file=sys.stderr)
+            return EXIT_BAD_INPUT
 
-    jax.config.update("jax_enable_x64", True)  # mesh coordinates in float64
-    try:
-        if args.command == "demo":
-            return demo(args.out, quiet=args.quiet)
-        return deform_command(args)
-    except (BadInput, ValueError, TypeError, OSError) as e:
-        print(f"reddeform: error: {_one_line(e)}", file=sys.stderr)
-        return EXIT_BAD_INPUT
 
-
-def _one_line(e: BaseException) -> str:
+def _one_line(e) -> str:
     return " ".join(str(e).split()) or type(e).__name__
+
+
+def _warn(message) -> None:
+    print(f"reddeform: warning: {_one_line(message)}", file=sys.stderr, flush=True)
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """`warnings.showwarning` for the command line: one line, no source location."""
+    _warn(message)
 
 
 def _say(quiet: bool, *lines: str) -> None:
@@ -80,107 +144,459 @@ def _say(quiet: bool, *lines: str) -> None:
         print("\n".join(lines), flush=True)
 
 
+# ----------------------------------------------------------------------------------------
+# JAX set-up and the compilation cache
+
+
+def cache_dir(environ=None) -> Path | None:
+    """The folder of the compilation cache: ``$REDDEFORM_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/reddeform_jax/jax``, else ``~/.cache/reddeform_jax/jax``; `None`
+    when ``REDDEFORM_CACHE_DIR=off``. ``environ`` defaults to `os.environ`."""
+    environ = os.environ if environ is None else environ
+    value = environ.get(CACHE_ENV, "").strip()
+    if value:
+        return None if value.lower() == "off" else Path(value).expanduser()
+    xdg = environ.get("XDG_CACHE_HOME", "").strip()
+    # The XDG spec: a relative XDG_CACHE_HOME is invalid and must be ignored.
+    base = Path(xdg) if xdg and Path(xdg).is_absolute() else Path.home() / ".cache"
+    return base / "reddeform_jax" / "jax"
+
+
+def _configure_jax(*, no_cache: bool) -> Path | None:
+    """float64 (mesh coordinates), and JAX's persistent compilation cache in `cache_dir`
+    unless it is off. Must run before the first compilation of the process. Returns the
+    cache folder in use, or `None`."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    try:
+        folder = None if no_cache else cache_dir()
+    except RuntimeError as e:  # Path.home() without a home
+        _warn(f"compilation cache off: {e}")
+        return None
+    if folder is None:
+        return None
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        _probe_folder(folder)
+    except OSError as e:
+        _warn(f"compilation cache off: cannot use {folder}: {e.strerror or e}")
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    # Every program, however quick to compile or small: a run compiles dozens of small
+    # ones (one per primitive outside jit) besides the solver's two large ones.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)  # -1: no minimum
+    return folder
+
+
+class _CompileWatch:
+    """Counts XLA compilations inside a ``with`` block, from JAX's monitoring events:
+    `fresh` programs compiled (taking `fresh_seconds`) and `loaded` ones read from the
+    persistent cache. Compilations run in the calling thread, one at a time, so a cache
+    hit is the one that the next compile-duration event reports."""
+
+    _HIT = "/jax/compilation_cache/cache_hits"
+    _COMPILE = "/jax/core/compile/backend_compile_duration"
+
+    def __init__(self):
+        self.fresh, self.loaded, self.fresh_seconds = 0, 0, 0.0
+        self._hit = False
+
+    def _on_event(self, event, **kwargs):
+        if event == self._HIT:
+            self._hit = True
+
+    def _on_duration(self, event, duration_secs, **kwargs):
+        if event != self._COMPILE:
+            return
+        if self._hit:
+            self.loaded += 1
+        else:
+            self.fresh += 1
+            self.fresh_seconds += duration_secs
+        self._hit = False
+
+    def __enter__(self):
+        import jax.monitoring
+
+        # Bound methods are new objects on each access: keep the registered ones.
+        self._listeners = (self._on_event, self._on_duration)
+        jax.monitoring.register_event_listener(self._listeners[0])
+        jax.monitoring.register_event_duration_secs_listener(self._listeners[1])
+        return self
+
+    def __exit__(self, *exc):
+        import jax.monitoring
+
+        jax.monitoring.unregister_event_listener(self._listeners[0])
+        jax.monitoring.unregister_event_duration_listener(self._listeners[1])
+        return False
+
+    def describe(self, cache: Path | None) -> str:
+        """What was compiled, for a progress line ('' when nothing was)."""
+        if self.fresh == 0:
+            return " (compiled programs loaded from the cache)" if self.loaded else ""
+        what = f"{self.fresh_seconds:.1f} s compiling {self.fresh} programs"
+        if cache is None:
+            return f" ({what}; compilation cache off)"
+        return f" (first run with this mesh and settings: {what}, now cached)"
+
+
+@contextlib.contextmanager
+def _phase(quiet: bool, cache: Path | None, text: str):
+    """One progress line: ``text ...`` when the phase starts, completed when it ends with
+    what the body appended to the yielded list, the time taken and what was compiled."""
+    if not quiet:
+        print(f"{text} ...", end="", flush=True)
+    start = time.perf_counter()
+    results: list[str] = []
+    try:
+        with _CompileWatch() as watch:
+            yield results
+    except BaseException:
+        if not quiet:
+            print(flush=True)  # close the open line before the error is reported
+        raise
+    if not quiet:
+        took = f"{time.perf_counter() - start:.1f} s{watch.describe(cache)}"
+        print(" " + ", ".join([*results, took]), flush=True)
+
+
+# ----------------------------------------------------------------------------------------
+# Outputs: checked first, committed together at the end
+
+
+def _probe_folder(folder: Path) -> None:
+    """Raise `OSError` unless a new file can be created in ``folder``."""
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".reddeform.", suffix=".probe")
+    os.close(fd)
+    os.unlink(tmp)
+
+
 def _check_output(path, suffixes, what: str) -> Path:
+    """``path`` as a destination for ``what`` (an option's name): its suffix is one of
+    ``suffixes``, it is not a folder, and its folder exists and takes new files."""
     path = Path(path)
     if path.suffix.lower().lstrip(".") not in suffixes:
         raise BadInput(f"{what} {path} must end in one of " + ", ".join("." + s for s in suffixes))
-    folder = path.parent if str(path.parent) else Path(".")
+    folder = path.parent
     if not folder.is_dir():
-        raise BadInput(f"cannot write {path}: folder {folder} does not exist")
+        raise BadInput(f"cannot write {what} {path}: folder {folder} does not exist")
     if path.is_dir():
-        raise BadInput(f"cannot write {path}: it is a folder")
+        raise BadInput(f"cannot write {what} {path}: it is a folder")
+    try:
+        _probe_folder(folder)
+    except OSError as e:
+        raise BadInput(f"cannot write {what} {path}: cannot create files in {folder} "
+                       f"({e.strerror or e})") from None
     return path
 
 
-def demo(out_dir="out", *, quiet: bool = False) -> int:
+def _same_file(a: Path, b: Path) -> bool:
+    """Whether ``a`` and ``b`` name one file: the same inode when both exist (symlinks,
+    hard links, other spellings), else the same resolved path."""
+    with contextlib.suppress(OSError):
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+    return a.resolve() == b.resolve()
+
+
+def _check_distinct(outputs: dict, inputs: dict) -> None:
+    """Refuse an output that is an input or another output (``{what: path}``; `None`
+    paths are skipped): writing it would destroy that file."""
+    outs = [(w, Path(p)) for w, p in outputs.items() if p is not None]
+    for i, (what, path) in enumerate(outs):
+        for other, src in inputs.items():
+            if src is not None and _same_file(path, Path(src)):
+                raise BadInput(f"{what} {path} is {other} {src}: refusing to overwrite it")
+        for other, dst in outs[:i]:
+            if _same_file(path, dst):
+                raise BadInput(f"{what} {path} and {other} {dst} are the same file")
+
+
+@dataclasses.dataclass
+class _Staged:
+    """One output on its way: its temporary file, and how to undo its rename."""
+
+    dest: Path
+    tmp: str
+    existed: bool = False
+    backup: str | None = None  # a hard link to the file it replaces, while committing
+    renamed: bool = False
+
+
+def _write_temp(dest: Path, data: bytes) -> str:
+    fd, tmp = tempfile.mkstemp(dir=dest.parent, prefix=f".{dest.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+    return tmp
+
+
+def _keep_backup(item: _Staged) -> None:
+    """Hard-link the file that ``item`` will replace, so that its rename can be undone
+    (best effort: without hard links an undo cannot restore it)."""
+    item.existed = item.dest.exists()
+    if item.existed:
+        name = item.dest.parent / f".{item.dest.name}.{secrets.token_hex(4)}.bak"
+        with contextlib.suppress(OSError):
+            os.link(item.dest, name)
+            item.backup = str(name)
+
+
+def commit_outputs(files) -> list[Path]:
+    """Write every ``(path, bytes)`` of ``files`` or none of them.
+
+    All temporary files are written first (beside their destinations), then all are
+    renamed into place. On any failure or interrupt the temporary files are removed,
+    renamed files that did not exist before are deleted and replaced ones restored,
+    and the exception is re-raised. Returns the paths written.
+    """
+    staged: list[_Staged] = []
+    try:
+        for dest, data in files:
+            staged.append(_Staged(Path(dest), _write_temp(Path(dest), data)))
+        for item in staged:
+            _keep_backup(item)
+            os.replace(item.tmp, item.dest)
+            item.renamed = True
+    except BaseException:
+        for item in reversed(staged):
+            with contextlib.suppress(OSError):
+                if not item.renamed:
+                    os.unlink(item.tmp)
+                elif item.backup is not None:
+                    os.replace(item.backup, item.dest)
+                    item.backup = None
+                elif not item.existed:
+                    os.unlink(item.dest)
+        raise
+    finally:
+        for item in staged:
+            if item.backup is not None:
+                with contextlib.suppress(OSError):
+                    os.unlink(item.backup)
+    return [item.dest for item in staged]
+
+
+def _mesh_bytes(vertices, faces, path: Path) -> bytes:
+    """The mesh in the format of ``path``'s suffix (trimesh's exporters)."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    data = mesh.export(file_type=path.suffix.lower().lstrip("."))
+    return data.encode("utf-8") if isinstance(data, str) else data
+
+
+# ----------------------------------------------------------------------------------------
+# Solving
+
+
+def default_energy(weight: str) -> str:
+    """The CLI's energy for a weight family: the paper's generalized energy, except for
+    ``cells`` (indicator functions of disjoint cells, whose products vanish), which get
+    Botsch et al.'s cell energy."""
+    return "botsch" if weight == "cells" else "generalized"
+
+
+def pick_method(model, energy: str) -> str:
+    """``"analytic"`` where ``energy`` has closed-form moments for the model's weight
+    family, else ``"quadrature"``. Asks `reddeform_jax.energy_moments` itself (abstractly,
+    nothing is computed): it refuses a combination without a closed form before tracing."""
+    import jax
+
+    import reddeform_jax as rd
+
+    try:
+        jax.eval_shape(lambda m: rd.energy_moments(m, kind=energy, method="analytic"), model)
+    except ValueError:
+        return "quadrature"
+    return "analytic"
+
+
+def quadrature_rule(weight: str, method: str, vertices, faces):
+    """The rule for ``method="quadrature"``: the library's default for the family, except
+    ``embedded`` weights, which are integrable only over the shape: the mesh's vertices,
+    each weighted by a third of the area of its triangles (uniform if the mesh has no
+    area). `None` means the library's default."""
+    import numpy as np
+
+    import reddeform_jax as rd
+
+    if method != "quadrature" or weight != "embedded":
+        return None
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    weights = np.bincount(f.reshape(-1), np.repeat(area / 3.0, 3), minlength=len(v))
+    return rd.PointSet(v, weights if weights.sum() > 0 else None)
+
+
+def _deform(model, transforms, points):
+    """`reddeform_jax.deform` of ``points`` as one compiled program (one cache entry,
+    where the same computation dispatched op by op compiles a program per primitive);
+    the points are bound outside, by the model's own neighbour search."""
+    import jax
+    import numpy as np
+
+    import reddeform_jax as rd
+
+    binding = model.bind(points)
+    return np.asarray(jax.jit(rd.deform)(model, transforms, points, binding))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Solved:
+    solution: object
+    converged: bool
+    steps: int
+    handle_error: float
+    deformed: object  # (N, 3) numpy, or None when the solve did not converge
+
+
+def _solve_and_deform(quiet, cache, label, model, points, sources, targets, **options):
+    """`reddeform_jax.solve` (without a per-iteration callback: a program with a host
+    callback is never written to the compilation cache) and, when it converged, the
+    deformed ``points``; one progress line."""
+    import numpy as np
+
+    import reddeform_jax as rd
+
+    with _phase(quiet, cache, f"solve: {label}") as report:
+        sol = rd.solve(model, sources, targets, **options)
+        converged = bool(np.all(np.asarray(sol.converged)))
+        steps = int(np.max(np.asarray(sol.num_steps)))
+        err = float(sol.max_handle_error)
+        after = _deform(model, sol.transforms, points) if converged else None
+        report.append(f"{'converged' if converged else 'NOT converged'} in {steps} steps")
+    return _Solved(sol, converged, steps, err, after)
+
+
+def _not_converged(solved: _Solved) -> int:
+    print(f"reddeform: error: the solve did not converge after {solved.steps} steps "
+          f"(max handle error {solved.handle_error:.3g}); nothing written", file=sys.stderr)
+    return EXIT_NOT_CONVERGED
+
+
+def _build_model(quiet, cache, points, **kwargs):
+    import reddeform_jax as rd
+
+    with warnings.catch_warnings():
+        # Shown once per run, however the caller filters warnings (one line, see main).
+        warnings.simplefilter("always", rd.DisconnectedGraphWarning)
+        with _phase(quiet, cache, "model") as report:
+            model = rd.ReducedModel.from_points(points, **kwargs)
+            report.append(f"{model.num_nodes} {model.weight} nodes, {model.num_pairs} pairs")
+    return model
+
+
+# ----------------------------------------------------------------------------------------
+# Commands
+
+
+def demo(out_dir="out", *, quiet: bool = False, cache: Path | None = None) -> int:
     """``reddeform demo``: bend a generated bar by 90 degrees and twist it by 90 degrees.
 
     Writes ``out_dir/deformed.obj`` and ``out_dir/before_after.png`` and prints a summary.
     """
-    import trimesh
-
-    import reddeform_jax as rd
-
-    from ._demo import bar_scene
-    from ._mesh import save_mesh
-    from ._render import render_before_after
+    import numpy as np
 
     start = time.perf_counter()
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise BadInput(f"--out {out} exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
+    created = _make_folders(out)
+    try:
+        obj = _check_output(out / "deformed.obj", ("obj",), "--out")
+        png = _check_output(out / "before_after.png", ("png",), "--out")
+        from ._demo import bar_scene
 
-    scene = bar_scene()
-    model, mesh = scene.model, scene.mesh
-    solve_start = time.perf_counter()
-    sol = _solve_with_progress(quiet, model, scene.sources, scene.targets)
-    transforms = sol.transforms
-    rest = np.asarray(mesh.vertices)
-    after = np.asarray(rd.deform(model, transforms, rest))
-    solve_time = time.perf_counter() - solve_start
-    diag = float(np.linalg.norm(np.ptp(rest, axis=0)))
-    handle_err = float(sol.max_handle_error)
-    deformed = trimesh.Trimesh(after, mesh.faces, process=False)
-    obj = save_mesh(deformed, out / "deformed.obj")
-
-    summary = "\n".join([
-        f"bar: {len(rest)} vertices, {len(mesh.faces)} faces; "
-        f"model: {model.num_nodes} Gaussian nodes, {model.num_pairs} pairs, K = {model.k_support}",
-        f"handles: {len(scene.handle_indices)} vertices at the two ends; the right end is bent "
-        f"{np.degrees(scene.bend):.0f} deg and twisted {np.degrees(scene.twist):.0f} deg",
-        f"solve: gauss_newton, {int(sol.num_steps)} iterations, "
-        f"{'converged' if bool(sol.converged) else 'NOT converged'}, "
-        f"{solve_time:.2f} s (including compilation)",
-        f"energy: {float(sol.energy):.4g} (deformation {float(sol.energy_terms['deformation']):.4g}"
-        f" + constraint {float(sol.energy_terms['constraint']):.4g})",
-        f"max handle error: {handle_err:.3g} ({handle_err / diag:.3%} of the bounding-box "
-        f"diagonal)",
-    ])
-    png = out / "before_after.png"
-    render_before_after(
-        png, mesh.faces, rest, after, handles=scene.handle_indices, targets=scene.targets,
-        title="reddeform demo: a bar bent 90\u00b0 and twisted 90\u00b0 from handles at its ends",
-        summary=summary,
-    )
-    elapsed = time.perf_counter() - start
-    _say(quiet, "reddeform demo", summary,
-         f"time: {elapsed:.1f} s", f"wrote {obj}", f"wrote {png}")
+        with _phase(quiet, cache, "model") as report:
+            scene = bar_scene()
+            report.append(f"{scene.model.num_nodes} gaussian nodes, bar of "
+                          f"{len(scene.mesh.vertices)} vertices")
+        model, mesh = scene.model, scene.mesh
+        rest = np.asarray(mesh.vertices)
+        solve_start = time.perf_counter()
+        solved = _solve_and_deform(quiet, cache, "generalized energy, gauss_newton", model,
+                                   rest, scene.sources, scene.targets)
+        solve_time = time.perf_counter() - solve_start
+        if not solved.converged:
+            _remove_folders(created)
+            return _not_converged(solved)
+        sol, after = solved.solution, solved.deformed
+        diag = float(np.linalg.norm(np.ptp(rest, axis=0)))
+        summary = "\n".join([
+            f"bar: {len(rest)} vertices, {len(mesh.faces)} faces; model: {model.num_nodes} "
+            f"Gaussian nodes, {model.num_pairs} pairs, K = {model.k_support}",
+            f"handles: {len(scene.handle_indices)} vertices at the two ends; the right end "
+            f"is bent {np.degrees(scene.bend):.0f} deg and twisted "
+            f"{np.degrees(scene.twist):.0f} deg",
+            f"solve: gauss_newton, {solved.steps} iterations, converged, {solve_time:.2f} s "
+            f"(including compilation)",
+            f"energy: {float(sol.energy):.4g} (deformation "
+            f"{float(sol.energy_terms['deformation']):.4g} + constraint "
+            f"{float(sol.energy_terms['constraint']):.4g})",
+            f"max handle error: {solved.handle_error:.3g} "
+            f"({solved.handle_error / diag:.3%} of the bounding-box diagonal)",
+        ])
+        with _phase(quiet, cache, "picture"):
+            picture = _png(mesh.faces, rest, after, handles=scene.handle_indices,
+                           targets=scene.targets, summary=summary,
+                           title="reddeform demo: a bar bent 90\u00b0 and twisted 90\u00b0 "
+                                 "from handles at its ends")
+        commit_outputs([(obj, _mesh_bytes(after, mesh.faces, obj)), (png, picture)])
+    except BaseException:
+        _remove_folders(created)
+        raise
+    _say(quiet, "reddeform demo", summary, f"time: {time.perf_counter() - start:.1f} s",
+         f"wrote {obj}", f"wrote {png}")
     return EXIT_OK
 
 
-def _solve_with_progress(quiet: bool, *args, **kwargs):
-    """`rd.solve`, showing the iteration, energy and handle error while it runs (a live
-    status line on a terminal; nothing when quiet or not a terminal)."""
-    import reddeform_jax as rd
-
-    if quiet:
-        return rd.solve(*args, **kwargs)
-    from rich.console import Console
-
-    console = Console(stderr=True)
-    with console.status("compiling the solver ...") as status:
-
-        def progress(step, energy, handle_error):
-            status.update(
-                f"iteration {step}: energy {energy:.6g}, max handle error {handle_error:.3g}"
-            )
-
-        return rd.solve(*args, progress=progress, **kwargs)
+def _make_folders(folder: Path) -> list[Path]:
+    """Create ``folder`` and its missing parents; return the ones created, deepest first."""
+    missing = []
+    while not folder.exists():
+        missing.append(folder)
+        folder = folder.parent
+    for f in reversed(missing):
+        f.mkdir()
+    return missing
 
 
-def deform_command(args) -> int:
+def _remove_folders(folders) -> None:
+    """Remove folders this run created (deepest first), if they are still empty."""
+    for f in folders:
+        with contextlib.suppress(OSError):
+            f.rmdir()
+
+
+def _png(faces, before, after, **kwargs) -> bytes:
+    from ._render import png_before_after
+
+    return png_before_after(faces, before, after, **kwargs)
+
+
+def deform_command(args, *, cache: Path | None = None) -> int:
     """``reddeform deform``: solve for node transforms from handles and deform the mesh."""
-    import trimesh
-
-    import reddeform_jax as rd
+    import numpy as np
 
     from ._handles import load_handles
-    from ._mesh import MESH_SAVE_FORMATS, load_mesh, save_mesh
+    from ._mesh import MESH_SAVE_FORMATS, load_mesh
 
     start = time.perf_counter()
     out = _check_output(args.out, MESH_SAVE_FORMATS, "--out")
     png = _check_output(args.png, ("png",), "--png") if args.png else None
+    _check_distinct({"--out": out, "--png": png},
+                    {"the input mesh": args.mesh, "the handle file": args.handles})
     mesh = load_mesh(args.mesh)
     rest = np.asarray(mesh.vertices, dtype=np.float64)
     indices, targets = load_handles(args.handles, rest)
@@ -191,36 +607,34 @@ def deform_command(args) -> int:
         num_nodes = min(200, len(np.unique(rest, axis=0)))
     else:
         num_nodes = args.nodes
-    model = rd.ReducedModel.from_points(rest, num_nodes=num_nodes, weight=args.weight)
-    _say(args.quiet, f"model: {model.num_nodes} {args.weight} nodes, {model.num_pairs} pairs; "
-         f"solving ({args.energy} energy, {args.solver}) ...")
-
-    sol = _solve_with_progress(
-        args.quiet, model, rest[indices], targets, energy=args.energy, solver=args.solver
+    model = _build_model(args.quiet, cache, rest, num_nodes=num_nodes, weight=args.weight)
+    energy = args.energy or default_energy(args.weight)
+    method = args.method or pick_method(model, energy)
+    solved = _solve_and_deform(
+        args.quiet, cache, f"{energy} energy ({method}), {args.solver}", model, rest,
+        rest[indices], targets, energy=energy, solver=args.solver, method=method,
+        quadrature=quadrature_rule(args.weight, method, rest, mesh.faces),
     )
-    converged = bool(np.all(np.asarray(sol.converged)))
-    steps = int(np.max(np.asarray(sol.num_steps)))
-    err = float(sol.max_handle_error)
-    if not converged:
-        print(f"reddeform: error: the solve did not converge after {steps} steps "
-              f"(max handle error {err:.3g}); nothing written", file=sys.stderr)
-        return EXIT_NOT_CONVERGED
-    after = np.asarray(rd.deform(model, sol.transforms, rest))
+    if not solved.converged:
+        return _not_converged(solved)
+    after = solved.deformed
     if not np.all(np.isfinite(after)):
         print("reddeform: error: the deformation is not finite; nothing written", file=sys.stderr)
         return EXIT_NOT_CONVERGED
-    save_mesh(trimesh.Trimesh(after, mesh.faces, process=False), out)
+    err = solved.handle_error
     diag = float(np.linalg.norm(np.ptp(rest, axis=0)))
-    summary = (f"{model.num_nodes} nodes, {len(indices)} handle vertices, {steps} steps, "
-               f"energy {float(sol.energy):.4g}, max handle error {err:.3g} "
-               f"({err / diag:.2g} of the bounding-box diagonal)")
+    summary = (f"{model.num_nodes} nodes, {len(indices)} handle vertices, {solved.steps} "
+               f"steps, energy {float(solved.solution.energy):.4g}, max handle error "
+               f"{err:.3g} ({err / diag:.2g} of the bounding-box diagonal)")
+    files = [(out, _mesh_bytes(after, mesh.faces, out))]
     if png is not None:
-        from ._render import render_before_after
-
-        render_before_after(png, mesh.faces, rest, after, handles=indices, targets=targets,
-                            title=f"reddeform deform {Path(args.mesh).name}", summary=summary)
-    lines = [summary, f"time: {time.perf_counter() - start:.1f} s", f"wrote {out}"]
-    _say(args.quiet, *(lines + ([f"wrote {png}"] if png else [])))
+        with _phase(args.quiet, cache, "picture"):
+            files.append((png, _png(mesh.faces, rest, after, handles=indices, targets=targets,
+                                    title=f"reddeform deform {Path(args.mesh).name}",
+                                    summary=summary)))
+    written = commit_outputs(files)
+    _say(args.quiet, summary, f"time: {time.perf_counter() - start:.1f} s",
+         *(f"wrote {p}" for p in written))
     return EXIT_OK
 
 
