@@ -1,9 +1,13 @@
 """The ``reddeform`` command line: demo, deform, exit codes, no output on failure."""
 
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 import types
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -237,3 +241,333 @@ def test_deform_solves_and_writes(tmp_path, capsys):
     np.testing.assert_allclose(after[right, 2], v[right, 2] + 0.3, atol=2e-2 * diag)
     np.testing.assert_allclose(after[left], v[left], atol=2e-2 * diag)
     assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+# ---------------------------------------------------------------------------------------
+# Destinations are checked before any work, outputs are committed together
+
+
+def _good_run(tmp_path, mesh_path, *extra):
+    h = _handles(tmp_path, GOOD)
+    return ["deform", str(mesh_path), "--handles", str(h), "--nodes", "10", *extra]
+
+
+def test_unwritable_png_is_refused_before_any_work(tmp_path, mesh_path, capsys, monkeypatch):
+    def no_solve(*a, **k):
+        raise AssertionError("the solve must not start")
+
+    monkeypatch.setattr(rd, "solve", no_solve, raising=False)
+    out = tmp_path / "out.obj"
+    code, err = _run(_good_run(tmp_path, mesh_path, "--out", str(out), "--png", "/proc/p.png"),
+                     capsys)
+    assert code == 2
+    _assert_one_line_error(err, "cannot write --png /proc/p.png")
+    assert ".tmp" not in err
+    assert not out.exists()
+
+
+def test_a_failed_second_write_leaves_no_first_file(tmp_path, mesh_path, capsys, monkeypatch):
+    """The OBJ is committed only with the PNG: a failure on the way to the PNG undoes it,
+    and an existing OBJ comes back unchanged."""
+    monkeypatch.setattr(rd, "solve", _fake_solve(True), raising=False)
+    real_replace = cli.os.replace
+
+    def replace(src, dst):
+        if str(dst).endswith(".png"):
+            raise OSError(28, "No space left on device")
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(cli.os, "replace", replace)
+    fresh, kept = tmp_path / "fresh.obj", tmp_path / "kept.obj"
+    kept.write_text("precious")
+    for out in (fresh, kept):
+        code, err = _run(_good_run(tmp_path, mesh_path, "--out", str(out), "--png",
+                                   str(tmp_path / "p.png")), capsys)
+        assert code == 2
+        _assert_one_line_error(err, "No space left")
+    assert not fresh.exists() and kept.read_text() == "precious"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["h.json", "kept.obj", "sphere.off"]
+
+
+def test_commit_outputs_is_all_or_nothing_on_an_interrupt(tmp_path, monkeypatch):
+    a, b = tmp_path / "a.obj", tmp_path / "b.png"
+    b.write_bytes(b"old")
+    real_replace, calls = cli.os.replace, []
+
+    def replace(src, dst):
+        calls.append(dst)
+        if len(calls) == 2:  # Ctrl-C between the two renames
+            raise KeyboardInterrupt
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(cli.os, "replace", replace)
+    with pytest.raises(KeyboardInterrupt):
+        cli.commit_outputs([(a, b"new a"), (b, b"new b")])
+    assert not a.exists() and b.read_bytes() == b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["b.png"]
+    monkeypatch.setattr(cli.os, "replace", real_replace)
+    assert cli.commit_outputs([(a, b"new a"), (b, b"new b")]) == [a, b]
+    assert a.read_bytes() == b"new a" and b.read_bytes() == b"new b"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.obj", "b.png"]
+
+
+@pytest.mark.parametrize("spelling", ["same", "dot", "symlink", "hardlink"])
+def test_out_must_not_be_the_input_mesh(tmp_path, mesh_path, capsys, monkeypatch, spelling):
+    monkeypatch.setattr(rd, "solve", _fake_solve(True), raising=False)
+    monkeypatch.chdir(tmp_path)
+    obj = tmp_path / "x.obj"
+    trimesh.load(mesh_path, process=False).export(obj)
+    before = obj.read_bytes()
+    out = {"same": "x.obj", "dot": "./sub/../x.obj", "symlink": "link.obj",
+           "hardlink": "hard.obj"}[spelling]
+    (tmp_path / "sub").mkdir()
+    if spelling == "symlink":
+        (tmp_path / "link.obj").symlink_to(obj)
+    if spelling == "hardlink":
+        (tmp_path / "hard.obj").hardlink_to(obj)
+    h = _handles(tmp_path, GOOD)
+    code, err = _run(["deform", "x.obj", "--handles", str(h), "--out", out, "--nodes", "10"],
+                     capsys)
+    assert code == 2
+    _assert_one_line_error(err, "is the input mesh")
+    assert obj.read_bytes() == before
+
+
+def test_png_must_not_be_the_out_file(tmp_path, mesh_path, capsys, monkeypatch):
+    monkeypatch.setattr(rd, "solve", _fake_solve(True), raising=False)
+    picture = tmp_path / "p.png"
+    picture.write_bytes(b"precious")
+    (tmp_path / "out.obj").symlink_to(picture)
+    code, err = _run(_good_run(tmp_path, mesh_path, "--out", str(tmp_path / "out.obj"),
+                               "--png", str(picture)), capsys)
+    assert code == 2
+    _assert_one_line_error(err, "are the same file")
+    assert picture.read_bytes() == b"precious"
+
+
+@pytest.mark.parametrize("handles", [
+    [{"vertices": [3, 3], "targets": [[0, 0, 0], [1, 1, 1]]}],
+    [{"vertices": [3], "targets": [[0, 0, 0]]}, {"vertices": [3], "targets": [[1, 1, 1]]}],
+    [{"vertices": [3], "transform": np.eye(4).tolist()},
+     {"vertices": [3, 4], "targets": [[1, 1, 1], [0, 0, 0]]}],
+])
+def test_a_vertex_with_two_targets_is_refused(tmp_path, mesh_path, capsys, handles):
+    h = _handles(tmp_path, {"handles": handles})
+    out = tmp_path / "out.obj"
+    code, err = _run(["deform", str(mesh_path), "--handles", str(h), "--out", str(out)], capsys)
+    assert code == 2
+    _assert_one_line_error(err, "vertex 3 already appears in")
+    assert not out.exists()
+
+
+# ---------------------------------------------------------------------------------------
+# Every offered weight works with the default energy
+
+
+def _checking_solve(seen):
+    """A stand-in solve that refuses what the real one would refuse for the energy,
+    method and quadrature it is given (abstractly: nothing is computed)."""
+    import jax
+
+    def solve(model, sources, targets, energy="generalized", solver="gauss_newton",
+              method="analytic", quadrature=None, **kw):
+        jax.eval_shape(lambda m: rd.energy_moments(m, kind=energy, method=method,
+                                                   quadrature=quadrature), model)
+        seen[model.weight] = (energy, method, quadrature)
+        return _fake_solve(True)(model, sources, targets)
+
+    return solve
+
+
+def test_every_weight_gets_an_energy_and_method_that_exist(tmp_path, capsys, monkeypatch):
+    seen = {}
+    monkeypatch.setattr(rd, "solve", _checking_solve(seen), raising=False)
+    bar = trimesh.creation.box(extents=(4, 1, 1)).subdivide_to_size(0.5)
+    path = tmp_path / "bar.obj"
+    bar.export(path)
+    h = _handles(tmp_path, GOOD)
+    for weight in ("gaussian", "wendland", "embedded", "cells"):
+        code, err = _run(["deform", str(path), "--handles", str(h), "--out",
+                          str(tmp_path / f"{weight}.obj"), "--weight", weight, "--quiet"], capsys)
+        assert code == 0, err
+    assert seen["gaussian"] == ("generalized", "analytic", None)
+    assert seen["wendland"] == ("generalized", "quadrature", None)  # the library's default rule
+    energy, method, rule = seen["embedded"]
+    assert (energy, method) == ("generalized", "quadrature") and isinstance(rule, rd.PointSet)
+    np.testing.assert_allclose(float(rule.weights.sum()), bar.area, rtol=1e-9)
+    assert seen["cells"][:2] == ("botsch", "analytic")
+
+
+def test_explicit_method_without_a_closed_form_is_bad_input(tmp_path, mesh_path, capsys):
+    h = _handles(tmp_path, GOOD)
+    code, err = _run(["deform", str(mesh_path), "--handles", str(h), "--out",
+                      str(tmp_path / "o.obj"), "--weight", "wendland", "--method", "analytic",
+                      "--nodes", "10"], capsys)
+    assert code == 2
+    _assert_one_line_error(err, "not defined for weight='wendland'")
+
+
+@pytest.mark.slow
+def test_every_weight_solves_by_default(tmp_path, capsys):
+    """The real solve for each weight family on the hostile-input sweep's bar (about 15 s
+    of compilation each)."""
+    bar = trimesh.creation.box(extents=(4, 1, 1)).subdivide_to_size(0.5)
+    path = tmp_path / "bar.obj"
+    bar.export(path)
+    x = np.asarray(bar.vertices)[:, 0]
+    h = _handles(tmp_path, {"handles": [
+        {"vertices": np.flatnonzero(x < -1.99).tolist(), "transform": np.eye(4).tolist()},
+        {"vertices": np.flatnonzero(x > 1.99).tolist(),
+         "transform": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.5], [0, 0, 0, 1]]},
+    ]})
+    for weight in ("gaussian", "wendland", "embedded", "cells"):
+        out = tmp_path / f"{weight}.obj"
+        code, err = _run(["deform", str(path), "--handles", str(h), "--out", str(out),
+                          "--weight", weight, "--nodes", "40", "--quiet"], capsys)
+        assert code == 0, (weight, err)
+        lifted = np.asarray(trimesh.load(out, process=False).vertices)[x > 1.99, 2]
+        np.testing.assert_allclose(lifted, np.asarray(bar.vertices)[x > 1.99, 2] + 0.5,
+                                   atol=0.05)
+
+
+# ---------------------------------------------------------------------------------------
+# Warnings, progress
+
+
+def test_disconnected_graph_warning_is_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(rd, "solve", _fake_solve(True), raising=False)
+    a = trimesh.creation.icosphere(subdivisions=1)
+    b = a.copy()
+    b.apply_translation([100.0, 0, 0])
+    path = tmp_path / "two.obj"
+    trimesh.util.concatenate([a, b]).export(path)
+    h = _handles(tmp_path, {"handles": [{"vertices": [0], "targets": [[0, 0, 1]]},
+                                        {"vertices": [50], "targets": [[100, 0, 1]]}]})
+    code = cli.main(["deform", str(path), "--handles", str(h), "--out", str(tmp_path / "o.obj"),
+                     "--nodes", "20"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1, captured.err
+    assert lines[0].startswith("reddeform: warning: the energy graph has 2 connected")
+
+
+def test_progress_is_one_line_per_phase(tmp_path, mesh_path, capsys, monkeypatch):
+    monkeypatch.setattr(rd, "solve", _fake_solve(True), raising=False)
+    code = cli.main(_good_run(tmp_path, mesh_path, "--out", str(tmp_path / "o.obj"), "--png",
+                              str(tmp_path / "p.png")))
+    out = capsys.readouterr().out.splitlines()
+    assert code == 0
+    phases = [line for line in out if " ... " in line]
+    assert [p.split(" ...")[0].split(":")[0] for p in phases] == ["model", "solve", "picture"]
+    assert all(line.rstrip().endswith(("s", ")")) for line in phases)
+    assert "converged in 7 steps" in phases[1]
+
+
+def test_help_documents_the_cache_and_exit_statuses(capsys):
+    assert cli.main(["--help"]) == 0
+    text = capsys.readouterr().out
+    assert "REDDEFORM_CACHE_DIR" in text and "130" in text and "XDG_CACHE_HOME" in text
+    assert cli.main(["deform", "--help"]) == 0
+    text = capsys.readouterr().out
+    assert "--no-cache" in text and "--method" in text and "REDDEFORM_CACHE_DIR" in text
+
+
+def test_cache_dir_from_the_environment(tmp_path, monkeypatch):
+    monkeypatch.setenv("HOME", str(tmp_path))
+    assert cli.cache_dir({}) == tmp_path / ".cache" / "reddeform_jax" / "jax"
+    assert cli.cache_dir({"XDG_CACHE_HOME": "/x"}) == Path("/x/reddeform_jax/jax")
+    assert cli.cache_dir({"XDG_CACHE_HOME": "relative"}) == (
+        tmp_path / ".cache" / "reddeform_jax" / "jax")  # invalid by the XDG spec: ignored
+    env = {"XDG_CACHE_HOME": "/x", "REDDEFORM_CACHE_DIR": "/y/z"}
+    assert cli.cache_dir(env) == Path("/y/z")
+    assert cli.cache_dir({"REDDEFORM_CACHE_DIR": "off"}) is None
+    assert cli.cache_dir({"REDDEFORM_CACHE_DIR": "OFF"}) is None
+
+
+# ---------------------------------------------------------------------------------------
+# Subprocesses: Ctrl-C, the compilation cache
+
+
+# ``python -m reddeform_jax ARGS``, with Python's own Ctrl-C handler installed even where
+# the test runner's process ignores SIGINT (a child inherits that, and Python then leaves
+# SIGINT ignored).
+_AS_MAIN = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler);"
+            " sys.argv[0] = 'reddeform'; runpy.run_module('reddeform_jax', run_name='__main__',"
+            " alter_sys=True)")
+
+
+def _cli_process(args, env):
+    return subprocess.Popen(
+        [sys.executable, "-c", _AS_MAIN, *args], env=env, stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+
+
+def _env(**extra):
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(Path(rd.__file__).parents[1]),
+                                                      env.get("PYTHONPATH")]))
+    env.update(extra)
+    return env
+
+
+def _bar_files(tmp_path, edge):
+    bar = trimesh.creation.box(extents=(4, 1, 1)).subdivide_to_size(edge)
+    path = tmp_path / "bar.obj"
+    bar.export(path)
+    x = np.asarray(bar.vertices)[:, 0]
+    h = _handles(tmp_path, {"handles": [
+        {"vertices": np.flatnonzero(x < -1.99).tolist(), "transform": np.eye(4).tolist()},
+        {"vertices": np.flatnonzero(x > 1.99).tolist(),
+         "transform": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.5], [0, 0, 0, 1]]},
+    ]})
+    return path, h
+
+
+def test_sigint_during_the_solve_exits_130_with_one_line(tmp_path):
+    mesh, h = _bar_files(tmp_path, 0.1)  # 10k vertices, 200 nodes: compiling takes seconds
+    out, png = tmp_path / "out.obj", tmp_path / "p.png"
+    p = _cli_process(["deform", str(mesh), "--handles", str(h), "--out", str(out), "--png",
+                      str(png)], _env(REDDEFORM_CACHE_DIR="off"))
+    seen = ""
+    deadline = time.monotonic() + 120
+    while "solve:" not in seen and time.monotonic() < deadline:  # the solve's phase began
+        char = p.stdout.read(1)
+        if not char:
+            break
+        seen += char
+    assert "solve:" in seen, seen + p.stderr.read()
+    p.send_signal(signal.SIGINT)
+    rest, err = p.communicate(timeout=120)
+    assert p.returncode == 130, (seen + rest, err)
+    assert err.strip() == "reddeform: interrupted", err
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["bar.obj", "h.json"]
+
+
+@pytest.mark.slow
+def test_a_second_run_compiles_nothing_new(tmp_path):
+    mesh, h = _bar_files(tmp_path, 0.5)
+    cache = tmp_path / "cache"
+    env = _env(REDDEFORM_CACHE_DIR=str(cache))
+    args = ["deform", str(mesh), "--handles", str(h), "--out", str(tmp_path / "o.obj"),
+            "--nodes", "30"]
+    outputs, entries = [], []
+    for _ in range(2):
+        p = _cli_process(args, env)
+        out, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err
+        outputs.append(out)
+        entries.append(sorted(f.name for f in cache.iterdir()))
+    assert len(entries[0]) > 2 and any("solve" in e for e in entries[0])
+    assert entries[1] == entries[0]  # nothing new written by the second run
+    assert "now cached" in outputs[0]
+    assert "compiling" not in outputs[1] and "loaded from the cache" in outputs[1]
+
+
+def test_no_cache_flag_writes_no_cache(tmp_path, mesh_path, capsys, monkeypatch):
+    monkeypatch.setattr(rd, "solve", _fake_solve(True), raising=False)
+    monkeypatch.setenv("REDDEFORM_CACHE_DIR", str(tmp_path / "cache"))
+    assert cli.main(_good_run(tmp_path, mesh_path, "--out", str(tmp_path / "o.obj"),
+                              "--no-cache", "--quiet")) == 0
+    assert not (tmp_path / "cache").exists()
