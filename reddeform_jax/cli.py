@@ -136,7 +136,12 @@ def _warn(message) -> None:
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):
     """`warnings.showwarning` for the command line: one line, no source location."""
-    _warn(message)
+    text = _one_line(message)
+    if "persistent compilation cache" in text:
+        # JAX writes cache entries in place: a run killed mid-write leaves a bad one,
+        # which JAX then reports (and recompiles) on every run.
+        text += f" (deleting the cache folder, see {CACHE_ENV} in --help, is always safe)"
+    _warn(text)
 
 
 def _say(quiet: bool, *lines: str) -> None:
@@ -243,24 +248,35 @@ class _CompileWatch:
         return f" (first run with this mesh and settings: {what}, now cached)"
 
 
+@dataclasses.dataclass
+class _PhaseReport:
+    """What a phase's body reports (`results`, shown on its line) and what it compiled."""
+
+    watch: _CompileWatch
+    results: list = dataclasses.field(default_factory=list)
+
+    def append(self, text: str) -> None:
+        self.results.append(text)
+
+
 @contextlib.contextmanager
 def _phase(quiet: bool, cache: Path | None, text: str):
     """One progress line: ``text ...`` when the phase starts, completed when it ends with
-    what the body appended to the yielded list, the time taken and what was compiled."""
+    what the body appended to the yielded `_PhaseReport`, the time taken and what was
+    compiled."""
     if not quiet:
         print(f"{text} ...", end="", flush=True)
     start = time.perf_counter()
-    results: list[str] = []
     try:
         with _CompileWatch() as watch:
-            yield results
+            yield (report := _PhaseReport(watch))
     except BaseException:
         if not quiet:
             print(flush=True)  # close the open line before the error is reported
         raise
     if not quiet:
         took = f"{time.perf_counter() - start:.1f} s{watch.describe(cache)}"
-        print(" " + ", ".join([*results, took]), flush=True)
+        print(" " + ", ".join([*report.results, took]), flush=True)
 
 
 # ----------------------------------------------------------------------------------------
@@ -459,6 +475,7 @@ class _Solved:
     steps: int
     handle_error: float
     deformed: object  # (N, 3) numpy, or None when the solve did not converge
+    compiled: _CompileWatch
 
 
 def _solve_and_deform(quiet, cache, label, model, points, sources, targets, **options):
@@ -476,7 +493,7 @@ def _solve_and_deform(quiet, cache, label, model, points, sources, targets, **op
         err = float(sol.max_handle_error)
         after = _deform(model, sol.transforms, points) if converged else None
         report.append(f"{'converged' if converged else 'NOT converged'} in {steps} steps")
-    return _Solved(sol, converged, steps, err, after)
+    return _Solved(sol, converged, steps, err, after, report.watch)
 
 
 def _not_converged(solved: _Solved) -> int:
@@ -540,7 +557,8 @@ def demo(out_dir="out", *, quiet: bool = False, cache: Path | None = None) -> in
             f"is bent {np.degrees(scene.bend):.0f} deg and twisted "
             f"{np.degrees(scene.twist):.0f} deg",
             f"solve: gauss_newton, {solved.steps} iterations, converged, {solve_time:.2f} s "
-            f"(including compilation)",
+            + (f"(of which {solved.compiled.fresh_seconds:.2f} s compiling)"
+               if solved.compiled.fresh else "(compiled programs from the cache)"),
             f"energy: {float(sol.energy):.4g} (deformation "
             f"{float(sol.energy_terms['deformation']):.4g} + constraint "
             f"{float(sol.energy_terms['constraint']):.4g})",
