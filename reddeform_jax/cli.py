@@ -64,7 +64,8 @@ class _Parser(argparse.ArgumentParser):
 
 def _parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--quiet", action="store_true", help="print nothing on success")
+    common.add_argument("--quiet", action="store_true",
+                        help="no progress or summary on stdout")
     common.add_argument("--no-cache", action="store_true",
                         help=f"do not use the compilation cache (same as {CACHE_ENV}=off)")
     p = _Parser(prog="reddeform", description="Reduced deformable models (Chang 2007) in JAX.",
@@ -529,7 +530,10 @@ def demo(out_dir="out", *, quiet: bool = False, cache: Path | None = None) -> in
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise BadInput(f"--out {out} exists and is not a folder")
-    created = _make_folders(out)
+    try:
+        created = _make_folders(out)
+    except OSError as e:
+        raise BadInput(f"cannot create --out folder {out}: {e.strerror or e}") from None
     try:
         obj = _check_output(out / "deformed.obj", ("obj",), "--out")
         png = _check_output(out / "before_after.png", ("png",), "--out")
