@@ -2,7 +2,7 @@
 generalized (eq. 6, eq. 7). One code path: moments -> `pair_residuals` -> sum of squares.
 
 Every energy is ``sum_t m0_t (|Delta_t(mu_t)|^2 + |(R_j - R_k) L_t|_F^2)`` over terms
-``t = (j, k)`` with ``Delta = T_j - T_k`` (DESIGN §3). A term's density is a *pair weight*
+``t = (j, k)`` with ``Delta = T_j - T_k`` (design.md §3). A term's density is a *pair weight*
 ``c_jk`` times a normalised region of the paper's formula:
 
 | kind | paper | terms | density of term (j, k) |
@@ -17,7 +17,7 @@ Every energy is ``sum_t m0_t (|Delta_t(mu_t)|^2 + |(R_j - R_k) L_t|_F^2)`` over 
 As written, eq. 3 is half of eq. 2 (each orientation integrates one cell of the union), and
 eq. 4 equals eq. 2 on a cubic grid (see `reddeform_jax._box_moments.common_cells`).
 
-**Pair weights** ``c_jk`` (`pair_weight=`; the paper's eq. 7 choice is ambiguous, DESIGN §3):
+**Pair weights** ``c_jk`` (`pair_weight=`; the paper's eq. 7 choice is ambiguous, design.md §3):
 
 - `"inverse_overlap"`: ``tau_jk = 1 / int w_j w_k``, the paper as written. In eq. 6 it makes
   every pair's density a probability (mass exactly 1); in eq. 1 and eq. 7 it grows

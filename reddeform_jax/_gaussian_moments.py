@@ -1,6 +1,6 @@
 """Closed-form moments of Gaussian weights and of their pairwise products (paper eq. 6, 7).
 
-With ``w_j(x) = exp(-|x - g_j|^2 / 2 sigma_j^2)`` (DESIGN §3):
+With ``w_j(x) = exp(-|x - g_j|^2 / 2 sigma_j^2)`` (design.md §3):
 
 - ``int w_k = (2 pi sigma_k^2)^{3/2}``, mean ``g_k``, covariance ``sigma_k^2 I`` (eq. 7);
 - ``w_j w_k = c_jk exp(-|x - mu_jk|^2 / 2 s_jk^2)`` with

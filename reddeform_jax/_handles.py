@@ -1,6 +1,6 @@
 """Handle files: which vertices are constrained and where they must go.
 
-The format (API.md)::
+The format (the README's "Command line")::
 
     {"handles": [
       {"vertices": [0, 1, 2], "transform": [[1,0,0,0],[0,1,0,0],[0,0,1,0.5],[0,0,0,1]]},

@@ -1,4 +1,4 @@
-"""The block-sparse Jacobian of all residuals w.r.t. per-node left increments (DESIGN §6).
+"""The block-sparse Jacobian of all residuals w.r.t. per-node left increments (design.md §6).
 
 Every residual term touches few nodes: a pair term (12 numbers) touches ``j`` and ``k``,
 a handle (3 numbers) its K supporting nodes. Increments are node-centred: ``(v_i,

@@ -1,4 +1,4 @@
-"""Pair moments: the one abstraction behind every energy (DESIGN §3).
+"""Pair moments: the one abstraction behind every energy (design.md §3).
 
 For affine maps ``T(x) = M x + b`` and any weighting density ``rho``,
 

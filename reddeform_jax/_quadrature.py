@@ -1,4 +1,4 @@
-"""Quadrature rules for the energies' weighting densities: points -> moments (DESIGN §3).
+"""Quadrature rules for the energies' weighting densities: points -> moments (design.md §3).
 
 Every rule turns the densities of an energy into weighted sample points and then into
 moments with `moments_from_samples`; since the pair-residual identity holds exactly for any

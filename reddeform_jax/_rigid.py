@@ -1,6 +1,6 @@
 """Node-centred rigid transforms, stored as unit quaternions and translations.
 
-Conventions (DESIGN §1): node ``j`` with centre ``g_j`` carries
+Conventions (design.md §1): node ``j`` with centre ``g_j`` carries
 
     T_j(x) = R_j (x - g_j) + g_j + t_j,
 

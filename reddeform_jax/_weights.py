@@ -1,4 +1,4 @@
-"""Weight families ``w_j(x)`` and the sparse top-K binding of points to nodes (DESIGN §2).
+"""Weight families ``w_j(x)`` and the sparse top-K binding of points to nodes (design.md §2).
 
 Every family is written as a function of the per-node width ``sigma_j`` and of the point's
 offset from the node, so that it is differentiable in the points, the node positions and

@@ -15,3 +15,21 @@ def exact_blocks(monkeypatch):
     from reddeform_jax import _spd
 
     monkeypatch.setattr(_spd, "STORED", jnp.float64)
+
+
+def pytest_addoption(parser):
+    parser.addoption(
+        "--run-slow", action="store_true",
+        help="also run the tests marked slow (what continuous integration runs)",
+    )  # fmt: skip
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked `slow` run only with ``--run-slow``: the default run is the developer's
+    loop (a few minutes on two cores), `.ci/run` runs everything."""
+    if config.getoption("--run-slow"):
+        return
+    skip = pytest.mark.skip(reason="slow: run with --run-slow (as CI does)")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)

@@ -1,7 +1,7 @@
 """The paper's solver (§5): linearise, solve the exact quadratic, project to rigid.
 
 Each iteration linearises every ``T_j`` by a left increment ``(v_j, omega_j)``, which makes
-the whole objective exactly quadratic (DESIGN §4); solves its normal equations (with
+the whole objective exactly quadratic (design.md §4); solves its normal equations (with
 Levenberg–Marquardt damping when a step would raise the objective); and projects
 ``A_j`` back to a rigid motion with Horn's quaternion (`RigidTransforms.retract_twist`).
 A step is kept only if it does not increase the objective, so the objective never rises.
