@@ -140,21 +140,18 @@ class BlockJacobian(eqx.Module):
     @classmethod
     def build(
         cls, moments: PairMoments, handles: Handles, nodes, transforms: RigidTransforms,
-        gram: HandleGram | None = None, clusters=None,
+        gram: HandleGram | None = None, coarse=None,
     ):  # fmt: skip
         """The blocks at ``transforms``; pass the pose-independent `HandleGram` of the
-        handles (built once per problem) to get the O(Q) handle products, and node
-        `reddeform_jax._coarse.Clusters` to give the preconditioner a coarse level."""
-        from ._coarse import CoarseLevel
-
+        handles (built once per problem) to get the O(Q) handle products, and a
+        `reddeform_jax._coarse.CoarseLevel` at this pose to give the preconditioner a
+        coarse level."""
         r = transforms.rotation_matrix
         idx = handles.indices
         rel = handles.sources[:, None, :] - nodes[idx]
         handle_arm = matvec(r[idx], rel)
         handle_scale = jnp.sqrt(handles.weight) * handles.binding.weights
         rotated = None if gram is None else RotatedGram.build(gram, r)
-        centres = nodes + transforms.translation
-        coarse = None if clusters is None else CoarseLevel.build(clusters, centres)
         return cls(
             moments.j, moments.k, *_pair_arms(moments, nodes, r),
             idx, handle_scale, handle_arm, rotated,

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import jaxlie
 from jaxtyping import Array, Float
 
-from ._coarse import Clusters
+from ._coarse import Clusters, CoarseLevel
 from ._constraints import HandleGram, Handles, constraint_residuals, target_moments
 from ._jacobian import BlockJacobian, handle_gradient, handle_sums
 from ._linalg import normal_preconditioner
@@ -124,9 +124,10 @@ class Problem(eqx.Module):
         )
 
     def jacobian(self, t: RigidTransforms) -> BlockJacobian:
-        return BlockJacobian.build(
-            self.moments, self.handles, self.nodes, t, self.gram, self.clusters
-        )
+        coarse = None
+        if self.clusters is not None:
+            coarse = CoarseLevel.build(self.clusters, self.nodes + t.translation)
+        return BlockJacobian.build(self.moments, self.handles, self.nodes, t, self.gram, coarse)
 
     def gradient(self, jac: BlockJacobian, t: RigidTransforms, res):
         """``J^T r`` at ``t`` (`jac` its Jacobian, `res` its residuals) and the handles'

@@ -216,7 +216,7 @@ def test_rotated_preconditioner_follows_a_global_rigid_motion(setup, exact_block
     so the rest pose's preconditioner, rotated along, is the one built at the moved pose
     (block Jacobi, the exact handle blocks and the coarse level alike); at a deformed
     pose it is only close, and PCG still reaches the exact solution."""
-    from reddeform_jax._coarse import Clusters
+    from reddeform_jax._coarse import Clusters, CoarseLevel
     from reddeform_jax._constraints import HandleGram
     from reddeform_jax._linalg import normal_preconditioner, rotated_preconditioner
 
@@ -224,7 +224,10 @@ def test_rotated_preconditioner_follows_a_global_rigid_motion(setup, exact_block
     gram = HandleGram.build(handles, model.nodes)
     clusters = Clusters.farthest_point(model.nodes, 3)
     moments = rd.energy_moments(model)
-    jac_at = lambda t: BlockJacobian.build(moments, handles, model.nodes, t, gram, clusters)
+    jac_at = lambda t: BlockJacobian.build(
+        moments, handles, model.nodes, t, gram,
+        CoarseLevel.build(clusters, model.nodes + t.translation),
+    )  # fmt: skip
     rest = rd.RigidTransforms.identity(model.num_nodes)
     rotation = np.asarray(jaxlie.SO3.exp(jnp.asarray([0.9, -1.7, 0.4])).as_matrix())
     moved = rest.left_compose_global(model.nodes, rotation, jnp.asarray([2.0, -1.0, 0.5]))

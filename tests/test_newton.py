@@ -209,7 +209,8 @@ def test_coarse_level_cuts_cg_iterations():
     pose = rd.RigidTransforms.identity(model.num_nodes)
     plain = BlockJacobian.build(moments, handles, model.nodes, pose)
     clusters = Clusters.farthest_point(model.nodes, Clusters.size_for(120, 256))
-    two_level = BlockJacobian.build(moments, handles, model.nodes, pose, None, clusters)
+    coarse = CoarseLevel.build(clusters, model.nodes + pose.translation)
+    two_level = BlockJacobian.build(moments, handles, model.nodes, pose, None, coarse)
     # the gradient of a slow bend: y-displacements quadratic along the bar
     x = np.asarray(model.nodes)[:, 0] / 4.0
     b = jnp.zeros((model.num_nodes, 6)).at[:, 1].set(jnp.asarray(x**2 - 0.3))
