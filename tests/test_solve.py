@@ -534,3 +534,16 @@ def test_a_point_sent_to_two_places_is_refused(coarse_bar):
         rd.solve(model, src, np.vstack([targets, targets[:1] + 1.0]))
     # The same point twice with the same target is one handle counted twice: fine.
     assert bool(rd.solve(model, src, np.vstack([targets, targets[:1]])).converged)
+
+
+def test_linearize_project_does_not_stop_on_a_free_spin(coarse_bar):
+    # With two handle points its steps used to spin the shape about their line, which
+    # changes nothing: it counted them as stalled and stopped at energy 0.0228 (> 0.0219).
+    pts, _, _ = coarse_bar
+    model = rd.ReducedModel.from_points(pts, 80)
+    src = pts[[pts[:, 0].argmin(), pts[:, 0].argmax()]]
+    tg = src + [[0, 0, 0], [0, 0, 1.0]]
+    sol = rd.solve(model, src, tg, solver="linearize_project")
+    ref = rd.solve(model, src, tg, solver="levenberg_marquardt")
+    assert bool(sol.converged)
+    np.testing.assert_allclose(float(sol.energy), float(ref.energy), rtol=1e-8)

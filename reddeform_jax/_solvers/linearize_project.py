@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from .._linalg import solve_normal
-from .._problem import Problem, sum_squares
+from .._problem import Problem, sum_squares, without_free_motions
 from .._rigid import RigidTransforms
 from ._common import RawResult, SolverOptions, report_progress
 
@@ -42,7 +42,8 @@ def linearize_project(problem: Problem, init: RigidTransforms, options: SolverOp
             jac, -g, lam + jac.regularisation(), options.linear, x0=warm, rtol=eta,
             atol=options.step_atol,
         )
-        t_new = t.retract_twist(sol.value)
+        increment = without_free_motions(problem, t, res, jac.regularisation(), sol.value)
+        t_new = t.retract_twist(increment)
         res_new = problem.residuals(t_new)
         f_new = sum_squares(res_new)
         # Accept ties up to round-off, or the iteration would stall at the minimum; values
@@ -60,7 +61,7 @@ def linearize_project(problem: Problem, init: RigidTransforms, options: SolverOp
         # below sqrt(eps), the step length can.
         ftol = jnp.maximum(options.rtol, 8 * eps) * floor
         flat = jnp.abs(f - f_new) <= ftol
-        small = (jnp.max(jnp.abs(sol.value)) <= options.xtol) & flat
+        small = (jnp.max(jnp.abs(increment)) <= options.xtol) & flat
         # Several iterations in a row that change the objective only by round-off also end
         # it: the damping cycle can otherwise keep it at the minimiser until `max_steps`.
         stalled = jnp.where(flat, stalled + 1, 0)
