@@ -7,9 +7,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_benchmarks_run_writes_results(tmp_path):
     out = tmp_path / "results"
     env = {**os.environ, "MPLBACKEND": "Agg", "PYTHONPATH": str(REPO)}

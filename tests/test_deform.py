@@ -92,6 +92,7 @@ def test_vmap_over_transform_sets(setup):
         np.testing.assert_allclose(out[i], rd.deform(model, T, pts), atol=1e-12)
 
 
+@pytest.mark.slow
 def test_grad_matches_central_differences(setup):
     model, pts = setup
     T = _random_transforms(model.num_nodes, 6)

@@ -51,6 +51,7 @@ def _node_increment(pose, nodes, d, frame):
     return rd.RigidTransforms(q, new_p - nodes)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("frame", ["node", "world"])
 def test_constraint_jacobian_equals_autodiff(setup, frame):
     model, handles, pose = setup
@@ -67,6 +68,7 @@ def test_constraint_jacobian_equals_autodiff(setup, frame):
     np.testing.assert_allclose(np.asarray(dense), np.asarray(auto), atol=1e-12)
 
 
+@pytest.mark.slow
 def test_constraint_gradient_reduces_to_the_paper_at_identity(setup):
     """At the identity, d/dcbar_j = -2 w_j (u' - D(u)) and d/dc_j = -2 w_j u x (u' - D(u))."""
     model, handles, _ = setup
@@ -93,6 +95,7 @@ def test_constraint_gradient_reduces_to_the_paper_at_identity(setup):
     np.testing.assert_allclose(np.asarray(via_blocks), np.asarray(expect), atol=1e-12)
 
 
+@pytest.mark.slow
 def test_pair_jacobian_equals_autodiff(setup):
     model, _, pose = setup
     moments = rd.energy_moments(model)
@@ -105,6 +108,7 @@ def test_pair_jacobian_equals_autodiff(setup):
     np.testing.assert_allclose(np.asarray(dense), np.asarray(auto), atol=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("with_cliques", [True, False])
 def test_block_jacobian_products(setup, with_cliques):
     model, handles, pose = setup
@@ -150,6 +154,7 @@ def test_block_jacobian_products(setup, with_cliques):
     np.testing.assert_allclose(np.asarray(jac.dense_normal()), np.asarray(normal), atol=1e-11)
 
 
+@pytest.mark.slow
 def test_pcg_and_cholesky_solve_the_normal_equations(setup):
     model, handles, pose = setup
     jac = BlockJacobian.build(rd.energy_moments(model), handles, model.nodes, pose)
@@ -176,6 +181,7 @@ def test_projection_angle_is_atan(setup):
 @pytest.mark.parametrize(
     "phi", [[0.0, 0.0, 0.0], [1e-5, -2e-5, 1e-5], [0.7, -1.2, 0.4], [2.5, 1.0, -1.5]]
 )
+@pytest.mark.slow
 def test_chart_left_jacobian_inverse(phi):
     from reddeform_jax._rigid import so3_left_jacobian_inverse
 
@@ -211,6 +217,7 @@ def test_handle_block_preconditioner_absorbs_stiff_handles(setup):
     np.testing.assert_allclose(np.asarray(with_block.value).reshape(-1), exact, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_rotated_preconditioner_follows_a_global_rigid_motion(setup, exact_blocks):
     """Under one rigid motion of the whole shape no pair of nodes turns against another,
     so the rest pose's preconditioner, rotated along, is the one built at the moved pose
@@ -249,6 +256,7 @@ def test_rotated_preconditioner_follows_a_global_rigid_motion(setup, exact_block
     np.testing.assert_allclose(np.asarray(sol.value).reshape(-1), exact, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_handle_sums_give_the_handles_gradient_and_curvature():
     """`Problem.gradient` takes the handles' part of ``J^T r`` and of the curvature from
     the Gram blocks and the targets' moments (`handle_sums`), not from the handle

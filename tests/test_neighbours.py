@@ -204,6 +204,7 @@ def test_jit_with_traced_inputs_searches_by_callback(cloud, traced):
     assert N_POINTS * N_NODES not in _lowered_sizes(text)
 
 
+@pytest.mark.slow
 def test_every_way_of_calling_deform_gives_the_same_binding_and_vertices(cloud):
     model, pts = cloud
     T, x = _transforms(model.num_nodes, 2), jnp.asarray(pts)
@@ -233,6 +234,7 @@ def test_vmap_over_transforms_and_point_sets_without_a_binding(cloud):
         np.testing.assert_allclose(by_x[i], rd.deform(model, sets[0], moved[i]), atol=1e-13)
 
 
+@pytest.mark.slow
 def test_value_and_grad_under_jit_equals_eager_and_a_fixed_binding(cloud):
     model, pts = cloud
     T, x = _transforms(model.num_nodes, 3), jnp.asarray(pts)

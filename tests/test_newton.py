@@ -41,6 +41,7 @@ def _residuals(moments, handles, nodes, t):
     return rd.pair_residuals(moments, nodes, t), constraint_residuals(handles, nodes, t)
 
 
+@pytest.mark.slow
 def test_exact_hessian_is_gauss_newton_plus_curvature(setup):
     """``J^T J + blockdiag(0, S)`` = the autodiff Hessian of ``|r|^2 / 2`` under the
     exponential update, at a pose where the residual is far from zero."""
@@ -196,6 +197,7 @@ def test_coarse_floor_lifts_exactly_the_global_rigid_motions(setup):
         np.testing.assert_allclose(v, np.broadcast_to(v[0], v.shape), atol=1e-12)
 
 
+@pytest.mark.slow
 def test_coarse_level_cuts_cg_iterations():
     """On a long bar with a hundred nodes, the two-level preconditioner needs far fewer CG
     iterations (half at most) than block Jacobi for a smooth (bending) right-hand side."""
@@ -225,6 +227,7 @@ def test_coarse_level_cuts_cg_iterations():
     np.testing.assert_allclose(np.asarray(two.value), np.asarray(one.value), rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_newton_steps_converge_faster_to_the_same_minimiser():
     """gauss_newton with the exact Hessian reaches the Gauss–Newton-only minimiser (a
     bend with non-zero energy at the optimum) in fewer steps, and the one of a solve run
@@ -290,6 +293,7 @@ def test_handle_groups_keep_connected_sets_whole(monkeypatch):
     assert {5, 6} in as_sets and ({0, 1} in as_sets or {1, 2} in as_sets)
 
 
+@pytest.mark.slow
 def test_grouped_handle_blocks(setup, monkeypatch):
     """With the nodes under handles cut into small groups (every node in exactly one,
     padding aside) the grouped preconditioner still lets PCG reach the exact solution."""
@@ -316,6 +320,7 @@ def test_grouped_handle_blocks(setup, monkeypatch):
     np.testing.assert_allclose(np.asarray(out.value).reshape(-1), exact, rtol=1e-6, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_the_rest_preconditioner_changes_no_answer():
     """`prepare` gives gauss_newton the preconditioner of the rest pose, rotated along
     as the nodes turn; without it the first query builds one at the start (the descent's

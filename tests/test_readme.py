@@ -3,6 +3,8 @@
 import re
 from pathlib import Path
 
+import pytest
+
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
@@ -27,6 +29,7 @@ def test_readme_first_screen_has_the_two_commands():
     assert commands[1].startswith("python3 -m venv") and commands[1].endswith("pytest")
 
 
+@pytest.mark.slow
 def test_readme_deform_on_a_generated_shape_runs(tmp_path, monkeypatch, capsys):
     """The README's `reddeform deform` walk-through: its script, then its command."""
     from reddeform_jax import cli

@@ -55,6 +55,7 @@ ENERGIES = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("energy,which", ENERGIES)
 def test_rigid_consistent_handles_give_that_motion(bar, solver, energy, which):
@@ -90,6 +91,7 @@ def _fitted_start(model, sources, targets):
     return start, mass, count
 
 
+@pytest.mark.slow
 def test_fitted_start_takes_rigid_handles_to_their_motion(bar):
     pts, model, _ = bar
     left, right = end_handles(pts)
@@ -127,6 +129,7 @@ def test_fitted_start_of_one_handle_point_is_a_translation(bar):
     )
 
 
+@pytest.mark.slow
 def test_solve_from_rest_is_the_solve_from_the_identity(bend_twist):
     """``init=None`` and an explicit identity start both begin with the fitted start; a
     solve from the fitted start reaches the same minimiser."""
@@ -157,6 +160,7 @@ def bend_twist():
     return pts, model, pts[np.r_[left, right]], targets
 
 
+@pytest.mark.slow
 def test_bend_and_twist_all_solvers_agree(bend_twist):
     pts, model, sources, targets = bend_twist
     results = {}
@@ -192,6 +196,7 @@ def test_default_constraint_weight_lands_the_demo_bend():
     assert float(sol.max_handle_error) <= 1e-3 * diag(pts)
 
 
+@pytest.mark.slow
 def test_cg_and_cholesky_paths_agree(bend_twist):
     pts, model, sources, targets = bend_twist
     a = rd.solve(model, sources, targets, linear_solver="cholesky")
@@ -252,6 +257,7 @@ def _central(f, x, d, eps=1e-5):
     return (f(x + eps * d) - f(x - eps * d)) / (2 * eps)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("solver", ["gauss_newton", "linearize_project"])
 def test_gradient_through_solve_targets_and_sources(smooth, solver):
     pts, model, sources, targets, goal = smooth
@@ -267,6 +273,7 @@ def test_gradient_through_solve_targets_and_sources(smooth, solver):
     np.testing.assert_allclose(float(jnp.sum(g * d)), float(_central(f, sources, d)), rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_gradient_through_solve_nodes_and_sigma(smooth):
     pts, model, sources, targets, goal = smooth
     rng = np.random.default_rng(1)
@@ -283,6 +290,7 @@ def test_gradient_through_solve_nodes_and_sigma(smooth):
         np.testing.assert_allclose(float(jnp.sum(getattr(grads, field) * d)), fd, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_gradient_through_solve_pcg_path_matches_the_direct_one(smooth):
     """The adjoint by PCG with the coarse level (forward solve by PCG too) equals the one
     through the dense path, and the autodiff Hessian-vector-product route of the paper's
@@ -351,6 +359,7 @@ def test_vmap_over_targets_equals_single_solves(smooth):
         np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(single), atol=1e-9)
 
 
+@pytest.mark.slow
 def test_grad_under_vmap(smooth):
     pts, model, sources, targets, goal = smooth
     batch = jnp.stack([targets, targets + 0.05])
@@ -386,6 +395,7 @@ def test_bad_input_is_refused(bar, change, message):
         rd.solve(model, **args)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("linear_solver", ["cholesky", "cg"])
 def test_prepared_solve_equals_solve(smooth, linear_solver):
     _, model, sources, targets, _ = smooth
@@ -432,7 +442,8 @@ def coarse_bar():
     return pts, ends, targets
 
 
-@pytest.mark.parametrize("num_nodes", [20, 80])  # the dense path, and PCG with a coarse level
+# The dense path, and PCG with a coarse level (slow).
+@pytest.mark.parametrize("num_nodes", [20, pytest.param(80, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("drag", ["pin_and_drag", "drag_one", "translate_one"])
 def test_one_or_two_handle_points_converge(coarse_bar, num_nodes, drag):
     # One handle point leaves the rotations about it free, two the rotation about their
@@ -536,6 +547,7 @@ def test_a_point_sent_to_two_places_is_refused(coarse_bar):
     assert bool(rd.solve(model, src, np.vstack([targets, targets[:1]])).converged)
 
 
+@pytest.mark.slow
 def test_linearize_project_does_not_stop_on_a_free_spin(coarse_bar):
     # With two handle points its steps used to spin the shape about their line, which
     # changes nothing: it counted them as stalled and stopped at energy 0.0228 (> 0.0219).
