@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-__all__ = ["load_mesh", "save_mesh", "atomic_write_bytes", "MESH_SAVE_FORMATS"]
+__all__ = ["load_mesh", "save_mesh", "atomic_write_bytes", "write_temp", "MESH_SAVE_FORMATS"]
 
 #: File suffixes `save_mesh` can write (trimesh's mesh exporters).
 MESH_SAVE_FORMATS = ("obj", "off", "ply", "stl", "glb", "gltf")
@@ -75,18 +75,28 @@ def atomic_write_bytes(path, data: bytes) -> None:
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         raise ValueError(f"cannot write {path}: folder {folder} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.", suffix=".tmp")
+    tmp = write_temp(path, data)
+    try:
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def write_temp(path: Path, data: bytes) -> str:
+    """``data`` written and synced to a new temporary file beside ``path`` (a hidden name
+    made from it), for an atomic rename onto ``path``; returns the temporary path."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
     except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        os.unlink(tmp)
         raise
+    return tmp
 
 
 def _one_line(e: BaseException) -> str:

@@ -343,20 +343,6 @@ class _Staged:
     renamed: bool = False
 
 
-def _write_temp(dest: Path, data: bytes) -> str:
-    fd, tmp = tempfile.mkstemp(dir=dest.parent, prefix=f".{dest.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-    return tmp
-
-
 def _keep_backup(item: _Staged) -> None:
     """Hard-link the file that ``item`` will replace, so that its rename can be undone
     (best effort: without hard links an undo cannot restore it)."""
@@ -376,10 +362,12 @@ def commit_outputs(files) -> list[Path]:
     renamed files that did not exist before are deleted and replaced ones restored,
     and the exception is re-raised. Returns the paths written.
     """
+    from ._mesh import write_temp
+
     staged: list[_Staged] = []
     try:
         for dest, data in files:
-            staged.append(_Staged(Path(dest), _write_temp(Path(dest), data)))
+            staged.append(_Staged(Path(dest), write_temp(Path(dest), data)))
         for item in staged:
             _keep_backup(item)
             os.replace(item.tmp, item.dest)
