@@ -30,7 +30,7 @@ from jaxtyping import Array, Bool, Float, Int
 from ._constraints import CliquePairs, Handles, fitted_start
 from ._jacobian import curvature
 from ._linalg import LinearSolverConfig, normal_preconditioner, pcg, rotation_mv
-from ._model import ReducedModel
+from ._model import ReducedModel, _StaticArray
 from ._problem import Problem, chart, sum_squares
 from ._rigid import RigidTransforms
 from ._solvers import _common
@@ -281,7 +281,7 @@ class PreparedSolve(eqx.Module):
     problem: Problem
     # Rows of the sources that repeat an earlier row, and those rows `(2, R)`: their
     # targets must agree (`_repeated_sources`).
-    repeated: _StaticIndex | None = eqx.field(static=True, default=None)
+    repeated: _StaticArray | None = eqx.field(static=True, default=None)
 
     def solve(
         self,
@@ -407,14 +407,14 @@ def _repeated_sources(sources) -> np.ndarray | None:
     rows = np.flatnonzero(first[inverse.reshape(-1)] != np.arange(len(points)))
     if not len(rows):
         return None
-    return _StaticIndex(np.stack([rows, first[inverse.reshape(-1)][rows]]))
+    return _StaticArray(np.stack([rows, first[inverse.reshape(-1)][rows]]))
 
 
 def _check_repeated(repeated, targets) -> None:
     """A handle point listed twice must have one target: the solve cannot meet two."""
     if repeated is None or is_traced(targets):
         return
-    rows, earlier = repeated.value
+    rows, earlier = repeated.array
     t = np.asarray(targets)
     differ = np.flatnonzero(np.any(t[rows] != t[earlier], axis=1))
     if len(differ):
@@ -423,13 +423,6 @@ def _check_repeated(repeated, targets) -> None:
             f"sources {earlier[i]} and {rows[i]} are the same point with different targets "
             f"({len(differ)} such pairs); a point can be sent to one place only"
         )
-
-
-class _StaticIndex:
-    """A numpy array as a hashable static field (compared by identity)."""
-
-    def __init__(self, value: np.ndarray):
-        self.value = value
 
 
 def _check_init(init: RigidTransforms | None, model: ReducedModel) -> RigidTransforms:
