@@ -22,6 +22,13 @@ def knn_pairs(nodes: np.ndarray, k: int) -> np.ndarray:
     return _unique_pairs(rows, cols)
 
 
+def pairs_from_edges(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Unique pairs ``(j, k)``, ``j < k`` `(P, 2)` int, sorted, of the undirected edges
+    ``rows[i] -- cols[i]`` (self loops dropped): e.g. each node to its nearest along a
+    surface, symmetrised."""
+    return _unique_pairs(np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64))
+
+
 def face_adjacent_pairs(cells: np.ndarray) -> np.ndarray:
     """Pairs of occupied grid cells (integer coordinates `(n, 3)`) that share a face."""
     lookup = {tuple(c): i for i, c in enumerate(np.asarray(cells).tolist())}

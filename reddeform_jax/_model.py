@@ -5,14 +5,16 @@ from __future__ import annotations
 import warnings
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.spatial
 from jaxtyping import Array, Float
 
-from . import _graph, _sampling
+from . import _geodesic, _graph, _sampling
+from ._neighbours import nearest_nodes
 from ._validate import check_choice, check_points, check_positive_int, is_traced
-from ._weights import WEIGHT_FAMILIES, Binding, bind
+from ._weights import WEIGHT_FAMILIES, Binding, bind, support_size
 
 SAMPLINGS = ("farthest_point", "voxel")
 
@@ -32,7 +34,7 @@ class PrecisionWarning(UserWarning):
 RESOLUTION = 1e-4
 
 
-def _check_resolution(points: np.ndarray, dtype) -> None:
+def _check_resolution(points: np.ndarray, dtype, stacklevel: int = 3) -> None:
     extent = float(np.linalg.norm(points.max(0) - points.min(0)))
     ulp = float(np.spacing(np.asarray(np.abs(points).max(), dtype=dtype)))
     if extent > 0 and ulp > RESOLUTION * extent:
@@ -42,7 +44,7 @@ def _check_resolution(points: np.ndarray, dtype) -> None:
             "results are no more accurate; centre the points or use float64 "
             "(jax.config.update('jax_enable_x64', True))",
             PrecisionWarning,
-            stacklevel=3,
+            stacklevel=stacklevel,
         )
 
 
@@ -68,6 +70,33 @@ class _StaticArray:
         return f"pairs{self.array.shape}"
 
 
+class _Surface:
+    """What a geodesic model binds through: the surface's distinct vertices `(V, 3)` and
+    each one's nodes `(V, k)`, nearest along the surface first (static, hashed once).
+
+    ``k`` is `_weights.support_size`: one more than K for `embedded`, whose ``d_max`` is
+    the distance to the last of them.
+    """
+
+    __slots__ = ("vertices", "support", "_hash")
+
+    def __init__(self, vertices: np.ndarray, support: np.ndarray):
+        self.vertices = _StaticArray(vertices)
+        self.support = _StaticArray(support.astype(np.int32))
+        self._hash = hash((self.vertices, self.support))
+
+    def __hash__(self):
+        return self._hash
+
+    def __eq__(self, other):
+        return isinstance(other, _Surface) and (
+            other is self or (self.vertices == other.vertices and self.support == other.support)
+        )
+
+    def __repr__(self):
+        return f"surface(vertices={self.vertices.array.shape[0]})"
+
+
 class ReducedModel(eqx.Module):
     """Nodes ``g_j`` with weight functions ``w_j`` and the graph of the energy.
 
@@ -80,6 +109,8 @@ class ReducedModel(eqx.Module):
     - `k_support`: K, the number of nodes a point binds to (static).
     - `k_neighbors`: neighbours per node used to build the energy graph (static).
     - `num_components`: connected components of the energy graph (static; 1 is healthy).
+    - `distance`: `"euclidean"` or `"geodesic"` (a model from `from_mesh` that follows the
+      surface; see there for what changes).
 
     `pairs` `(P, 2)` (``j < k``, unique) is structure, kept static, so that `jax.grad` of a
     function of the model gives gradients for `nodes` and `sigma` alone.
@@ -92,11 +123,17 @@ class ReducedModel(eqx.Module):
     k_support: int = eqx.field(static=True)
     k_neighbors: int = eqx.field(static=True)
     num_components: int = eqx.field(static=True)
+    _surface: _Surface | None = eqx.field(static=True, default=None)
 
     @property
     def pairs(self) -> np.ndarray:
         """`(P, 2)` int: the unique pairs ``j < k`` of the energy graph."""
         return self._pairs.array
+
+    @property
+    def distance(self) -> str:
+        """`"geodesic"` when the binding follows a surface (`from_mesh`), else `"euclidean"`."""
+        return "euclidean" if self._surface is None else "geodesic"
 
     @property
     def num_nodes(self) -> int:
@@ -176,6 +213,177 @@ class ReducedModel(eqx.Module):
             spacing = _node_spacing(nodes, pts)
             widths = spacing * (2.5 if weight == "wendland" else 1.0) * width_scale
 
+        return cls._assemble(
+            checked, pts, nodes, widths, pairs, weight, k_support, k_neighbors, sigma
+        )
+
+    @classmethod
+    def from_mesh(
+        cls,
+        vertices,
+        faces,
+        num_nodes: int = 200,
+        weight: str = "gaussian",
+        seed: int = 0,
+        *,
+        distance: str = "geodesic",
+        k_support: int = 8,
+        k_neighbors: int = 8,
+        width_scale: float = 1.0,
+        sigma=None,
+        k_graph: int = 8,
+    ) -> ReducedModel:
+        """A model of the surface ``(vertices, faces)``, whose nodes, energy graph, widths
+        and binding follow the surface, so that parts which touch in space but not along
+        the surface (the tines of a fork, a limb resting on a body) are not coupled.
+
+        **Arguments:**
+        - `vertices`: `(N, 3)` float. Coincident vertices are welded (an unwelded STL is
+          one surface, not F loose triangles).
+        - `faces`: `(F, 3)` int, triangles indexing `vertices`; `None` or empty for a point
+          cloud, whose symmetrised `k_graph`-nearest-neighbour graph stands in for the
+          surface.
+        - `distance`: `"geodesic"` (default) or `"euclidean"`, which gives exactly
+          `from_points(vertices, ...)` (the faces are only checked).
+        - the rest as in `from_points`. `weight="cells"` (a voxel grid) has no geodesic
+          form: use `distance="euclidean"`.
+
+        **What "geodesic" changes.** Distances are edge-path lengths along the mesh
+        (Dijkstra on the edge graph, see `reddeform_jax._geodesic` for that choice and
+        its accuracy, a few per cent):
+        - nodes: farthest-point sampling in that distance, among the distinct vertices
+          that faces use (the seed picks the first, as in `from_points`);
+        - energy graph: each node joined to its `k_neighbors` nearest nodes along the
+          surface, symmetric union;
+        - widths: the rule of `from_points` with ``s_j`` the mean surface distance to the
+          three nearest other nodes;
+        - binding: a vertex binds to its K nodes nearest along the surface (stored with
+          the model), with the weight family evaluated on the Euclidean offset
+          ``x - g_j`` as everywhere else. Any other point binds to the node set of its
+          nearest vertex (Euclidean), so a point on a surface denser than the model's
+          binds like the vertex it sits on, and a handle given by vertex positions binds
+          exactly as that vertex.
+        Keeping the weights Euclidean (and only their supports geodesic) keeps them
+        differentiable in the points, nodes and widths, and keeps the energy's
+        closed-form pair moments: the energy couples exactly the pairs of the geodesic
+        graph, each with the moments of its two Gaussians in space. Across a gap, a
+        node's Gaussian may still reach the other side, but no vertex there is bound to
+        it and no pair joins it to nodes there.
+
+        The surface's vertices and their node sets are kept with the model (static),
+        ``(V, k)`` ints and ``(V, 3)`` floats.
+
+        Raises `ValueError` as `from_points` does, and for faces of the wrong shape,
+        non-integer, NaN or out-of-range indices, or fewer nodes than the surface has
+        connected components; a surface in several components (and vertices no face
+        uses, bound through their nearest used vertex) is reported with a
+        `DisconnectedGraphWarning` naming the count: nothing along the surface couples
+        the components, and a vertex in a component holding fewer than K nodes fills its
+        support with the Euclidean-nearest other nodes.
+        """
+        check_choice(distance, "distance", ("geodesic", "euclidean"))
+        checked = check_points(vertices, "vertices")
+        pts = np.asarray(checked, dtype=np.float64)
+        tri = _geodesic.check_faces(faces, len(pts))
+        if distance == "euclidean":
+            return cls.from_points(
+                checked, num_nodes, weight, k_support, k_neighbors, seed,
+                width_scale=width_scale, sigma=sigma,
+            )
+        check_choice(weight, "weight", WEIGHT_FAMILIES)
+        if weight == "cells":
+            raise ValueError(
+                "weight='cells' (a voxel grid) has no geodesic form; use distance='euclidean'"
+            )
+        check_positive_int(k_support, "k_support")
+        check_positive_int(k_neighbors, "k_neighbors")
+        check_positive_int(k_graph, "k_graph")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        if not (np.isfinite(width_scale) and width_scale > 0):
+            raise ValueError(f"width_scale must be a positive number, got {width_scale!r}")
+
+        # The surface: distinct positions; with faces, only those the faces use.
+        unique, inverse = np.unique(pts, axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        if len(tri):
+            used = np.zeros(len(unique), dtype=bool)
+            used[inverse[tri].reshape(-1)] = True
+            renumber = np.cumsum(used) - 1
+            surface_pts = unique[used]
+            graph = _geodesic.edge_graph(surface_pts, renumber[inverse[tri]])
+            unused = int(np.sum(~used))
+        else:
+            surface_pts = unique
+            graph = _geodesic.knn_graph(surface_pts, k_graph)
+            unused = 0
+        check_positive_int(
+            num_nodes, "num_nodes", upper=len(surface_pts),
+            what="the number of distinct vertices on the surface",
+        )
+        parts, labels = _geodesic.components(graph)
+        if num_nodes < parts:
+            raise ValueError(
+                f"the surface has {parts} connected components but num_nodes={num_nodes}: "
+                "every component needs a node"
+            )
+
+        chosen, _ = _geodesic.farthest_point_sampling(graph, num_nodes, seed)
+        nodes = surface_pts[chosen]
+        n = len(nodes)
+        ks = support_size(weight, k_support, n)
+        kg = min(k_neighbors, n - 1) + 1  # a node finds itself first
+        k = max(ks, kg, min(4, n))
+        cover = float(np.max(_geodesic.voronoi(graph, chosen)[0]))
+        radius = cover * max(2.0, np.sqrt(k)) if np.isfinite(cover) else np.inf
+        near, dist = _geodesic.nearest_sources(graph, chosen, k, radius)
+
+        # Energy graph: each node's kg - 1 nearest others along the surface.
+        own = near[chosen]
+        rows = np.repeat(np.arange(n), kg - 1)
+        cols = own[:, 1:kg].reshape(-1)
+        ok = cols >= 0
+        pairs = _graph.pairs_from_edges(rows[ok], cols[ok])
+
+        # Widths: mean surface distance to the three nearest other nodes (Euclidean for a
+        # node alone in its component).
+        spacing = _node_spacing(nodes, pts)
+        d3 = dist[chosen, 1:min(4, n)]
+        has = np.isfinite(d3).all(axis=1) & (d3.shape[1] > 0)
+        spacing[has] = d3[has].mean(axis=1)
+        widths = spacing * (2.5 if weight == "wendland" else 1.0) * width_scale
+
+        support = near[:, :ks]
+        short = np.flatnonzero((support < 0).any(axis=1))
+        if len(short):  # a component with fewer than ks nodes: fill from the nearest others
+            _, by_space = scipy.spatial.cKDTree(nodes).query(surface_pts[short], k=ks)
+            for row, fill in zip(short, np.asarray(by_space).reshape(len(short), ks)):
+                have = support[row][support[row] >= 0]
+                extra = [j for j in fill if j not in have][: ks - len(have)]
+                support[row] = np.concatenate([have, extra])
+
+        notes = []
+        if parts > 1:
+            sizes = np.sort(np.bincount(labels))[::-1]
+            notes.append(
+                f"the surface has {parts} connected components (vertices: "
+                f"{', '.join(map(str, sizes[:5]))}{', ...' if parts > 5 else ''}), "
+                "which nothing along it couples"
+            )
+        if unused:
+            notes.append(f"{unused} vertices in no face bind through their nearest one")
+        note = "; ".join(notes) + "; " if notes else ""
+        return cls._assemble(
+            checked, pts, nodes, widths, pairs, weight, k_support, k_neighbors, sigma,
+            _Surface(surface_pts, support), note,
+        )
+
+    @classmethod
+    def _assemble(
+        cls, checked, pts, nodes, widths, pairs, weight, k_support, k_neighbors, sigma,
+        surface=None, note="",
+    ) -> ReducedModel:
+        """The model from its parts: explicit ``sigma``, checks, the binding of ``pts``."""
         if sigma is not None:
             try:
                 given = np.asarray(sigma, dtype=np.float64)
@@ -194,7 +402,7 @@ class ReducedModel(eqx.Module):
             )
 
         dtype = checked.dtype
-        _check_resolution(pts, dtype)
+        _check_resolution(pts, dtype, stacklevel=4)
         components = _graph.connected_components(len(nodes), pairs)
         model = cls(
             jnp.asarray(nodes, dtype=dtype),
@@ -204,14 +412,15 @@ class ReducedModel(eqx.Module):
             int(k_support),
             int(k_neighbors),
             components,
+            surface,
         )
         model.bind(pts)  # refuses points outside every support
-        if components > 1:
+        if components > 1 or note:
             warnings.warn(
-                f"the energy graph has {components} connected components; raise k_neighbors "
-                "or expect each component to move rigidly on its own",
+                f"{note}the energy graph has {components} connected components; raise "
+                "k_neighbors or expect each component to move rigidly on its own",
                 DisconnectedGraphWarning,
-                stacklevel=2,
+                stacklevel=3,
             )
         return model
 
@@ -222,7 +431,10 @@ class ReducedModel(eqx.Module):
         they raise at run time (`equinox.error_if`), never a silent NaN.
         """
         points = check_points(points, "points")
-        b = bind(self.weight, self.nodes, self.sigma, points, self.k_support)
+        b = bind(
+            self.weight, self.nodes, self.sigma, points, self.k_support,
+            None if self._surface is None else self.support_indices(points),
+        )
         if not (is_traced(b.raw_sum)):
             outside = np.flatnonzero(~(np.asarray(b.raw_sum) > 0))
             if len(outside):
@@ -233,6 +445,24 @@ class ReducedModel(eqx.Module):
             return b
         ok = jnp.all(b.raw_sum > 0)
         return eqx.error_if(b, ~ok, "some points lie outside every node's support")
+
+    def support_indices(self, points) -> Array:
+        """The nodes `(N, k)` int32 that ``points`` `(N, 3)` bind to, nearest first, with
+        ``k = _weights.support_size(...)``: the ``indices`` argument of `_weights.bind`.
+
+        Euclidean models: the k nearest nodes in space. Geodesic ones (`from_mesh`): the
+        node set of each point's nearest surface vertex. Concrete for concrete points
+        (also inside a trace); traced points take `nearest_nodes`' traced search.
+        """
+        if self._surface is None:
+            k = support_size(self.weight, self.k_support, self.num_nodes)
+            return nearest_nodes(self.nodes, points, k)
+        table = self._surface.support.array
+        vertex = nearest_nodes(self._surface.vertices.array, points, 1)[:, 0]
+        if is_traced(vertex):
+            return jnp.asarray(table)[vertex]
+        with jax.ensure_compile_time_eval():
+            return jnp.asarray(table[np.asarray(vertex)])
 
 
 def _node_spacing(nodes: np.ndarray, points: np.ndarray) -> np.ndarray:
