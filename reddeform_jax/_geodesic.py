@@ -7,11 +7,13 @@ Exact polyhedral geodesics (MMP / Chen-Han, as in the ``pygeodesic`` or ``potpou
 libraries) or the heat method would be closer to the true surface distance, but they are
 one more compiled dependency, and nothing here needs that accuracy: a model only asks
 which nodes are near a point *on the surface*, so that parts that touch in space but not
-along the surface are not joined. Edge paths overestimate the surface distance
-by zig-zagging: on a grid of right triangles by at most 8.2% (``cos 22.5 + (sqrt 2 - 1)
-sin 22.5`` in the worst direction, exact along the axes and diagonals), by a few per cent
-on scanned meshes (see the tests). That shifts widths and neighbour ranks by as much,
-never across a gap.
+along the surface are not joined. Paths along edges alone overestimate the surface
+distance by zig-zagging (8.5% on average on an icosphere, 23% at worst; up to sqrt 2 on a
+grid cut along one diagonal, across the other); the graph here also holds, for every
+edge between two triangles, the straight unfolded segment joining their opposite
+vertices, which brings that to 1.7% on average (5% at worst) on an icosphere, and on a
+flat grid to at most 8.2% (``cos 22.5 + (sqrt 2 - 1) sin 22.5``, exact along the axes and
+both diagonals). That shifts widths and neighbour ranks by as much, never across a gap.
 
 Costs: farthest-point sampling runs one Dijkstra per new sample, limited to the current
 covering radius (only the vertices that the new sample can claim are visited), so that
@@ -66,13 +68,45 @@ def check_faces(faces, num_vertices: int) -> np.ndarray:
 
 
 def edge_graph(vertices: np.ndarray, faces: np.ndarray) -> scipy.sparse.csr_matrix:
-    """The mesh's edges as a symmetric sparse `(N, N)` matrix of edge lengths.
+    """The mesh's edges, and the unfolded diagonals across them, as a symmetric sparse
+    `(N, N)` matrix of lengths.
 
-    ``faces`` `(F, 3)` index the rows of ``vertices`` `(N, 3)`, which must be distinct
-    (weld duplicates first: a zero-length edge would read as "no edge").
+    A diagonal joins the two vertices opposite an edge shared by two triangles, with the
+    length of the straight line between them once the two triangles are unfolded into one
+    plane, where that line crosses the shared edge (a convex pair): an exact path on the
+    surface that an edge path would zig-zag around. ``faces`` `(F, 3)` index the rows of
+    ``vertices`` `(N, 3)`, which must be distinct (weld duplicates first).
     """
+    v = np.asarray(vertices, dtype=np.float64)
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    return _symmetric(vertices, e[:, 0], e[:, 1])
+    opposite = np.concatenate([faces[:, 2], faces[:, 0], faces[:, 1]])
+    key = np.sort(e, axis=1)
+    rows, cols = [key[:, 0]], [key[:, 1]]
+    lengths = [np.linalg.norm(v[key[:, 0]] - v[key[:, 1]], axis=1)]
+    # Edges in exactly two triangles (manifold, interior): pair up their opposite vertices.
+    _, inverse, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    order = np.argsort(inverse, kind="stable")
+    first = np.flatnonzero(count[inverse[order]] == 2)[::2]
+    one, two = order[first], order[first + 1]
+    a, b, c, d = key[one, 0], key[one, 1], opposite[one], opposite[two]
+    ab = np.linalg.norm(v[b] - v[a], axis=1)
+    ok = (ab > 0) & (c != d)
+    # In the plane of the unfolding: a at 0, b at (ab, 0), c above the axis, d below.
+    def place(p):
+        w = v[p] - v[a]
+        x = np.einsum("ij,ij->i", w, v[b] - v[a]) / np.where(ok, ab, 1.0)
+        return x, np.sqrt(np.maximum(np.einsum("ij,ij->i", w, w) - x * x, 0.0))
+    cx, cy = place(c)
+    dx, dy = place(d)
+    h = cy + dy
+    cross = cx + (dx - cx) * cy / np.where(h > 0, h, 1.0)  # where cd meets the axis
+    ok &= (h > 0) & (cross > 0) & (cross < ab)
+    rows.append(c[ok])
+    cols.append(d[ok])
+    lengths.append(np.hypot(cx - dx, h)[ok])
+    return _symmetric(len(v), np.concatenate(rows), np.concatenate(cols),
+                      np.concatenate(lengths))
 
 
 def knn_graph(points: np.ndarray, k: int) -> scipy.sparse.csr_matrix:
@@ -84,16 +118,22 @@ def knn_graph(points: np.ndarray, k: int) -> scipy.sparse.csr_matrix:
         return scipy.sparse.csr_matrix((n, n))
     _, idx = scipy.spatial.cKDTree(points).query(points, k=k + 1)
     rows = np.repeat(np.arange(n), k)
-    return _symmetric(points, rows, idx[:, 1:].reshape(-1))
+    cols = idx[:, 1:].reshape(-1)
+    return _symmetric(n, rows, cols, np.linalg.norm(points[rows] - points[cols], axis=1))
 
 
-def _symmetric(points, rows, cols) -> scipy.sparse.csr_matrix:
-    n = len(points)
-    e = np.unique(np.sort(np.stack([rows, cols], axis=1), axis=1), axis=0)
-    e = e[e[:, 0] != e[:, 1]]
-    length = np.linalg.norm(points[e[:, 0]] - points[e[:, 1]], axis=1)
-    both = (np.concatenate([e[:, 0], e[:, 1]]), np.concatenate([e[:, 1], e[:, 0]]))
-    return scipy.sparse.csr_matrix((np.concatenate([length, length]), both), shape=(n, n))
+def _symmetric(n, rows, cols, lengths) -> scipy.sparse.csr_matrix:
+    """Undirected edges (the shortest of repeated ones, no self loops) as a csr matrix."""
+    lo, hi = np.minimum(rows, cols), np.maximum(rows, cols)
+    keep = lo != hi
+    lo, hi, lengths = lo[keep], hi[keep], lengths[keep]
+    order = np.lexsort((lengths, hi, lo))
+    lo, hi, lengths = lo[order], hi[order], lengths[order]
+    first = np.ones(len(lo), dtype=bool)
+    first[1:] = (lo[1:] != lo[:-1]) | (hi[1:] != hi[:-1])
+    lo, hi, lengths = lo[first], hi[first], lengths[first]
+    both = (np.concatenate([lo, hi]), np.concatenate([hi, lo]))
+    return scipy.sparse.csr_matrix((np.concatenate([lengths, lengths]), both), shape=(n, n))
 
 
 def components(graph) -> tuple[int, np.ndarray]:
