@@ -319,7 +319,7 @@ class ReducedModel(eqx.Module):
             unused = 0
         check_positive_int(
             num_nodes, "num_nodes", upper=len(surface_pts),
-            what="the number of distinct vertices on the surface",
+            what="the number of distinct points on the surface",
         )
         parts, labels = _geodesic.components(graph)
         if num_nodes < parts:
@@ -362,17 +362,21 @@ class ReducedModel(eqx.Module):
                 extra = [j for j in fill if j not in have][: ks - len(have)]
                 support[row] = np.concatenate([have, extra])
 
-        notes = []
+        note = ""
         if parts > 1:
             sizes = np.sort(np.bincount(labels))[::-1]
-            notes.append(
-                f"the surface has {parts} connected components (vertices: "
-                f"{', '.join(map(str, sizes[:5]))}{', ...' if parts > 5 else ''}), "
-                "which nothing along it couples"
+            note = (
+                f" (the surface has {parts} connected components, which nothing along it "
+                f"couples, of {', '.join(map(str, sizes[:5]))}{', ...' if parts > 5 else ''}"
+                " vertices)"
             )
         if unused:
-            notes.append(f"{unused} vertices in no face bind through their nearest one")
-        note = "; ".join(notes) + "; " if notes else ""
+            warnings.warn(
+                f"{unused} of {len(unique)} distinct vertices are in no face; they bind "
+                "through their nearest vertex on the surface",
+                DisconnectedGraphWarning,
+                stacklevel=2,
+            )
         return cls._assemble(
             checked, pts, nodes, widths, pairs, weight, k_support, k_neighbors, sigma,
             _Surface(surface_pts, support), note,
@@ -415,9 +419,9 @@ class ReducedModel(eqx.Module):
             surface,
         )
         model.bind(pts)  # refuses points outside every support
-        if components > 1 or note:
+        if components > 1:
             warnings.warn(
-                f"{note}the energy graph has {components} connected components; raise "
+                f"the energy graph has {components} connected components{note}; raise "
                 "k_neighbors or expect each component to move rigidly on its own",
                 DisconnectedGraphWarning,
                 stacklevel=3,

@@ -93,6 +93,9 @@ def _parser() -> argparse.ArgumentParser:
                         "energy has a closed form for the weight family, else quadrature "
                         "(for embedded weights: over the mesh's vertices, area-weighted)")
     d.add_argument("--solver", default="gauss_newton", choices=SOLVERS)
+    d.add_argument("--distance", default=None, choices=("geodesic", "euclidean"),
+                   help="how nodes, their graph and the binding measure nearness: along the "
+                        "surface (default; euclidean for --weight cells) or in space")
     d.add_argument("--png", default=None, metavar="PICTURE.png",
                    help="also draw before/after side by side")
     return p
@@ -510,7 +513,8 @@ def _build_model(quiet, cache, points, **kwargs):
         # Shown once per run, however the caller filters warnings (one line, see main).
         warnings.simplefilter("always", rd.DisconnectedGraphWarning)
         with _phase(quiet, cache, "model") as report:
-            model = rd.ReducedModel.from_points(points, **kwargs)
+            build = rd.ReducedModel.from_mesh if "faces" in kwargs else rd.ReducedModel.from_points
+            model = build(points, **kwargs)
             report.append(f"{model.num_nodes} {model.weight} nodes, {model.num_pairs} pairs")
     return model
 
@@ -629,7 +633,10 @@ def deform_command(args, *, cache: Path | None = None) -> int:
         num_nodes = min(200, len(np.unique(rest, axis=0)))
     else:
         num_nodes = args.nodes
-    model = _build_model(args.quiet, cache, rest, num_nodes=num_nodes, weight=args.weight)
+    # Cells are a voxel grid, with no geodesic form.
+    distance = args.distance or ("euclidean" if args.weight == "cells" else "geodesic")
+    model = _build_model(args.quiet, cache, rest, num_nodes=num_nodes, weight=args.weight,
+                         faces=mesh.faces, distance=distance)
     energy = args.energy or default_energy(args.weight)
     method = args.method or pick_method(model, energy)
     solved = _solve_and_deform(

@@ -290,7 +290,8 @@ def test_disconnected_mesh_is_reported():
     b.apply_translation([1.05, 0, 0])  # 0.05 apart in space, not joined on the surface
     v = np.concatenate([a.vertices, b.vertices])
     f = np.concatenate([a.faces, b.faces + len(a.vertices)])
-    with pytest.warns(rd.DisconnectedGraphWarning, match="surface has 2 connected components"):
+    message = r"graph has 2 connected components \(the surface has 2 connected"
+    with pytest.warns(rd.DisconnectedGraphWarning, match=message):
         m = rd.ReducedModel.from_mesh(v, f, num_nodes=20)
     assert m.num_components == 2
     with pytest.raises(ValueError, match="2 connected components but num_nodes=1"):
@@ -304,6 +305,6 @@ def test_disconnected_mesh_is_reported():
 def test_unused_vertices_are_reported_and_bound():
     v, f = tuning_fork()
     extra = np.concatenate([v, [[0.6, 0.025, 0.1]]])  # in the gap, in no face
-    with pytest.warns(rd.DisconnectedGraphWarning, match="1 vertices in no face"):
+    with pytest.warns(rd.DisconnectedGraphWarning, match="1 of 875 distinct vertices are in no face"):
         m = rd.ReducedModel.from_mesh(extra, f, num_nodes=30)
     assert m.bind(extra).indices.shape == (len(extra), 8)
