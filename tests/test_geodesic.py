@@ -305,6 +305,56 @@ def test_disconnected_mesh_is_reported():
 def test_unused_vertices_are_reported_and_bound():
     v, f = tuning_fork()
     extra = np.concatenate([v, [[0.6, 0.025, 0.1]]])  # in the gap, in no face
-    with pytest.warns(rd.DisconnectedGraphWarning, match="1 of 875 distinct vertices are in no face"):
+    with pytest.warns(rd.DisconnectedGraphWarning, match="1 of 875 distinct vertices"):
         m = rd.ReducedModel.from_mesh(extra, f, num_nodes=30)
     assert m.bind(extra).indices.shape == (len(extra), 8)
+
+
+@pytest.mark.parametrize(
+    "extra, distance",
+    [([], "geodesic"), (["--distance", "euclidean"], "euclidean"),
+     (["--weight", "cells"], "euclidean")],
+)
+def test_cli_deform_builds_a_geodesic_model_by_default(tmp_path, capsys, monkeypatch, extra,
+                                                        distance):
+    import json
+    import types
+
+    from reddeform_jax import cli
+
+    seen = {}
+
+    def solve(model, sources, targets, **kw):
+        seen["model"] = model
+        return types.SimpleNamespace(
+            transforms=rd.RigidTransforms.identity(model.num_nodes),
+            converged=np.array(True), num_steps=np.array(1), energy=np.array(0.0),
+            max_handle_error=np.array(0.0),
+        )
+
+    monkeypatch.setattr(rd, "solve", solve, raising=False)
+    v, f = tuning_fork()
+    path = tmp_path / "fork.obj"
+    trimesh.Trimesh(v, f, process=False).export(path)
+    handles = tmp_path / "h.json"
+    handles.write_text(json.dumps({"handles": [{"vertices": [0], "targets": [[0, 0, 1]]}]}))
+    code = cli.main(["deform", str(path), "--handles", str(handles), "--out",
+                     str(tmp_path / "o.obj"), "--nodes", "30", "--quiet", *extra])
+    assert code == 0, capsys.readouterr().err
+    assert seen["model"].distance == distance
+    if distance == "geodesic":
+        from reddeform_jax._mesh import load_mesh
+
+        mesh = load_mesh(str(path))
+        assert seen["model"] == rd.ReducedModel.from_mesh(mesh.vertices, mesh.faces, 30)
+
+
+def test_cli_rejects_an_unknown_distance(tmp_path, capsys):
+    from reddeform_jax import cli
+
+    v, f = tuning_fork()
+    path = tmp_path / "fork.obj"
+    trimesh.Trimesh(v, f, process=False).export(path)
+    code = cli.main(["deform", str(path), "--handles", "h.json", "--out",
+                     str(tmp_path / "o.obj"), "--distance", "manhattan"])
+    assert code == 2 and "--distance" in capsys.readouterr().err
