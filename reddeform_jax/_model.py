@@ -248,9 +248,10 @@ class ReducedModel(eqx.Module):
         - the rest as in `from_points`. `weight="cells"` (a voxel grid) has no geodesic
           form: use `distance="euclidean"`.
 
-        **What "geodesic" changes.** Distances are edge-path lengths along the mesh
-        (Dijkstra on the edge graph, see `reddeform_jax._geodesic` for that choice and
-        its accuracy, a few per cent):
+        **What "geodesic" changes.** Distances are shortest-path lengths along the mesh
+        (Dijkstra on its edges and the unfolded diagonals across them, limited in radius:
+        see `reddeform_jax._geodesic` for that choice, its cost and its accuracy, 1.7%
+        on average on a sphere):
         - nodes: farthest-point sampling in that distance, among the distinct vertices
           that faces use (the seed picks the first, as in `from_points`);
         - energy graph: each node joined to its `k_neighbors` nearest nodes along the
@@ -262,7 +263,9 @@ class ReducedModel(eqx.Module):
           ``x - g_j`` as everywhere else. Any other point binds to the node set of its
           nearest vertex (Euclidean), so a point on a surface denser than the model's
           binds like the vertex it sits on, and a handle given by vertex positions binds
-          exactly as that vertex.
+          exactly as that vertex. `support_indices` gives these node sets to whatever
+          binds points (`bind`, `rd.deform`); a solve must take its handles' nodes from
+          it too, not from a Euclidean search.
         Keeping the weights Euclidean (and only their supports geodesic) keeps them
         differentiable in the points, nodes and widths, and keeps the energy's
         closed-form pair moments: the energy couples exactly the pairs of the geodesic
