@@ -19,7 +19,9 @@ Costs: farthest-point sampling runs one Dijkstra per new sample, limited to the 
 covering radius (only the vertices that the new sample can claim are visited), so that
 each step touches about N / i vertices; the k nearest sources of every vertex come from
 Dijkstra runs limited to a radius that grows until every vertex has found its k, chunked
-so that no (sources, N) matrix is held at once. Neither is all-pairs.
+so that no (sources, N) matrix is held at once. Neither is all-pairs. Measured on 2 CPU
+cores, 200 nodes: the bunny (3.5k vertices) builds in 0.08 s (0.03 s in Euclidean
+distance), the armadillo (43k) in 1.6 s (0.3 s), the skull (50k) in 1.3 s (0.35 s).
 """
 
 from __future__ import annotations

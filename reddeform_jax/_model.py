@@ -351,9 +351,10 @@ class ReducedModel(eqx.Module):
         # Widths: mean surface distance to the three nearest other nodes (Euclidean for a
         # node alone in its component).
         spacing = _node_spacing(nodes, pts)
-        d3 = dist[chosen, 1:min(4, n)]
-        has = np.isfinite(d3).all(axis=1) & (d3.shape[1] > 0)
-        spacing[has] = d3[has].mean(axis=1)
+        if n > 1:
+            d3 = dist[chosen, 1:min(4, n)]
+            has = np.isfinite(d3).all(axis=1)
+            spacing[has] = d3[has].mean(axis=1)
         widths = spacing * (2.5 if weight == "wendland" else 1.0) * width_scale
 
         support = near[:, :ks]

@@ -98,8 +98,11 @@ def test_fork_binding_and_graph_do_not_cross_the_gap():
     assert up_e[idx_e].any()
 
 
-@pytest.mark.xfail(strict=True, reason="rd.solve binds handles by Euclidean nearest nodes; "
-                   "it must call model.support_indices (remove this mark then)")
+@pytest.mark.xfail(
+    strict=True, raises=AssertionError,
+    reason="rd.solve binds handles by Euclidean nearest nodes; it must call "
+    "model.support_indices (remove this mark, and the fork test's stand-in, then)",
+)
 def test_solve_binds_handles_through_the_model():
     v, f = tuning_fork()
     model = rd.ReducedModel.from_mesh(v, f, num_nodes=60)
