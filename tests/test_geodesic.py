@@ -361,3 +361,29 @@ def test_cli_rejects_an_unknown_distance(tmp_path, capsys):
     code = cli.main(["deform", str(path), "--handles", "h.json", "--out",
                      str(tmp_path / "o.obj"), "--distance", "manhattan"])
     assert code == 2 and "--distance" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("weight", ["gaussian", "wendland", "embedded"])
+def test_vertices_bind_to_their_surface_nearest_nodes_with_euclidean_weights(weight):
+    v, f = tuning_fork()
+    m = rd.ReducedModel.from_mesh(v, f, num_nodes=40, weight=weight, k_support=6)
+    g, sigma = np.asarray(m.nodes), np.asarray(m.sigma)
+    node_vertex = np.argmin(np.linalg.norm(v[:, None] - g[None], axis=-1), axis=0)
+    full = _geodesic.dijkstra(_geodesic.edge_graph(v, f), node_vertex).T  # (N, n)
+    b = m.bind(v)
+    idx = np.asarray(b.indices)
+    k = 7 if weight == "embedded" else 6  # embedded's d_max is the 7th
+    # The supports are the nodes nearest along the surface (ties in any order).
+    got = np.take_along_axis(full, np.asarray(m.support_indices(v)), 1)
+    np.testing.assert_allclose(got, np.sort(full, axis=1)[:, :k], atol=1e-12)
+    # Weights: the family on the Euclidean offset, normalised over that support.
+    r = np.linalg.norm(v[:, None] - g[idx], axis=-1)
+    if weight == "gaussian":
+        w = np.exp(-(r**2) / (2 * sigma[idx] ** 2))
+    elif weight == "wendland":
+        q = np.minimum(r / sigma[idx], 1)
+        w = (1 - q) ** 4 * (4 * q + 1)
+    else:
+        d_max = np.linalg.norm(v - g[np.asarray(m.support_indices(v))[:, -1]], axis=1)
+        w = np.maximum(1 - r / d_max[:, None], 0) ** 2
+    np.testing.assert_allclose(np.asarray(b.weights), w / w.sum(1, keepdims=True), atol=1e-12)
