@@ -1,27 +1,30 @@
-"""Distances along a surface: Dijkstra on the mesh's edge graph (numpy/scipy, at model
+"""Distances along a surface: Dijkstra on the mesh's edges (numpy/scipy, at model
 construction).
 
-**What "geodesic" means here.** The length of the shortest path along the mesh's edges,
-found by `scipy.sparse.csgraph.dijkstra` on the graph whose weights are the edge lengths.
-Exact polyhedral geodesics (MMP / Chen-Han, as in the ``pygeodesic`` or ``potpourri3d``
-libraries) or the heat method would be closer to the true surface distance, but they are
-one more compiled dependency, and nothing here needs that accuracy: a model only asks
-which nodes are near a point *on the surface*, so that parts that touch in space but not
-along the surface are not joined. Paths along edges alone overestimate the surface
-distance by zig-zagging (8.5% on average on an icosphere, 23% at worst; up to sqrt 2 on a
-grid cut along one diagonal, across the other); the graph here also holds, for every
-edge between two triangles, the straight unfolded segment joining their opposite
-vertices, which brings that to 1.7% on average (5% at worst) on an icosphere, and on a
-flat grid to at most 8.2% (``cos 22.5 + (sqrt 2 - 1) sin 22.5``, exact along the axes and
-both diagonals). That shifts widths and neighbour ranks by as much, never across a gap.
+**What "geodesic" means here.** The length of the shortest path in the graph of the mesh's
+edges and of the unfolded diagonals across them (below), found by
+`scipy.sparse.csgraph.dijkstra`. Exact polyhedral geodesics (MMP / Chen-Han, as in the
+``pygeodesic`` or ``potpourri3d`` libraries) or the heat method would be closer to the true
+surface distance, but they are one more compiled dependency, and nothing here needs that
+accuracy: a model only asks which nodes are near a point *on the surface*, so that parts
+that touch in space but not along the surface are not joined. Paths along edges alone
+overestimate the surface distance by zig-zagging (8.5% on average on an icosphere, 23% at
+worst; up to sqrt 2 on a grid cut along one diagonal, across the other); the graph here
+also holds, for every edge between two triangles, the straight unfolded segment joining
+their opposite vertices, which brings that to 1.7% on average (5% at worst) on an
+icosphere, and on a flat grid to at most 8.2% (``cos 22.5 + (sqrt 2 - 1) sin 22.5``, exact
+along the axes and both diagonals). That shifts widths and neighbour ranks by as much,
+never across a gap.
 
 Costs: farthest-point sampling runs one Dijkstra per new sample, limited to the current
-covering radius (only the vertices that the new sample can claim are visited), so that
-each step touches about N / i vertices; the k nearest sources of every vertex come from
-Dijkstra runs limited to a radius that grows until every vertex has found its k, chunked
-so that no (sources, N) matrix is held at once. Neither is all-pairs. Measured on 2 CPU
-cores, 200 nodes: the bunny (3.5k vertices) builds in 0.08 s (0.03 s in Euclidean
-distance), the armadillo (43k) in 1.6 s (0.3 s), the skull (50k) in 1.3 s (0.35 s).
+covering radius (only the vertices that the new sample can claim are searched, about
+N / i at step i); the k nearest sources of every vertex come from Dijkstra runs limited
+to a radius that grows until every vertex has found its k, chunked so that no
+(sources, N) matrix is held at once. Neither searches all pairs, though scipy returns each
+source's distances as a full row of N (a fill and a scan of n N numbers in all, cheap
+beside the search). Measured on 2 shared CPU cores, 200 nodes: the bunny (3.5k vertices)
+builds in 0.08 s (0.03 s in Euclidean distance), the armadillo (43k) in 1.6 s (0.3 s),
+the skull (50k) in 1.3 s (0.35 s).
 """
 
 from __future__ import annotations
