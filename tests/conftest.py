@@ -6,6 +6,15 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "standard")
 
 
+@pytest.fixture(autouse=True)
+def _no_compilation_cache(monkeypatch):
+    """The command line turns on JAX's persistent compilation cache for its whole process;
+    run in-process by a test (`reddeform_jax.cli.main`), it would leave every later
+    compilation of that worker writing to the user's cache folder (two runs of the suite
+    crashed inside XLA's compiler there). Tests of the cache run the CLI in subprocesses."""
+    monkeypatch.setenv("REDDEFORM_CACHE_DIR", "off")
+
+
 @pytest.fixture
 def exact_blocks(monkeypatch):
     """Preconditioners keep their dense inverses in float64 (`reddeform_jax._spd.STORED`),

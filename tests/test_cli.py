@@ -17,13 +17,6 @@ import reddeform_jax as rd
 from reddeform_jax import cli
 
 
-@pytest.fixture(autouse=True)
-def _no_compilation_cache(monkeypatch):
-    """In-process runs leave JAX's cache settings alone (they are per process); the cache
-    is tested in subprocesses."""
-    monkeypatch.setenv("REDDEFORM_CACHE_DIR", "off")
-
-
 @pytest.fixture
 def mesh_path(tmp_path):
     path = tmp_path / "sphere.off"
