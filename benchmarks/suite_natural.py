@@ -1,11 +1,12 @@
-"""`deform` and `energy` called the ways users write them (inside `jax.jit` closing over the
-model and points, with points or model as traced arguments, under `jax.vmap`, through
-`jax.value_and_grad`), each against the tuned call: a pre-computed binding
-(``rd.deform(model, T, points, binding=b)``), or for `energy` the jit closing over the model.
+"""`deform`, `energy` and `solve` called the ways users write them (inside `jax.jit`
+closing over the model and points, with points or model as traced arguments, under
+`jax.vmap`, through `jax.value_and_grad`), each against the tuned call: a pre-computed
+binding (``rd.deform(model, T, points, binding=b)``), for `energy` the jit closing over the
+model, for `solve` ``rd.prepare`` once and ``prepared.solve`` per update.
 
 Rows are `ROWS`, a list of ``(name, setup)``: ``setup(fixture)`` returns a `Case` (what to
 call, the tuned counterpart it is measured against, and how to compare their outputs). To
-add a row (e.g. a `solve` called naturally), append an entry.
+add a row, append an entry.
 """
 
 from __future__ import annotations
@@ -17,12 +18,14 @@ import numpy as np
 
 from . import _common as C
 
-TITLE = "Natural calls: deform and energy as users write them, against the tuned call"
+TITLE = "Natural calls: deform, energy and solve as users write them, against the tuned call"
 COLUMNS = ["call", "time_median_s", "time_min_s", "time_max_s", "time_runs", "tuned",
            "tuned_median_s", "ratio_vs_tuned", "compile_s", "max_diff"]
 MESH = "armadillo.obj"
 NUM_NODES = 300
 BATCH = 16
+SOLVE_BATCH = 4  # target sets of the vmapped solve
+NUDGES = 4  # target sets the solve rows cycle through (the interactive drag's updates)
 
 
 @dataclasses.dataclass
@@ -36,6 +39,9 @@ class Fixture:
     batch: object  # BATCH transform sets, stacked along a leading axis
     binding: object  # model.bind(points), the tuned call's binding
     diag: float  # bounding-box diagonal of the points
+    sources: np.ndarray  # (L, 3) the scene's handle points
+    nudges: list  # NUDGES target sets (jax Arrays) near the scene's targets
+    start: object  # rd.RigidTransforms, the converged solve of the scene's targets
 
 
 @dataclasses.dataclass
@@ -49,6 +55,7 @@ class Case:
     tuned: Callable | None
     tuned_name: str
     scale: str = "diag"
+    repeats: int | None = None  # fewer timed calls than the suite's (slow rows)
 
 
 def _loss(out):
@@ -255,6 +262,98 @@ def _energy_point_set(f: Fixture) -> Case:
     return Case(lambda: fn(f.transforms), None, "", "none")
 
 
+# ---------------------------------------------------------------------------------------
+# solve: an interactive update (targets nudged, warm start from a converged solve)
+# ---------------------------------------------------------------------------------------
+
+
+def _cycle(f: Fixture) -> Callable:
+    """The next of the fixture's nudged target sets, round and round: a call's and its
+    tuned call's k-th calls solve the same update."""
+    step = iter(range(10**9))
+    return lambda: f.nudges[next(step) % len(f.nudges)]
+
+
+def _tuned_solve(f: Fixture) -> Callable:
+    import reddeform_jax as rd
+
+    prepared = rd.prepare(f.model, f.sources)
+    nxt = _cycle(f)
+    return lambda: prepared.solve(nxt(), init=f.start).transforms
+
+
+def _solve_closed(f: Fixture) -> Case:
+    import jax
+
+    import reddeform_jax as rd
+
+    fn = jax.jit(lambda tg, init: rd.solve(f.model, f.sources, tg, init=init).transforms)
+    nxt = _cycle(f)
+    return Case(lambda: fn(nxt(), f.start), _tuned_solve(f), "prepare once, prepared.solve")
+
+
+def _solve_traced(f: Fixture) -> Case:
+    import jax
+    import jax.numpy as jnp
+
+    import reddeform_jax as rd
+
+    fn = jax.jit(lambda m, s, tg, init: rd.solve(m, s, tg, init=init).transforms)
+    src, nxt = jnp.asarray(f.sources), _cycle(f)
+    return Case(lambda: fn(f.model, src, nxt(), f.start), _tuned_solve(f),
+                "prepare once, prepared.solve", repeats=7)
+
+
+def _solve_prepared_traced(f: Fixture) -> Case:
+    import jax
+
+    import reddeform_jax as rd
+
+    prepared = rd.prepare(f.model, f.sources)
+    fn = jax.jit(lambda p, tg, init: p.solve(tg, init).transforms)
+    nxt = _cycle(f)
+    return Case(lambda: fn(prepared, nxt(), f.start), _tuned_solve(f),
+                "prepare once, prepared.solve")
+
+
+def _solve_plain(f: Fixture) -> Case:
+    import reddeform_jax as rd
+
+    nxt = _cycle(f)
+    return Case(lambda: rd.solve(f.model, f.sources, nxt(), init=f.start).transforms,
+                _tuned_solve(f), "prepare once, prepared.solve")
+
+
+def _solve_vmap(f: Fixture) -> Case:
+    import jax
+    import jax.numpy as jnp
+
+    import reddeform_jax as rd
+
+    batch = jnp.stack(f.nudges[:SOLVE_BATCH])
+    fn = jax.jit(jax.vmap(lambda tg: rd.solve(f.model, f.sources, tg, init=f.start).transforms))
+    prepared = rd.prepare(f.model, f.sources)
+    tuned = jax.jit(jax.vmap(lambda p, tg: p.solve(tg, f.start).transforms, in_axes=(None, 0)))
+    return Case(lambda: fn(batch), lambda: tuned(prepared, batch),
+                f"jit(vmap) of prepared.solve over {SOLVE_BATCH} target sets", repeats=7)
+
+
+def _solve_grad(f: Fixture) -> Case:
+    import jax
+
+    import reddeform_jax as rd
+
+    def loss(tg):
+        sol = rd.solve(f.model, f.sources, tg, init=f.start)
+        return _loss(rd.deform(f.model, sol.transforms, f.points, binding=f.binding))
+
+    grad, value = jax.jit(jax.value_and_grad(loss)), jax.jit(loss)
+    tg = f.nudges[0]
+    # Against the forward pass of the same loss: the ratio is what the gradient adds.
+    return Case(lambda: grad(tg), lambda: value(tg), "the forward loss alone, jit", "none",
+                repeats=7)
+
+
 ROWS: list[tuple[str, Callable[[Fixture], Case]]] = [
     ("deform: jit closing over model and numpy points", _deform_closed_numpy),
     ("deform: jit closing over model and jax points", _deform_closed_jax),
@@ -273,6 +372,12 @@ ROWS: list[tuple[str, Callable[[Fixture], Case]]] = [
     ("energy generalized_neighbor: jit, model traced",
      _energy_model_traced("generalized_neighbor")),
     ("energy generalized: jit, PointSet quadrature over the vertices", _energy_point_set),
+    ("solve: jit closing over model and numpy sources", _solve_closed),
+    ("solve: jit, model and sources traced", _solve_traced),
+    ("solve: jit, PreparedSolve traced", _solve_prepared_traced),
+    ("solve: plain rd.solve per update", _solve_plain),
+    (f"solve: jit(vmap over {SOLVE_BATCH} target sets), model closed over", _solve_vmap),
+    ("solve: jit(value_and_grad w.r.t. targets) of a loss of deform(solve)", _solve_grad),
 ]
 
 
@@ -302,8 +407,10 @@ def _fixture(ctx: C.Context) -> tuple[Fixture, str] | None:
     sets = [transforms(int(s)) for s in rng.integers(0, 2**31, BATCH)]
     batch = rd.RigidTransforms(jnp.stack([s.quat_wxyz for s in sets]),
                                jnp.stack([s.translation for s in sets]))
+    start = rd.solve(model, scene.sources, scene.targets).transforms
+    nudges = [jnp.asarray(scene.nudged(i + 1)) for i in range(NUDGES)]
     fx = Fixture(model, pts, jnp.asarray(pts), transforms(1), batch, model.bind(pts),
-                 scene.extent)
+                 scene.extent, scene.sources, nudges, start)
     return fx, scene.name
 
 
@@ -355,7 +462,7 @@ def run(ctx: C.Context):
     for name, setup in ROWS:
         ctx.advance(name)
         case = setup(fx)
-        t, tuned = _timed_pair(case.call, case.tuned, repeats)
+        t, tuned = _timed_pair(case.call, case.tuned, min(repeats, case.repeats or repeats))
         row = {"call": name, "mesh": mesh, "points": len(fx.points),
                "nodes": fx.model.num_nodes, **C.stats_row("time", t),
                "compile_s": t["first"] - t["median"]}
@@ -372,6 +479,14 @@ def run(ctx: C.Context):
         r = by_name[name]
         targets.append(C.target(f"{name} vs binding given", "<= 1.5x",
                                 f"{r['ratio_vs_tuned']:.2f}x", r["ratio_vs_tuned"] <= 1.5))
+    for name, goal in (("solve: jit closing over model and numpy sources", 1.5),
+                       ("solve: plain rd.solve per update", 1.5),
+                       ("solve: jit, model and sources traced", 2.0),
+                       ("solve: jit(value_and_grad w.r.t. targets) of a loss of deform(solve)",
+                        4.0)):
+        r = by_name[name]
+        targets.append(C.target(f"{name} vs {r['tuned']}", f"<= {goal:g}x",
+                                f"{r['ratio_vs_tuned']:.2f}x", r["ratio_vs_tuned"] <= goal))
     notes = (f"{mesh}: {len(fx.points)} vertices, {fx.model.num_nodes} nodes, K = "
              f"{fx.model.k_support}, float64; per-call medians of {repeats} warm calls, "
              "interleaved one by one with those of the row's tuned call. max_diff: largest "

@@ -18,7 +18,10 @@ matrix-free by CG preconditioned like the forward solve.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import hashlib
+import threading
 from collections.abc import Callable
 
 import equinox as eqx
@@ -35,7 +38,7 @@ from ._problem import Problem, chart, sum_squares
 from ._rigid import RigidTransforms
 from ._solvers import _common
 from ._solvers._common import RawResult, SolverOptions
-from ._validate import check_choice, check_points, is_traced
+from ._validate import check_choice, check_points, is_concrete, is_traced
 from ._weights import bind, nearest_nodes, support_size
 
 SOLVERS = ("gauss_newton", "levenberg_marquardt", "linearize_project", "jaxopt_lm")
@@ -338,6 +341,13 @@ def prepare(
     Arguments as for `solve`. Outside a trace, bad input raises `ValueError`, as does a
     handle point that no node's support reaches.
 
+    When the model, sources, constraint weight and quadrature are concrete (not tracers;
+    also when a `jax.jit`, `jax.vmap` or `jax.grad` closes over them), the set-up is
+    computed at once, even inside a trace, so an enclosing program holds only the
+    iterations, and it is remembered by content in `SETUP_CACHE` (so `solve` called again
+    with the same model and sources skips it). With any of them traced, the set-up is
+    part of the traced program.
+
     ```python
     prepared = rd.prepare(model, sources)
     for targets in drag:
@@ -345,6 +355,27 @@ def prepare(
     ```
     """
     check_choice(solver, "solver", SOLVERS)
+    settings = (energy, solver, method, pair_weight, max_steps, rtol, xtol, linear_solver,
+                cg_rtol, cg_max_steps, damping, exact_hessian)  # fmt: skip
+    args = (model, sources, energy, solver, constraint_weight, method, pair_weight,
+            quadrature, max_steps, rtol, xtol, linear_solver, cg_rtol, cg_max_steps, damping,
+            exact_hessian)  # fmt: skip
+    if not is_concrete(model, sources, constraint_weight, quadrature):
+        return _prepare(*args)
+    key = _content_key((model, sources, constraint_weight, quadrature), settings)
+    found = SETUP_CACHE.get(key)
+    if found is not None:
+        return found
+    with jax.ensure_compile_time_eval():  # concrete in, concrete out, also inside a trace
+        prepared = _prepare(*args)
+    SETUP_CACHE.put(key, prepared)
+    return prepared
+
+
+def _prepare(model, sources, energy, solver, constraint_weight, method, pair_weight,
+             quadrature, max_steps, rtol, xtol, linear_solver, cg_rtol, cg_max_steps,
+             damping, exact_hessian) -> PreparedSolve:  # fmt: skip
+    """`prepare` without its cache."""
     sources = check_points(sources, "sources", dtype=model.nodes.dtype)
     if constraint_weight is None:
         num_terms = _num_terms(model, energy, method, pair_weight, quadrature)
@@ -360,7 +391,7 @@ def prepare(
     indices = nearest_nodes(model.nodes, sources, k)
     cliques = None
     if not is_traced(indices):  # handles sharing node pairs are summed per pair
-        cliques = _clique_pairs(np.asarray(indices)[:, : min(model.k_support, k)])
+        cliques = CliquePairs.from_indices(np.asarray(indices)[:, : min(model.k_support, k)])
     linear = LinearSolverConfig(linear_solver, cg_rtol, cg_max_steps)
 
     # Tolerances below the working precision cannot be met (float32 has eps ~ 1e-7).
@@ -456,39 +487,97 @@ def _prepare_jit(params: _Params, support, spec: _Spec):
 
 
 def _num_terms(model, energy, method, pair_weight, quadrature) -> int:
-    """Number of energy terms (for the default constraint weight), traced once per setting."""
+    """Number of energy terms (for the default constraint weight): it depends on shapes
+    and static fields only, so it is traced once per those and remembered in
+    `SETUP_CACHE`."""
     from ._energy import energy_moments
 
-    spec = (energy, method, pair_weight)
-    if quadrature is None:
-        key = (model.num_nodes, model.weight, model._pairs, spec)
-        if key in _NUM_TERMS:
-            return _NUM_TERMS[key]
-    fn = lambda m: energy_moments(
-        m, kind=energy, method=method, pair_weight=pair_weight, quadrature=quadrature
+    trees = (model, quadrature)
+    leaves, treedef = jax.tree_util.tree_flatten(trees)
+    key = ("num_terms", treedef, tuple((np.shape(x), jnp.result_type(x)) for x in leaves),
+           energy, method, pair_weight)  # fmt: skip
+    found = SETUP_CACHE.get(key)
+    if found is not None:
+        return found
+    fn = lambda m, q: energy_moments(
+        m, kind=energy, method=method, pair_weight=pair_weight, quadrature=q
     )
-    num = jax.eval_shape(fn, model).mass.shape[0]
-    if quadrature is None:
-        _NUM_TERMS[key] = num
+    num = jax.eval_shape(fn, model, quadrature).mass.shape[0]
+    SETUP_CACHE.put(key, num)
     return num
 
 
-_NUM_TERMS: dict = {}
+def _content_key(trees, settings) -> tuple | None:
+    """A key for concrete `trees` by content: their structure (static fields included,
+    compared by value), and per leaf its shape, dtype and a digest of its bytes; None when
+    something cannot be keyed (then nothing is cached)."""
+    try:
+        leaves, treedef = jax.tree_util.tree_flatten(trees)
+        parts = []
+        for x in leaves:
+            a = np.asarray(x)
+            if a.dtype == object:
+                return None
+            digest = hashlib.blake2b(np.ascontiguousarray(a).view(np.uint8), digest_size=16)
+            parts.append((a.shape, a.dtype.str, digest.digest()))
+        key = ("prepare", treedef, tuple(parts), settings, bool(jax.config.jax_enable_x64))
+        hash(key)
+    except (TypeError, ValueError):
+        return None
+    return key
 
 
-def _clique_pairs(indices: np.ndarray) -> CliquePairs:
-    """`CliquePairs.from_indices`, remembered for the last few handle sets (interactive use
-    re-solves with the same sources many times)."""
-    key = (indices.shape, indices.tobytes())
-    if key not in _CLIQUES:
-        if len(_CLIQUES) >= 8:
-            _CLIQUES.pop(next(iter(_CLIQUES)))
-        _CLIQUES[key] = CliquePairs.from_indices(indices)
-    return _CLIQUES[key]
+class SetupCache:
+    """A bounded host-side memory of set-ups by content, least recently used out.
+
+    `prepare` keeps here the `PreparedSolve` of concrete inputs, keyed by the bytes of the
+    model, the sources, the constraint weight and the quadrature rule, and by every
+    setting (`_content_key`), and the energy's term count per model shape. Only Python
+    code at the call boundary reads it, never traced code: a compiled program holds the
+    values it was traced with. ``maxsize`` entries at most (0 turns it off); `clear`
+    empties it; ``hits`` and ``misses`` count look-ups. Entries hold device arrays (a
+    `PreparedSolve` is about the size of its model's energy terms and handle bindings).
+    """
+
+    def __init__(self, maxsize: int = 8):
+        self.maxsize = maxsize
+        self.hits = 0
+        self.misses = 0
+        self._entries: collections.OrderedDict = collections.OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key):
+        """The entry for `key` (None: absent, or `key` is None)."""
+        if key is None:
+            return None
+        with self._lock:
+            found = self._entries.get(key)
+            if found is None:
+                self.misses += 1
+                return None
+            self._entries.move_to_end(key)
+            self.hits += 1
+            return found
+
+    def put(self, key, value) -> None:
+        if key is None or self.maxsize <= 0:
+            return
+        with self._lock:
+            self._entries[key] = value
+            self._entries.move_to_end(key)
+            while len(self._entries) > self.maxsize:
+                self._entries.popitem(last=False)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._entries.clear()
+            self.hits = self.misses = 0
+
+    def __len__(self) -> int:
+        return len(self._entries)
 
 
-_CLIQUES: dict = {}
-
+SETUP_CACHE = SetupCache()
 
 
 @eqx.filter_jit

@@ -11,6 +11,12 @@ def is_traced(x) -> bool:
     return isinstance(x, jax.core.Tracer)
 
 
+def is_concrete(*trees) -> bool:
+    """No leaf of any argument is a tracer: checked on the arguments as given, before any
+    jnp op (inside a trace a jnp op turns even a constant into a tracer)."""
+    return not any(is_traced(x) for x in jax.tree_util.tree_leaves(trees))
+
+
 def check_points(x, name: str, *, allow_empty: bool = False, dtype=None) -> jax.Array:
     """``x`` as a float array of shape `(N, 3)`; finite when concrete. With `dtype` (the
     model's), cast to it, so that a float32 model takes float64 targets and the like."""
@@ -37,7 +43,10 @@ def check_points(x, name: str, *, allow_empty: bool = False, dtype=None) -> jax.
     if dtype is None:
         kind = arr.dtype if np.issubdtype(arr.dtype, np.floating) else np.dtype(float)
         dtype = jax.dtypes.canonicalize_dtype(kind)
-    return jnp.asarray(x, dtype=dtype)
+    # Concrete in, concrete out, also inside a trace (a jnp op there would stage out and
+    # turn the constant into a tracer, hiding its values from everything downstream).
+    with jax.ensure_compile_time_eval():
+        return jnp.asarray(x, dtype=dtype)
 
 
 def check_positive_int(value, name: str, *, upper: int | None = None, what: str = "") -> int:

@@ -534,3 +534,125 @@ def test_a_point_sent_to_two_places_is_refused(coarse_bar):
         rd.solve(model, src, np.vstack([targets, targets[:1] + 1.0]))
     # The same point twice with the same target is one handle counted twice: fine.
     assert bool(rd.solve(model, src, np.vstack([targets, targets[:1]])).converged)
+
+
+# --- Calling patterns: jit closing over the model, plain calls, vmap, grad --------------
+
+
+@pytest.fixture(scope="module")
+def pcg_bar():
+    """A bar with enough nodes for the PCG path (rest preconditioner, coarse level,
+    handle groups), its end handles and a bend of the right end."""
+    pts = bar_points(subdivisions=3)
+    model = rd.ReducedModel.from_points(pts, num_nodes=80, seed=0)
+    left, right = end_handles(pts)
+    src = pts[np.r_[left, right]]
+    tg = src.copy()
+    tg[len(left) :] = src[len(left) :] @ rot([0, 0, 1], 0.6).T + [0.0, 0.5, 0.0]
+    assert not rd.prepare(model, src).spec.options.linear.use_dense(80)
+    return pts, model, src, tg
+
+
+def _primitives_outside_loops(jaxpr) -> dict:
+    """Primitive name -> count over `jaxpr` and its sub-jaxprs, not entering loops."""
+    counts: dict = {}
+
+    def walk(jx):
+        for eqn in jx.eqns:
+            name = eqn.primitive.name
+            counts[name] = counts.get(name, 0) + 1
+            if name == "while":
+                continue
+            for sub in jax.core.jaxprs_in_params(eqn.params):
+                walk(sub)
+
+    walk(jaxpr.jaxpr)
+    return counts
+
+
+def test_jit_closing_over_model_and_sources_holds_only_the_iterations(pcg_bar):
+    # Under a trace, numpy sources used to become tracers: the set-up (search, energy
+    # moments, Gram blocks, rest preconditioner) was staged into the user's program and
+    # the handles' clique structure dropped, which changed the steps.
+    pts, model, src, tg = pcg_bar
+    prepared = rd.prepare(model, src)
+    natural = jax.make_jaxpr(lambda t: rd.solve(model, src, t).transforms)(tg)
+    tuned = jax.make_jaxpr(lambda t: prepared.solve(t).transforms)(tg)
+    ops, ref = _primitives_outside_loops(natural), _primitives_outside_loops(tuned)
+    assert ops == ref
+    assert "pure_callback" not in ops  # no neighbour search in the program
+
+    seen = {}
+
+    def inside(t):
+        p = rd.prepare(model, src)
+        seen.update(cliques=p.support[1], pinned=p.spec.pinned, gram=p.problem.gram)
+        return p.solve(t).transforms
+
+    jax.make_jaxpr(inside)(tg)
+    assert seen["cliques"] is not None and not isinstance(seen["gram"].w, jax.core.Tracer)
+    assert seen["pinned"] == prepared.spec.pinned
+    np.testing.assert_array_equal(seen["cliques"].pairs, prepared.support[1].pairs)
+
+    sol = jax.jit(lambda t: rd.solve(model, src, t))(tg)
+    ref_sol = prepared.solve(tg)
+    assert int(sol.num_steps) == int(ref_sol.num_steps) and bool(sol.converged)
+    moved = rd.deform(model, sol.transforms, pts)
+    expected = rd.deform(model, ref_sol.transforms, pts)
+    assert float(jnp.max(jnp.abs(moved - expected))) <= 1e-6 * diag(pts)
+
+
+def test_check_points_keeps_concrete_input_concrete_inside_a_trace():
+    from reddeform_jax._validate import check_points, is_traced
+
+    seen = []
+    jax.make_jaxpr(lambda: seen.append(check_points(np.ones((2, 3)), "x")) or 0.0)()
+    assert not is_traced(seen[0])
+
+
+def test_a_plain_solve_reuses_the_set_up_of_the_same_content(pcg_bar, monkeypatch):
+    from reddeform_jax import _solve
+
+    pts, model, src, tg = pcg_bar
+    cache = _solve.SetupCache(maxsize=2)
+    monkeypatch.setattr(_solve, "SETUP_CACHE", cache)
+    builds = []
+    make = _solve._prepare
+    monkeypatch.setattr(_solve, "_prepare", lambda *a: builds.append(1) or make(*a))
+
+    first = rd.prepare(model, src)
+    # Equal content, other objects: the same set-up, built once.
+    again = rd.prepare(eqx.tree_at(lambda m: m.nodes, model, jnp.array(model.nodes)),
+                       src.copy())  # fmt: skip
+    assert again is first and len(builds) == 1
+    for shift in (0.0, 0.1):
+        sol = rd.solve(model, src, tg + shift)
+        assert bool(sol.converged)
+    assert len(builds) == 1 and cache.hits == 3
+    # Other settings or other content: another set-up; the cache stays bounded.
+    assert rd.prepare(model, src, xtol=1e-8) is not first
+    assert rd.prepare(model, src + 1e-3) is not first
+    assert len(builds) == 3 and len(cache) == 2
+    # With the model and sources traced, the set-up is traced too, never looked up.
+    jax.jit(lambda m, s, t: rd.solve(m, s, t).transforms)(model, src, tg)
+    assert len(builds) == 4 and len(cache) == 2
+
+
+def test_vmap_and_value_and_grad_through_a_natural_solve(pcg_bar):
+    pts, model, src, tg = pcg_bar
+    batch = jnp.stack([tg, tg + 0.05, tg - 0.05])
+    solve = lambda t: rd.solve(model, src, t).transforms.translation
+    np.testing.assert_allclose(
+        jax.jit(jax.vmap(solve))(batch), jnp.stack([solve(t) for t in batch]), atol=1e-8
+    )
+    goal = pts + 0.1
+    prepared = rd.prepare(model, src)
+
+    def loss(t, solve_fn):
+        return jnp.sum((rd.deform(model, solve_fn(t).transforms, pts) - goal) ** 2)
+
+    natural = lambda t: loss(t, lambda x: rd.solve(model, src, x))
+    value, grad = jax.jit(jax.value_and_grad(natural))(tg)
+    ref_value, ref_grad = jax.value_and_grad(lambda t: loss(t, prepared.solve))(tg)
+    np.testing.assert_allclose(value, ref_value, rtol=1e-10)
+    np.testing.assert_allclose(grad, ref_grad, rtol=1e-6, atol=1e-10)
