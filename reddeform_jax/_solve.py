@@ -248,12 +248,17 @@ def solve(
     not re-trace) and `jax.vmap`. Outside a trace, bad input raises `ValueError`.
 
     Speed: `solve` is `prepare` (the set-up that does not depend on the targets: handle
-    neighbour search, clique pairs, energy moments) followed by `PreparedSolve.solve`,
-    each compiled by itself once per shapes and settings. For repeated solves with the
-    same handle points — an interactive loop — call `prepare` once and
-    `PreparedSolve.solve` per update. An enclosing `jax.jit` works too, but bakes
-    closed-over meshes into the program as constants, which XLA's CPU backend was measured
-    to run several times slower; traced `sources` fall back to an O(L n) neighbour search.
+    neighbour search, clique pairs, energy moments, the rest preconditioner) followed by
+    `PreparedSolve.solve`, each compiled by itself once per shapes and settings. With a
+    concrete model and sources — called directly, or closed over by an enclosing
+    `jax.jit`, `jax.vmap` or `jax.grad` — the set-up is done at once, outside any trace,
+    and remembered by content (`reddeform_jax._solve.SETUP_CACHE`): a repeated call with
+    the same model and sources costs about what `PreparedSolve.solve` does, and an
+    enclosing program holds only the iterations. With the model or the sources traced
+    (arguments of the enclosing jit), the whole set-up is part of the traced program and
+    runs on every call, and the handles' clique structure (found on the host from concrete
+    indices) is not available: several times slower per call, and more steps. For an
+    interactive loop, `prepare` once and `PreparedSolve.solve` per update is the plainest.
     """
     prepared = prepare(
         model, sources, energy, solver, constraint_weight, method=method,
@@ -547,8 +552,8 @@ class SetupCache:
         self._lock = threading.Lock()
 
     def get(self, key):
-        """The entry for `key` (None: absent, or `key` is None)."""
-        if key is None:
+        """The entry for `key` (None: absent, `key` is None, or the cache is off)."""
+        if key is None or self.maxsize <= 0:
             return None
         with self._lock:
             found = self._entries.get(key)
