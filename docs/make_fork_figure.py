@@ -9,7 +9,6 @@ a model in Euclidean distance (`from_mesh(..., distance="euclidean")`, which is
 
 from __future__ import annotations
 
-import contextlib
 import sys
 from pathlib import Path
 
@@ -24,23 +23,10 @@ from matplotlib.collections import PolyCollection  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 import reddeform_jax as rd  # noqa: E402
-from reddeform_jax import _solve  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tests"))
 from test_geodesic import tuning_fork  # noqa: E402
-
-
-@contextlib.contextmanager
-def handles_bound_by(model):
-    """`rd.solve` looks up its handles' nodes by Euclidean distance; bind them as the model
-    binds points (for a geodesic model: through the nearest vertex's node set)."""
-    saved = _solve.nearest_nodes
-    _solve.nearest_nodes = lambda nodes, points, k: model.support_indices(points)
-    try:
-        yield
-    finally:
-        _solve.nearest_nodes = saved
 
 
 def lift(distance: str, num_nodes: int = 60):
@@ -52,8 +38,7 @@ def lift(distance: str, num_nodes: int = 60):
     sources = v[np.concatenate([base, upper])]
     targets = sources.copy()
     targets[len(base):, 2] += 0.5
-    with handles_bound_by(model):
-        sol = rd.solve(model, sources, targets)
+    sol = rd.solve(model, sources, targets)
     after = np.asarray(rd.deform(model, sol.transforms, v))
     moved = float(np.linalg.norm(after[lower] - v[lower], axis=1).max())
     return v, f, after, model, np.concatenate([base, upper]), moved

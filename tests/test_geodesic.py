@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 import reddeform_jax as rd
-from reddeform_jax import _geodesic, _solve
+from reddeform_jax import _geodesic
 
 
 def voxel_surface(occupied, h):
@@ -50,12 +50,9 @@ def grid(n=21, size=1.0):
     return v, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
 
 
-def _fork_lift(distance, num_nodes, monkeypatch):
+def _fork_lift(distance, num_nodes):
     v, f = tuning_fork()
     model = rd.ReducedModel.from_mesh(v, f, num_nodes=num_nodes, distance=distance)
-    # `rd.solve` finds its handles' nodes with `nearest_nodes(model.nodes, ...)`; route it
-    # through the model, as it does once it calls `model.support_indices`.
-    monkeypatch.setattr(_solve, "nearest_nodes", lambda g, x, k: model.support_indices(x))
     base = np.flatnonzero(v[:, 0] < 0.2)
     upper = np.flatnonzero((v[:, 0] > 1.2) & (v[:, 2] > 0.1))
     lower = np.flatnonzero((v[:, 0] > 1.2) & (v[:, 2] < 0.1))
@@ -69,8 +66,8 @@ def _fork_lift(distance, num_nodes, monkeypatch):
 
 
 @pytest.mark.parametrize("distance", ["geodesic", "euclidean"])
-def test_fork_other_tine_stays_only_with_geodesic_distance(distance, monkeypatch):
-    lifted, other = _fork_lift(distance, 60, monkeypatch)
+def test_fork_other_tine_stays_only_with_geodesic_distance(distance):
+    lifted, other = _fork_lift(distance, 60)
     np.testing.assert_allclose(lifted, 0.5, atol=5e-3)
     if distance == "geodesic":
         assert other.max() < 0.05, other.max()  # measured 0.008 (60 nodes)
@@ -98,11 +95,6 @@ def test_fork_binding_and_graph_do_not_cross_the_gap():
     assert up_e[idx_e].any()
 
 
-@pytest.mark.xfail(
-    strict=True, raises=AssertionError,
-    reason="rd.solve binds handles by Euclidean nearest nodes; it must call "
-    "model.support_indices (remove this mark, and the fork test's stand-in, then)",
-)
 def test_solve_binds_handles_through_the_model():
     v, f = tuning_fork()
     model = rd.ReducedModel.from_mesh(v, f, num_nodes=60)
