@@ -1,4 +1,4 @@
-"""The handle constraint term (paper eq. 8) and its hand-derived derivatives (DESIGN §4).
+"""The handle constraint term (paper eq. 8) and its hand-derived derivatives (design.md §4).
 
 ``E_con = lambda sum_l |D(u_l) - u'_l|^2`` with residual ``sqrt(lambda) (D(u_l) - u'_l)``,
 three numbers per handle point, touching only the K nodes that support ``u_l``.

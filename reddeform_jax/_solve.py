@@ -4,7 +4,7 @@ The objective is ``E(T) = E_energy(T) + lambda sum_l |D(u_l) - u'_l|^2`` (paper 
 a sum of squares of the energy's pair residuals and the handle residuals. Four solvers
 minimise it (one module each under `_solvers/`).
 
-Gradients (DESIGN §6). At a minimiser ``T*`` of ``F(y, theta) = E(chart(T*, y); theta)``
+Gradients (design.md §6). At a minimiser ``T*`` of ``F(y, theta) = E(chart(T*, y); theta)``
 (``y`` a chart about ``T*``, ``theta`` = the model's ``nodes`` and ``sigma``, the sources,
 the targets, ``lambda``), ``grad_y F(0, theta) = 0``, so by the implicit function theorem
 
