@@ -103,10 +103,13 @@ def bind(weight: str, nodes, sigma, points, k_support: int, indices=None) -> Bin
         indices = nearest_nodes(nodes, points, support_size(weight, k_support, n))
     idx, d_max = indices, None
     if weight == "embedded":
-        # Sumner's d_max: distance to the (K+1)-th nearest node (falls back to the K-th,
-        # scaled, when the model has exactly K nodes).
+        # Sumner's d_max: distance to the (K+1)-th nearest node. A model of exactly K
+        # nodes has none: the K-th, scaled, and at least that node's width (else a point
+        # at the only node of a one-node model would have d_max = 0 and no weight).
         idx = indices[:, :k]
-        d_max = _safe_norm(nodes[indices[:, -1]] - points) * (1.0 if k < n else 1.5)
+        d_max = _safe_norm(nodes[indices[:, -1]] - points)
+        if k == n:
+            d_max = jnp.maximum(1.5 * d_max, sigma[indices[:, -1]])
     w = raw_weights(weight, nodes, sigma, points, idx, d_max)
     total = jnp.sum(w, axis=-1)
     safe = jnp.where(total > 0, total, 1.0)

@@ -138,3 +138,14 @@ def test_outside_support_at_construction():
 def test_bad_sigma_and_seed(kwargs, error, message):
     with pytest.raises(error, match=message):
         rd.ReducedModel.from_points(_cloud(), num_nodes=10, **kwargs)
+
+
+@pytest.mark.parametrize("weight", ["gaussian", "wendland", "embedded", "cells"])
+def test_a_one_node_model_binds_every_point(weight):
+    # Sumner's d_max had no (K+1)-th node to use: zero at the node itself, so a one-node
+    # embedded model refused its own points as "outside every support".
+    pts = np.random.default_rng(0).normal(size=(50, 3))
+    model = rd.ReducedModel.from_points(pts, 1, weight=weight)
+    weights = np.asarray(model.bind(pts).weights)
+    assert np.all(np.isfinite(weights))
+    np.testing.assert_allclose(weights.sum(axis=1), 1.0)
