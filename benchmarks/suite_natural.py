@@ -24,7 +24,7 @@ COLUMNS = ["call", "time_median_s", "time_min_s", "time_max_s", "time_runs", "tu
 MESH = "armadillo.obj"
 NUM_NODES = 300
 BATCH = 16
-SOLVE_BATCH = 4  # target sets of the vmapped solve
+SOLVE_BATCH = 2  # target sets of the vmapped solve (4 did not finish in 150 s, tuned too)
 NUDGES = 4  # target sets the solve rows cycle through (the interactive drag's updates)
 
 
