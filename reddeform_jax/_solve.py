@@ -393,7 +393,14 @@ def _prepare(model, sources, energy, solver, constraint_weight, method, pair_wei
         )
 
     k = support_size(model.weight, model.k_support, model.num_nodes)
-    indices = nearest_nodes(model.nodes, sources, k)
+    # The indices are piecewise constant: under eager autodiff they come from the values
+    # being differentiated, and the clique structure with them.
+    nodes_value, sources_value = _primal(model.nodes), _primal(sources)
+    if nodes_value is not None and sources_value is not None:
+        with jax.ensure_compile_time_eval():
+            indices = nearest_nodes(nodes_value, sources_value, k)
+    else:
+        indices = nearest_nodes(model.nodes, sources, k)
     cliques = None
     if not is_traced(indices):  # handles sharing node pairs are summed per pair
         cliques = CliquePairs.from_indices(np.asarray(indices)[:, : min(model.k_support, k)])
@@ -409,7 +416,8 @@ def _prepare(model, sources, energy, solver, constraint_weight, method, pair_wei
         linear=linear,
         exact_hessian=exact_hessian,
     )
-    spec = _Spec(energy, method, pair_weight, solver, options, _spans_plane(sources))
+    pinned = sources_value is not None and _spans_plane(sources_value)
+    spec = _Spec(energy, method, pair_weight, solver, options, pinned)
     weight = jnp.asarray(constraint_weight, model.nodes.dtype)
     # The targets are filled in by each solve; nothing prepared depends on them.
     params = _Params(model, sources, sources, weight, quadrature)
@@ -420,7 +428,16 @@ def _prepare(model, sources, energy, solver, constraint_weight, method, pair_wei
             "some handle points (sources) lie outside every node's support; add nodes or "
             "widen sigma"
         )
-    return PreparedSolve(params, support, spec, problem, _repeated_sources(sources))
+    repeated = None if sources_value is None else _repeated_sources(sources_value)
+    return PreparedSolve(params, support, spec, problem, repeated)
+
+
+def _primal(x):
+    """`x`'s value where one is known: `x` itself when concrete, the primal under eager
+    forward or reverse autodiff (`jax.jvp`, `jax.grad` outside a jit); else None."""
+    while is_traced(x) and hasattr(x, "primal"):
+        x = x.primal
+    return None if is_traced(x) else x
 
 
 def _spans_plane(sources) -> bool:

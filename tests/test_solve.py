@@ -656,3 +656,21 @@ def test_vmap_and_value_and_grad_through_a_natural_solve(pcg_bar):
     ref_value, ref_grad = jax.value_and_grad(lambda t: loss(t, prepared.solve))(tg)
     np.testing.assert_allclose(value, ref_value, rtol=1e-10)
     np.testing.assert_allclose(grad, ref_grad, rtol=1e-6, atol=1e-10)
+
+
+def test_eager_grad_with_respect_to_the_model_keeps_the_clique_structure(pcg_bar):
+    # Under eager autodiff the model's values are known: the (piecewise constant) indices
+    # and the handles' clique structure come from them, the rest stays differentiable.
+    pts, model, src, tg = pcg_bar
+    seen = []
+
+    def loss(m, s):
+        prepared = rd.prepare(m, s)
+        seen.append((prepared.support[1], prepared.spec.pinned))
+        return jnp.sum(rd.deform(m, prepared.solve(tg).transforms, pts) ** 2)
+
+    grads = jax.grad(loss, argnums=(0, 1))(model, jnp.asarray(src))
+    tuned = rd.prepare(model, src)
+    assert seen[0][0] is not None and seen[0][1] == tuned.spec.pinned
+    np.testing.assert_array_equal(seen[0][0].pairs, tuned.support[1].pairs)
+    assert all(np.all(np.isfinite(g)) for g in jax.tree_util.tree_leaves(grads))
