@@ -49,11 +49,12 @@ class _HostSearch:
     whose leading (vmap) axes broadcast; returns `(..., N, k)`. One tree per distinct node
     set: with the nodes unbatched, all points go to one query.
 
-    It keeps its last inputs (copies: the buffers it is handed are not its own) and
-    result, and answers a repeated query from them; that is what makes a compiled function
-    with traced points skip the search when the points do not change between calls (the
-    memory costs one copy of the last inputs and indices). One instance belongs to one
-    traced call site, never shared.
+    It keeps copies of its last inputs and result and answers a repeated query from them,
+    so a compiled function with traced points skips the search while they do not change
+    (one copy of the last inputs and indices). Every answer is a fresh array: the buffers
+    it is handed are not its own, and the one it returns goes to XLA, which may keep it
+    (with one remembered array returned again and again, full test runs crashed inside
+    XLA's compiler). One instance belongs to one traced call site, never shared.
     """
 
     def __init__(self, k: int):
@@ -67,9 +68,9 @@ class _HostSearch:
             and np.array_equal(last[0], nodes)
             and np.array_equal(last[1], points)
         ):
-            return last[2]
+            return last[2].copy()
         out = self._search(nodes, points)
-        self._last = (np.array(nodes), np.array(points), out)
+        self._last = (np.array(nodes), np.array(points), out.copy())
         return out
 
     def _search(self, nodes: np.ndarray, points: np.ndarray) -> np.ndarray:
