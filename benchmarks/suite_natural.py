@@ -376,9 +376,12 @@ ROWS: list[tuple[str, Callable[[Fixture], Case]]] = [
     ("solve: jit, model and sources traced", _solve_traced),
     ("solve: jit, PreparedSolve traced", _solve_prepared_traced),
     ("solve: plain rd.solve per update", _solve_plain),
-    (f"solve: jit(vmap over {SOLVE_BATCH} target sets), model closed over", _solve_vmap),
     ("solve: jit(value_and_grad w.r.t. targets) of a loss of deform(solve)", _solve_grad),
 ]
+# Not in ROWS: on the armadillo the vmapped solve (tuned or natural) sometimes never
+# returns on this 2-core machine (the process idles in a futex wait inside XLA).
+SLOW_ROWS = [(f"solve: jit(vmap over {SOLVE_BATCH} target sets), model closed over",
+              _solve_vmap)]
 
 
 def _fixture(ctx: C.Context) -> tuple[Fixture, str] | None:
