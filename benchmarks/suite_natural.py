@@ -300,8 +300,9 @@ def _solve_traced(f: Fixture) -> Case:
 
     fn = jax.jit(lambda m, s, tg, init: rd.solve(m, s, tg, init=init).transforms)
     src, nxt = jnp.asarray(f.sources), _cycle(f)
+    # Seconds per call: 3 timed calls keep the suite within its few minutes.
     return Case(lambda: fn(f.model, src, nxt(), f.start), _tuned_solve(f),
-                "prepare once, prepared.solve", repeats=7)
+                "prepare once, prepared.solve", repeats=3)
 
 
 def _solve_prepared_traced(f: Fixture) -> Case:
