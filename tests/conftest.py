@@ -6,6 +6,30 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "standard")
 
 
+# XLA's CPU executables each map memory regions, and a worker that compiles the suite's
+# programs reached Linux's default limit of 65,530 mappings (vm.max_map_count) and crashed
+# inside the compiler. Past this many, a test's end releases every compiled program.
+MAX_MAPPINGS = 30_000
+
+
+@pytest.fixture(autouse=True)
+def _bounded_compiled_programs():
+    yield
+    try:
+        with open("/proc/self/maps") as f:
+            mappings = sum(1 for _ in f)
+    except OSError:  # not Linux
+        return
+    if mappings > MAX_MAPPINGS:
+        import gc
+
+        from reddeform_jax import _solve
+
+        _solve.SETUP_CACHE.clear()
+        jax.clear_caches()
+        gc.collect()
+
+
 @pytest.fixture(autouse=True)
 def _no_compilation_cache(monkeypatch):
     """The command line turns on JAX's persistent compilation cache for its whole process;
