@@ -52,9 +52,8 @@ class _HostSearch:
     It keeps copies of its last inputs and result and answers a repeated query from them,
     so a compiled function with traced points skips the search while they do not change
     (one copy of the last inputs and indices). Every answer is a fresh array: the buffers
-    it is handed are not its own, and the one it returns goes to XLA, which may keep it
-    (with one remembered array returned again and again, full test runs crashed inside
-    XLA's compiler). One instance belongs to one traced call site, never shared.
+    it is handed are not its own, and the one it returns goes to XLA, which may keep it.
+    One instance belongs to one traced call site, never shared.
     """
 
     def __init__(self, k: int):
