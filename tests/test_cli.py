@@ -404,23 +404,16 @@ def test_explicit_method_without_a_closed_form_is_bad_input(tmp_path, mesh_path,
 def test_every_weight_solves_by_default(tmp_path, capsys):
     """The real solve for each weight family on the hostile-input sweep's bar (about 15 s
     of compilation each)."""
-    bar = trimesh.creation.box(extents=(4, 1, 1)).subdivide_to_size(0.5)
-    path = tmp_path / "bar.obj"
-    bar.export(path)
-    x = np.asarray(bar.vertices)[:, 0]
-    h = _handles(tmp_path, {"handles": [
-        {"vertices": np.flatnonzero(x < -1.99).tolist(), "transform": np.eye(4).tolist()},
-        {"vertices": np.flatnonzero(x > 1.99).tolist(),
-         "transform": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.5], [0, 0, 0, 1]]},
-    ]})
+    path, h = _bar_files(tmp_path, 0.5)
+    rest = np.asarray(trimesh.load(path, process=False).vertices)
+    x = rest[:, 0]
     for weight in ("gaussian", "wendland", "embedded", "cells"):
         out = tmp_path / f"{weight}.obj"
         code, err = _run(["deform", str(path), "--handles", str(h), "--out", str(out),
                           "--weight", weight, "--nodes", "40", "--quiet"], capsys)
         assert code == 0, (weight, err)
         lifted = np.asarray(trimesh.load(out, process=False).vertices)[x > 1.99, 2]
-        np.testing.assert_allclose(lifted, np.asarray(bar.vertices)[x > 1.99, 2] + 0.5,
-                                   atol=0.05)
+        np.testing.assert_allclose(lifted, rest[x > 1.99, 2] + 0.5, atol=0.05)
 
 
 # ---------------------------------------------------------------------------------------
