@@ -378,7 +378,7 @@ def mesh_scene(filename: str) -> Scene | None:
     path = MESH_DIR / filename
     if not path.is_file():
         return None
-    from reddeform_jax._mesh import load_mesh
+    from reddeform_jax._io.mesh import load_mesh
 
     m = load_mesh(path)
     return make_scene(filename, m.vertices, m.faces)
@@ -465,10 +465,10 @@ def reduced_problem(model, sources, targets, energy: str = "generalized"):
     import jax.numpy as jnp
 
     import reddeform_jax as rd
-    from reddeform_jax._constraints import Handles
-    from reddeform_jax._energy import energy_moments
-    from reddeform_jax._problem import Problem
-    from reddeform_jax._weights import bind, nearest_nodes, support_size
+    from reddeform_jax._energy.energy import energy_moments
+    from reddeform_jax._solvers.problem import Problem
+    from reddeform_jax._terms.handles import Handles
+    from reddeform_jax._weights.families import bind, nearest_nodes, support_size
 
     sources = jnp.asarray(sources)
     targets = jnp.asarray(targets)
@@ -487,7 +487,7 @@ def flat_residual_fn(problem):
     import jax.numpy as jnp
 
     import reddeform_jax as rd
-    from reddeform_jax._problem import chart
+    from reddeform_jax._solvers.problem import chart
 
     n = problem.nodes.shape[0]
     base = rd.RigidTransforms.identity(n, problem.nodes.dtype)

@@ -175,7 +175,7 @@ def _deform_grad_transforms(f: Fixture) -> Case:
 def _fixed_search_bind(m, x, f: Fixture):
     """The binding of ``x`` to the nodes of ``m`` with the tuned call's indices: the
     weights (and their gradients) are recomputed, the search is not."""
-    from reddeform_jax._weights import bind
+    from reddeform_jax._weights.families import bind
 
     return bind(m.weight, m.nodes, m.sigma, x, m.k_support, f.binding.indices)
 

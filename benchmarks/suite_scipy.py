@@ -2,7 +2,7 @@
 identical reduced problem.
 
 Both minimise the same sum of squares: reddeform_jax's own `Problem` residuals (pair terms
-+ handle terms, normalised units) through the flat chart of `reddeform_jax._problem.chart`
++ handle terms, normalised units) through the flat chart of `reddeform_jax._solvers.problem.chart`
 about the identity pose. scipy gets them as a jitted function and the Jacobian's sparsity
 from the pair/handle structure (finite differences with column grouping, its LSMR
 trust-region solver); reddeform_jax runs `rd.solve` with its defaults. Both start from the

@@ -18,7 +18,7 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import reddeform_jax as rd  # noqa: E402
-from reddeform_jax._demo import bar_scene  # noqa: E402
+from reddeform_jax._app.demo import bar_scene  # noqa: E402
 from reddeform_jax.render import figure_before_after  # noqa: E402
 
 HERE = Path(__file__).resolve().parent

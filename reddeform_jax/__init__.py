@@ -1,29 +1,21 @@
 """reddeform_jax: reduced deformable models in JAX (Chang 2007; Sumner et al. 2007;
 Botsch et al. 2007)."""
 
-from ._deform import deform as deform
-from ._energy import (
+from ._energy.energy import (
     energy as energy,
     energy_moments as energy_moments,
     energy_residuals as energy_residuals,
     overlap_neighbors as overlap_neighbors,
     support_table as support_table,
 )
-from ._model import (
+from ._geometry.rigid import RigidTransforms as RigidTransforms, project_twist as project_twist
+from ._model.deform import deform as deform
+from ._model.model import (
     DisconnectedGraphWarning as DisconnectedGraphWarning,
     PrecisionWarning as PrecisionWarning,
     ReducedModel as ReducedModel,
 )
-from ._moments import PairMoments as PairMoments, pair_residuals as pair_residuals
-from ._quadrature import (
-    AbstractQuadrature as AbstractQuadrature,
-    BoxRule as BoxRule,
-    GaussHermite as GaussHermite,
-    MonteCarlo as MonteCarlo,
-    PointSet as PointSet,
-)
-from ._rigid import RigidTransforms as RigidTransforms, project_twist as project_twist
-from ._solve import (
+from ._solvers.solve import (
     SOLVERS as SOLVERS,
     PreparedSolve as PreparedSolve,
     Solution as Solution,
@@ -31,6 +23,14 @@ from ._solve import (
     prepare as prepare,
     solve as solve,
 )
-from ._weights import WEIGHT_FAMILIES as WEIGHT_FAMILIES, Binding as Binding
+from ._weights.density import PairMoments as PairMoments, pair_residuals as pair_residuals
+from ._weights.families import WEIGHT_FAMILIES as WEIGHT_FAMILIES, Binding as Binding
+from ._weights.quadrature import (
+    AbstractQuadrature as AbstractQuadrature,
+    BoxRule as BoxRule,
+    GaussHermite as GaussHermite,
+    MonteCarlo as MonteCarlo,
+    PointSet as PointSet,
+)
 
 __version__ = "0.1.0"

@@ -365,7 +365,7 @@ def commit_outputs(files) -> list[Path]:
     renamed files that did not exist before are deleted and replaced ones restored,
     and the exception is re-raised. Returns the paths written.
     """
-    from ._mesh import write_temp
+    from ._io.mesh import write_temp
 
     staged: list[_Staged] = []
     try:
@@ -529,7 +529,7 @@ def demo(out_dir="out", *, quiet: bool = False, cache: Path | None = None) -> in
     try:
         obj = _check_output(out / "deformed.obj", ("obj",), "--out")
         png = _check_output(out / "before_after.png", ("png",), "--out")
-        from ._demo import bar_scene
+        from ._app.demo import bar_scene
 
         with _phase(quiet, cache, "model") as report:
             scene = bar_scene()
@@ -594,7 +594,7 @@ def _remove_folders(folders) -> None:
 
 
 def _png(faces, before, after, **kwargs) -> bytes:
-    from ._render import png_before_after
+    from ._app.draw import png_before_after
 
     return png_before_after(faces, before, after, **kwargs)
 
@@ -603,8 +603,8 @@ def deform_command(args, *, cache: Path | None = None) -> int:
     """``reddeform deform``: solve for node transforms from handles and deform the mesh."""
     import numpy as np
 
-    from ._handles import load_handles
-    from ._mesh import MESH_SAVE_FORMATS, load_mesh
+    from ._io.handle_file import load_handles
+    from ._io.mesh import MESH_SAVE_FORMATS, load_mesh
 
     start = time.perf_counter()
     out = _check_output(args.out, MESH_SAVE_FORMATS, "--out")

@@ -13,7 +13,7 @@ Importing this module selects matplotlib's headless Agg backend unless one is al
 use (in a notebook, the inline backend stays).
 """
 
-from ._render import (
+from ._app.draw import (
     AFTER_RGB as AFTER_RGB,
     BEFORE_RGB as BEFORE_RGB,
     draw_mesh as draw_mesh,

@@ -23,7 +23,7 @@ def _bounded_compiled_programs():
     if mappings > MAX_MAPPINGS:
         import gc
 
-        from reddeform_jax import _solve
+        from reddeform_jax._solvers import solve as _solve
 
         _solve.SETUP_CACHE.clear()
         jax.clear_caches()
@@ -41,11 +41,11 @@ def _no_compilation_cache(monkeypatch):
 
 @pytest.fixture
 def exact_blocks(monkeypatch):
-    """Preconditioners keep their dense inverses in float64 (`reddeform_jax._spd.STORED`),
+    """Preconditioners keep their dense inverses in float64 (`reddeform_jax._linear.spd.STORED`),
     for tests of their algebra to round-off."""
     import jax.numpy as jnp
 
-    from reddeform_jax import _spd
+    from reddeform_jax._linear import spd as _spd
 
     monkeypatch.setattr(_spd, "STORED", jnp.float64)
 

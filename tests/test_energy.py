@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import reddeform_jax as rd
-from reddeform_jax._energy import valid_pair_weights
+from reddeform_jax._energy.energy import valid_pair_weights
 
 PTS = np.random.default_rng(0).uniform(-1, 1, size=(300, 3)) * [2.0, 1.0, 0.8]
 
@@ -443,8 +443,8 @@ def test_support_table_lists_every_kind():
 def test_cost_is_linear_in_pairs():
     """The largest array in the traced energy + gradient grows linearly with the model
     (doubling n and the pairs doubles it): nothing is n x n."""
-    from reddeform_jax import _graph
-    from reddeform_jax._model import _StaticArray
+    from reddeform_jax._geometry import graph as _graph
+    from reddeform_jax._model.model import _StaticArray
 
     def largest(n, kind, method):
         nodes = np.random.default_rng(19).uniform(0, 1, size=(n, 3))

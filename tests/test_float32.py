@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import reddeform_jax as rd
-from reddeform_jax._demo import bar_scene
+from reddeform_jax._app.demo import bar_scene
 
 SCRIPT = textwrap.dedent(
     """
@@ -17,7 +17,7 @@ SCRIPT = textwrap.dedent(
     import numpy as np
     warnings.simplefilter("error")  # no dtype warnings may leak to a float32 user
     import reddeform_jax as rd
-    from reddeform_jax._demo import bar_scene
+    from reddeform_jax._app.demo import bar_scene
     s = bar_scene(num_nodes=20)
     pts = np.asarray(s.mesh.vertices, dtype=np.float32)
     model = rd.ReducedModel.from_points(pts, num_nodes=20, k_support=6)

@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 import reddeform_jax as rd
-from reddeform_jax import _geodesic
+from reddeform_jax._geometry import geodesic as _geodesic
 
 
 def voxel_surface(occupied, h):
@@ -338,7 +338,7 @@ def test_cli_deform_builds_a_geodesic_model_by_default(tmp_path, capsys, monkeyp
     assert code == 0, capsys.readouterr().err
     assert seen["model"].distance == distance
     if distance == "geodesic":
-        from reddeform_jax._mesh import load_mesh
+        from reddeform_jax._io.mesh import load_mesh
 
         mesh = load_mesh(str(path))
         assert seen["model"] == rd.ReducedModel.from_mesh(mesh.vertices, mesh.faces, 30)

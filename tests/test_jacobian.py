@@ -8,16 +8,16 @@ import pytest
 import trimesh
 
 import reddeform_jax as rd
-from reddeform_jax._constraints import (
+from reddeform_jax._linear.cg import LinearSolverConfig, block_jacobi, pcg, solve_normal
+from reddeform_jax._linear.jacobian import BlockJacobian, pair_jacobian_blocks
+from reddeform_jax._terms.handles import (
     CliquePairs,
     Handles,
     constraint_jacobian_blocks,
     constraint_residuals,
     paper_identity_gradients,
 )
-from reddeform_jax._jacobian import BlockJacobian, pair_jacobian_blocks
-from reddeform_jax._linalg import LinearSolverConfig, block_jacobi, pcg, solve_normal
-from reddeform_jax._weights import bind
+from reddeform_jax._weights.families import bind
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +114,7 @@ def test_block_jacobian_products(setup, with_cliques):
     model, handles, pose = setup
     if not with_cliques:
         handles = Handles(handles.sources, handles.targets, handles.binding, handles.weight)
-    from reddeform_jax._constraints import HandleGram
+    from reddeform_jax._terms.handles import HandleGram
 
     gram = HandleGram.build(handles, model.nodes) if with_cliques else None
     moments = rd.energy_moments(model)
@@ -183,7 +183,7 @@ def test_projection_angle_is_atan(setup):
 )
 @pytest.mark.slow
 def test_chart_left_jacobian_inverse(phi):
-    from reddeform_jax._rigid import so3_left_jacobian_inverse
+    from reddeform_jax._geometry.rigid import so3_left_jacobian_inverse
 
     phi = jnp.asarray(phi)
     f = lambda d: (jaxlie.SO3.exp(phi + d) @ jaxlie.SO3.exp(phi).inverse()).log()
@@ -198,8 +198,8 @@ def test_chart_left_jacobian_inverse(phi):
 def test_handle_block_preconditioner_absorbs_stiff_handles(setup):
     """With a stiff constraint the exact handle block keeps PCG short; block Jacobi alone
     needs many more iterations for the same tolerance."""
-    from reddeform_jax._constraints import HandleGram
-    from reddeform_jax._linalg import normal_preconditioner
+    from reddeform_jax._linear.cg import normal_preconditioner
+    from reddeform_jax._terms.handles import HandleGram
 
     model, handles, pose = setup
     stiff = Handles(
@@ -223,9 +223,9 @@ def test_rotated_preconditioner_follows_a_global_rigid_motion(setup, exact_block
     so the rest pose's preconditioner, rotated along, is the one built at the moved pose
     (block Jacobi, the exact handle blocks and the coarse level alike); at a deformed
     pose it is only close, and PCG still reaches the exact solution."""
-    from reddeform_jax._coarse import Clusters, CoarseLevel
-    from reddeform_jax._constraints import HandleGram
-    from reddeform_jax._linalg import normal_preconditioner, rotated_preconditioner
+    from reddeform_jax._linear.cg import normal_preconditioner, rotated_preconditioner
+    from reddeform_jax._linear.coarse import Clusters, CoarseLevel
+    from reddeform_jax._terms.handles import HandleGram
 
     model, handles, pose = setup
     gram = HandleGram.build(handles, model.nodes)
@@ -263,8 +263,8 @@ def test_handle_sums_give_the_handles_gradient_and_curvature():
     residuals: it equals autodiff's gradient of the objective, and its curvature sums
     equal those summed over the handles, at a deformed pose with targets replaced by
     `with_targets` (which must refresh the moments)."""
-    from reddeform_jax._jacobian import curvature
-    from reddeform_jax._problem import chart, sum_squares
+    from reddeform_jax._linear.jacobian import curvature
+    from reddeform_jax._solvers.problem import chart, sum_squares
 
     mesh = trimesh.creation.box(extents=[3.0, 1.0, 1.0]).subdivide().subdivide()
     pts = np.asarray(mesh.vertices)

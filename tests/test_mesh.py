@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from reddeform_jax._mesh import load_mesh, save_mesh
+from reddeform_jax._io.mesh import load_mesh, save_mesh
 
 SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
 

@@ -8,11 +8,11 @@ import pytest
 import trimesh
 
 import reddeform_jax as rd
-from reddeform_jax._coarse import Clusters, CoarseLevel
-from reddeform_jax._constraints import CliquePairs, HandleGram, Handles, constraint_residuals
-from reddeform_jax._jacobian import BlockJacobian, curvature
-from reddeform_jax._linalg import LinearSolverConfig, block_jacobi, pcg, solve_normal
-from reddeform_jax._weights import bind
+from reddeform_jax._linear.cg import LinearSolverConfig, block_jacobi, pcg, solve_normal
+from reddeform_jax._linear.coarse import Clusters, CoarseLevel
+from reddeform_jax._linear.jacobian import BlockJacobian, curvature
+from reddeform_jax._terms.handles import CliquePairs, HandleGram, Handles, constraint_residuals
+from reddeform_jax._weights.families import bind
 
 
 @pytest.fixture(scope="module")
@@ -216,7 +216,7 @@ def test_coarse_level_cuts_cg_iterations():
     # the gradient of a slow bend: y-displacements quadratic along the bar
     x = np.asarray(model.nodes)[:, 0] / 4.0
     b = jnp.zeros((model.num_nodes, 6)).at[:, 1].set(jnp.asarray(x**2 - 0.3))
-    from reddeform_jax._linalg import normal_preconditioner
+    from reddeform_jax._linear.cg import normal_preconditioner
 
     one = pcg(plain.normal_mv, b, block_jacobi(plain.block_diagonal()), rtol=1e-6,
               max_steps=5000)  # fmt: skip
@@ -235,7 +235,7 @@ def test_newton_steps_converge_faster_to_the_same_minimiser():
     whose successor would be below `xtol` is the last one solved: no solve is spent on
     finding a step below `xtol`."""
     import reddeform_jax._solvers.optimistix_gn as gn
-    from reddeform_jax._demo import bar_scene
+    from reddeform_jax._app.demo import bar_scene
 
     scene = bar_scene(num_nodes=80, edge=0.25)
     mesh, model = scene.mesh, scene.model
@@ -273,7 +273,7 @@ def test_handle_groups_keep_connected_sets_whole(monkeypatch):
     """`handle_groups` puts every node under handles in exactly one group, never splits
     a connected set of nodes (nodes that share handles) of up to `MAX_HANDLE_BLOCK`, cuts
     larger ones, and packs small sets together."""
-    import reddeform_jax._constraints as constraints
+    import reddeform_jax._terms.handles as constraints
 
     # Sets {0, 1, 2} (a chain), {5, 6} and {9} (a node under handles of its own).
     pairs = np.array([[0, 1], [1, 2], [0, 0], [5, 6], [9, 9]])
@@ -297,8 +297,8 @@ def test_handle_groups_keep_connected_sets_whole(monkeypatch):
 def test_grouped_handle_blocks(setup, monkeypatch):
     """With the nodes under handles cut into small groups (every node in exactly one,
     padding aside) the grouped preconditioner still lets PCG reach the exact solution."""
-    import reddeform_jax._constraints as constraints
-    from reddeform_jax._linalg import normal_preconditioner
+    import reddeform_jax._terms.handles as constraints
+    from reddeform_jax._linear.cg import normal_preconditioner
 
     model, moments, handles, pose, _ = setup
     monkeypatch.setattr(constraints, "MAX_HANDLE_BLOCK", 4)
@@ -328,7 +328,7 @@ def test_the_rest_preconditioner_changes_no_answer():
     import equinox as eqx
 
     import reddeform_jax._solvers.optimistix_gn as gn
-    from reddeform_jax._demo import bar_scene
+    from reddeform_jax._app.demo import bar_scene
 
     scene = bar_scene(num_nodes=80, edge=0.25)
     sources = jnp.asarray(scene.mesh.vertices[scene.handle_indices])

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import reddeform_jax as rd
-from reddeform_jax._rigid import matrix_to_quat_wxyz, quat_wxyz_to_matrix, skew
+from reddeform_jax._geometry.rigid import matrix_to_quat_wxyz, quat_wxyz_to_matrix, skew
 
 finite = st.floats(-1.0, 1.0, allow_nan=False)
 quats = st.tuples(finite, finite, finite, finite).filter(lambda q: np.linalg.norm(q) > 1e-3)

@@ -78,7 +78,7 @@ def test_rigid_consistent_handles_give_that_motion(bar, solver, energy, which):
 
 def _fitted_start(model, sources, targets):
     """`fitted_start` in world units, with each node's handle mass and handle count."""
-    from reddeform_jax._constraints import fitted_start
+    from reddeform_jax._terms.handles import fitted_start
 
     prepared = rd.prepare(model, sources)
     problem = prepared.problem.with_targets(jnp.asarray(targets))
@@ -306,9 +306,9 @@ def test_gradient_through_solve_pcg_path_matches_the_direct_one(smooth):
     g_dense = jax.grad(lambda t: loss(t, "cholesky")[0])(targets)
     np.testing.assert_allclose(np.asarray(g_cg), np.asarray(g_dense), rtol=1e-7, atol=1e-10)
 
-    from reddeform_jax._constraints import Handles
-    from reddeform_jax._problem import Problem, chart, sum_squares
-    from reddeform_jax._weights import bind
+    from reddeform_jax._solvers.problem import Problem, chart, sum_squares
+    from reddeform_jax._terms.handles import Handles
+    from reddeform_jax._weights.families import bind
 
     def grad_y(tg, y):
         b = bind(model.weight, model.nodes, model.sigma, sources, model.k_support)
@@ -469,7 +469,7 @@ def test_one_or_two_handle_points_converge(coarse_bar, num_nodes, drag):
 
 
 def test_free_motions_are_removed_from_a_step():
-    from reddeform_jax._problem import without_free_motions
+    from reddeform_jax._solvers.problem import without_free_motions
 
     pts = bar_points()
     model = rd.ReducedModel.from_points(pts, num_nodes=30)
@@ -628,7 +628,7 @@ def test_jit_closing_over_model_and_sources_holds_only_the_iterations(pcg_bar):
 
 
 def test_check_points_keeps_concrete_input_concrete_inside_a_trace():
-    from reddeform_jax._validate import check_points, is_traced
+    from reddeform_jax._geometry.validate import check_points, is_traced
 
     seen = []
     jax.make_jaxpr(lambda: seen.append(check_points(np.ones((2, 3)), "x")) or 0.0)()
@@ -636,7 +636,7 @@ def test_check_points_keeps_concrete_input_concrete_inside_a_trace():
 
 
 def test_a_plain_solve_reuses_the_set_up_of_the_same_content(pcg_bar, monkeypatch):
-    from reddeform_jax import _solve
+    from reddeform_jax._solvers import solve as _solve
 
     pts, model, src, tg = pcg_bar
     cache = _solve.SetupCache(maxsize=2)

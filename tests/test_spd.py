@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from reddeform_jax import _spd
-from reddeform_jax._linalg import pcg
+from reddeform_jax._linear import spd as _spd
+from reddeform_jax._linear.cg import pcg
 
 
 def _spd_batch(rng, d, num=3, condition=None):

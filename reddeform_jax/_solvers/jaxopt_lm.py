@@ -11,9 +11,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .._problem import Problem, chart
-from .._rigid import RigidTransforms
-from ._common import RawResult, SolverOptions
+from .._geometry.rigid import RigidTransforms
+from .common import RawResult, SolverOptions
+from .problem import Problem, chart
 
 
 def jaxopt_lm(problem: Problem, init: RigidTransforms, options: SolverOptions) -> RawResult:

@@ -12,10 +12,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .._linalg import solve_normal
-from .._problem import Problem, sum_squares, without_free_motions
-from .._rigid import RigidTransforms
-from ._common import RawResult, SolverOptions, report_progress
+from .._geometry.rigid import RigidTransforms
+from .._linear.cg import solve_normal
+from .common import RawResult, SolverOptions, report_progress
+from .problem import Problem, sum_squares, without_free_motions
 
 
 def linearize_project(problem: Problem, init: RigidTransforms, options: SolverOptions):

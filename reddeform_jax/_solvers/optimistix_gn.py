@@ -22,11 +22,11 @@ import optimistix as optx
 from equinox.internal import ω
 from jaxtyping import Array, Bool, Float, Int
 
-from .._jacobian import BlockJacobian, curvature
-from .._linalg import normal_preconditioner, rotated_preconditioner, solve_normal
-from .._problem import Problem, chart, sum_squares, tangent_to_chart, without_free_motions
-from .._rigid import RigidTransforms
-from ._common import RawResult, SolverOptions, report_progress
+from .._geometry.rigid import RigidTransforms
+from .._linear.cg import normal_preconditioner, rotated_preconditioner, solve_normal
+from .._linear.jacobian import BlockJacobian, curvature
+from .common import RawResult, SolverOptions, report_progress
+from .problem import Problem, chart, sum_squares, tangent_to_chart, without_free_motions
 
 # Radians between coupled nodes (1k nodes: 0.3 rebuilt three times for no fewer CG steps).
 REBUILD_ANGLE = 0.6

@@ -7,10 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._model import ReducedModel
-from ._rigid import RigidTransforms
-from ._validate import check_points, is_traced
-from ._weights import Binding
+from .._geometry.rigid import RigidTransforms
+from .._geometry.validate import check_points, is_traced
+from .._weights.families import Binding
+from .model import ReducedModel
 
 
 def blend(nodes, transforms: RigidTransforms, points, binding: Binding):

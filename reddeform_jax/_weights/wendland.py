@@ -11,7 +11,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._moments import Density, isotropic_density
+from .density import Density, isotropic_density
 
 
 def wendland_node_density(nodes: Float[Array, "n 3"], radius: Float[Array, " n"]) -> Density:

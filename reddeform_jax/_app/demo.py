@@ -12,7 +12,7 @@ import dataclasses
 import numpy as np
 import trimesh
 
-from ._model import ReducedModel
+from .._model.model import ReducedModel
 
 
 @dataclasses.dataclass(frozen=True)

@@ -29,7 +29,7 @@ import numpy as np  # noqa: E402
 from mpl_toolkits.mplot3d import proj3d  # noqa: E402
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 
-from ._mesh import atomic_write_bytes  # noqa: E402
+from .._io.mesh import atomic_write_bytes  # noqa: E402
 
 __all__ = [
     "render_before_after",

@@ -17,7 +17,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._moments import Density, isotropic_density
+from .density import Density, isotropic_density
 
 
 def gaussian_node_density(nodes: Float[Array, "n 3"], sigma: Float[Array, " n"]) -> Density:

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from jax.tree_util import Partial
 from jaxtyping import Array, Float
 
-from ._batched import matvec
+from .._geometry.batched import matvec
 
 _BATCHED_MAX = 32  # larger matrices are inverted one at a time (see `spd_solver`)
 _WRITTEN_MAX = 12

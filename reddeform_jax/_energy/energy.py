@@ -51,13 +51,9 @@ import numpy as np
 import scipy.spatial
 from jaxtyping import Array, Float
 
-from ._box_moments import box_density, box_intersection, common_cells, cube_density, face_weight
-from ._gaussian_moments import (
-    gaussian_node_density,
-    gaussian_normalized_overlap,
-    gaussian_product_density,
-)
-from ._moments import (
+from .._geometry.rigid import RigidTransforms
+from .._weights.box import box_density, box_intersection, common_cells, cube_density, face_weight
+from .._weights.density import (
     Density,
     PairMoments,
     combine_densities,
@@ -65,9 +61,13 @@ from ._moments import (
     moments_from_samples,
     pair_residuals,
 )
-from ._quadrature import AbstractQuadrature, default_quadrature
-from ._rigid import RigidTransforms
-from ._wendland_moments import wendland_node_density
+from .._weights.gaussian import (
+    gaussian_node_density,
+    gaussian_normalized_overlap,
+    gaussian_product_density,
+)
+from .._weights.quadrature import AbstractQuadrature, default_quadrature
+from .._weights.wendland import wendland_node_density
 
 KINDS = ("sumner", "botsch", "generalized", "generalized_neighbor")
 METHODS = ("analytic", "quadrature")

@@ -11,10 +11,10 @@ import numpy as np
 import scipy.spatial
 from jaxtyping import Array, Float
 
-from . import _geodesic, _graph, _sampling
-from ._neighbours import nearest_nodes
-from ._validate import check_choice, check_points, check_positive_int, is_traced
-from ._weights import WEIGHT_FAMILIES, Binding, bind, support_size
+from .._geometry import geodesic as _geodesic, graph as _graph, sampling as _sampling
+from .._geometry.neighbours import nearest_nodes
+from .._geometry.validate import check_choice, check_points, check_positive_int, is_traced
+from .._weights.families import WEIGHT_FAMILIES, Binding, bind, support_size
 
 SAMPLINGS = ("farthest_point", "voxel")
 

@@ -16,7 +16,7 @@ import numpy as np
 import scipy.sparse
 from jaxtyping import Array, Float
 
-from ._moments import Density, isotropic_density
+from .density import Density, isotropic_density
 
 
 def cube_density(centres: Float[Array, "n 3"], half_edge: Float[Array, " n"]) -> Density:

@@ -15,18 +15,18 @@ import jax.numpy as jnp
 import jaxlie
 from jaxtyping import Array, Float
 
-from ._coarse import Clusters, CoarseLevel
-from ._constraints import HandleGram, Handles, constraint_residuals, target_moments
-from ._jacobian import BlockJacobian, handle_gradient, handle_sums
-from ._linalg import normal_preconditioner
-from ._moments import PairMoments, pair_residuals
-from ._rigid import (
+from .._geometry.rigid import (
     RigidTransforms,
     quat_wxyz_multiply,
     skew,
     so3_left_jacobian_inverse,
     twist_rotation_vector,
 )
+from .._linear.cg import normal_preconditioner
+from .._linear.coarse import Clusters, CoarseLevel
+from .._linear.jacobian import BlockJacobian, handle_gradient, handle_sums
+from .._terms.handles import HandleGram, Handles, constraint_residuals, target_moments
+from .._weights.density import PairMoments, pair_residuals
 
 # `without_free_motions`: a global rigid motion is free when ``J`` sees it at most this
 # many times the steps' regularisation (per unit length of the motion).

@@ -7,8 +7,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Int
 
-from .._linalg import LinearSolverConfig
-from .._rigid import RigidTransforms
+from .._geometry.rigid import RigidTransforms
+from .._linear.cg import LinearSolverConfig
 
 # The solvers' CG solves a step no further than to about this fraction of `xtol` in the
 # max norm (`reddeform_jax._linalg.pcg`'s `atol`), whatever its relative tolerance: the

@@ -20,9 +20,9 @@ import lineax as lx
 from jax.tree_util import Partial
 from jaxtyping import Array, Bool, Float, Int
 
-from ._batched import matvec, rmatvec
-from ._coarse import Clusters
-from ._spd import spd_solver
+from .._geometry.batched import matvec, rmatvec
+from .coarse import Clusters
+from .spd import spd_solver
 
 
 class CGResult(eqx.Module):

@@ -31,11 +31,11 @@ import jax.numpy as jnp
 from jax.tree_util import Partial
 from jaxtyping import Array, Float, Int
 
-from ._batched import matvec, rmatvec
-from ._constraints import HandleGram, Handles, point_block
-from ._moments import PairMoments
-from ._rigid import RigidTransforms, skew
-from ._spd import spd_solver
+from .._geometry.batched import matvec, rmatvec
+from .._geometry.rigid import RigidTransforms, skew
+from .._terms.handles import HandleGram, Handles, point_block
+from .._weights.density import PairMoments
+from .spd import spd_solver
 
 _seg = jax.ops.segment_sum
 

@@ -23,9 +23,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._deform import blend
-from ._rigid import RigidTransforms, matrix_to_quat_wxyz, skew
-from ._weights import Binding
+from .._geometry.rigid import RigidTransforms, matrix_to_quat_wxyz, skew
+from .._model.deform import blend
+from .._weights.families import Binding
 
 
 class CliquePairs(eqx.Module):

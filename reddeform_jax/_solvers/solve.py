@@ -30,30 +30,30 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._constraints import CliquePairs, Handles, fitted_start
-from ._jacobian import curvature
-from ._linalg import LinearSolverConfig, normal_preconditioner, pcg, rotation_mv
-from ._model import ReducedModel, _StaticArray
-from ._problem import Problem, chart, sum_squares
-from ._rigid import RigidTransforms
-from ._solvers import _common
-from ._solvers._common import RawResult, SolverOptions
-from ._validate import check_choice, check_points, is_concrete, is_traced
-from ._weights import bind, support_size
+from .._geometry.rigid import RigidTransforms
+from .._geometry.validate import check_choice, check_points, is_concrete, is_traced
+from .._linear.cg import LinearSolverConfig, normal_preconditioner, pcg, rotation_mv
+from .._linear.jacobian import curvature
+from .._model.model import ReducedModel, _StaticArray
+from .._terms.handles import CliquePairs, Handles, fitted_start
+from .._weights.families import bind, support_size
+from . import common as _common
+from .common import RawResult, SolverOptions
+from .problem import Problem, chart, sum_squares
 
 SOLVERS = ("gauss_newton", "levenberg_marquardt", "linearize_project", "jaxopt_lm")
 
 
 def _solver_fn(name: str) -> Callable:
     if name == "linearize_project":
-        from ._solvers.linearize_project import linearize_project
+        from .linearize_project import linearize_project
 
         return linearize_project
     if name == "jaxopt_lm":
-        from ._solvers.jaxopt_lm import jaxopt_lm
+        from .jaxopt_lm import jaxopt_lm
 
         return jaxopt_lm
-    from ._solvers import optimistix_gn
+    from . import optimistix_gn
 
     return getattr(optimistix_gn, name)
 
@@ -102,7 +102,7 @@ class _Params(eqx.Module):
 
 
 def _problem(params: _Params, support, spec: _Spec) -> Problem:
-    from ._energy import energy_moments
+    from .._energy.energy import energy_moments
 
     m = params.model
     moments = energy_moments(
@@ -507,7 +507,7 @@ def _num_terms(model, energy, method, pair_weight, quadrature) -> int:
     """Number of energy terms (for the default constraint weight): it depends on shapes
     and static fields only, so it is traced once per those and remembered in
     `SETUP_CACHE`."""
-    from ._energy import energy_moments
+    from .._energy.energy import energy_moments
 
     trees = (model, quadrature)
     leaves, treedef = jax.tree_util.tree_flatten(trees)

@@ -24,8 +24,8 @@ import jax.numpy as jnp
 from jax.tree_util import Partial
 from jaxtyping import Array, Float, Int
 
-from ._jacobian import BlockJacobian, RotatedGram, _point_gram
-from ._spd import spd_solver
+from .jacobian import BlockJacobian, RotatedGram, _point_gram
+from .spd import spd_solver
 
 NODES_PER_CLUSTER = 8
 # `CoarseLevel._rigid_floor`'s share of a cluster's energy stiffness.

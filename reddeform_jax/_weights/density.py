@@ -18,7 +18,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from ._rigid import RigidTransforms
+from .._geometry.rigid import RigidTransforms
 
 
 class PairMoments(eqx.Module):

@@ -36,8 +36,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._moments import Density, _safe_divide, moments_from_samples, safe_cholesky
-from ._weights import _safe_norm, bind, cell_indicator, embedded, gaussian, nearest_nodes, wendland
+from .density import Density, _safe_divide, moments_from_samples, safe_cholesky
+from .families import _safe_norm, bind, cell_indicator, embedded, gaussian, nearest_nodes, wendland
 
 
 def family_weight(model, x: Float[Array, "T S 3"], idx) -> Float[Array, "T S"]:

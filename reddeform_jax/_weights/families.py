@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 # The neighbour search has its own module; importers of this one find it here too.
-from ._neighbours import nearest_nodes as nearest_nodes
+from .._geometry.neighbours import nearest_nodes as nearest_nodes
 
 WEIGHT_FAMILIES = ("gaussian", "wendland", "embedded", "cells")
 

@@ -1,0 +1,1 @@
+"""The deformation energies as pair moments."""

@@ -1,0 +1,2 @@
+"""Foundations: rigid transforms, batched products, neighbour search, surface distances,
+graphs, sampling, input checks."""

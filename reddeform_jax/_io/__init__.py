@@ -1,0 +1,1 @@
+"""Mesh and handle-file input and output."""

@@ -1,0 +1,1 @@
+"""Linear algebra of the steps: block Jacobian, normal blocks, preconditioners, PCG."""

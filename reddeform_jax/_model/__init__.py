@@ -1,0 +1,1 @@
+"""The reduced model (nodes, widths, graph, binding) and the blend D(x)."""

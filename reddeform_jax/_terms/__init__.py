@@ -1,0 +1,1 @@
+"""Point terms of the least-squares problem: the handles."""

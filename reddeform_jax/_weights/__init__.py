@@ -1,0 +1,1 @@
+"""Weight families, the densities of their products (closed form and by quadrature)."""
