@@ -240,9 +240,9 @@ def test_botsch_forms_relations():
 def _all_cases():
     cases = []
     for weight, kind, method in itertools.product(
-        rd.WEIGHT_FAMILIES, rd._energy.KINDS, rd._energy.METHODS
+        rd.WEIGHT_FAMILIES, rd._energy.energy.KINDS, rd._energy.energy.METHODS
     ):
-        if weight not in rd._energy.valid_weights(kind, method):
+        if weight not in rd._energy.energy.valid_weights(kind, method):
             continue
         cases.append((weight, kind, method))
     return cases
@@ -436,7 +436,7 @@ def test_neighbor_set_is_a_parameter():
 
 def test_support_table_lists_every_kind():
     table = rd.support_table()
-    for kind in rd._energy.KINDS:
+    for kind in rd._energy.energy.KINDS:
         assert f"`{kind}`" in table
 
 

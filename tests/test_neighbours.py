@@ -16,7 +16,7 @@ import pytest
 
 import reddeform_jax as rd
 from reddeform_jax._geometry import neighbours as _neighbours
-from reddeform_jax._weights.families import families as _weights
+from reddeform_jax._weights import families as _weights
 
 N_POINTS, N_NODES, K = 517, 37, 6  # N * n matches the size of no other array here
 

@@ -5,9 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.integrate
-from reddeform_jax._weights.families.box import cube_density
-from reddeform_jax._weights.families.density import moments_from_samples, safe_cholesky
-from reddeform_jax._weights.families.wendland import wendland_node_density
+from reddeform_jax._weights.box import cube_density
+from reddeform_jax._weights.density import moments_from_samples, safe_cholesky
+from reddeform_jax._weights.wendland import wendland_node_density
 
 import reddeform_jax as rd
 from reddeform_jax._energy.energy import _Analytic
@@ -64,7 +64,7 @@ def test_monte_carlo_error_shrinks_like_inverse_sqrt_n():
     rng = np.random.default_rng(1)
     phi = jnp.asarray(0.3 * rng.normal(size=(model.num_nodes, 3)))
     T = rd.RigidTransforms(
-        jax.vmap(lambda p: rd._rigid.jaxlie.SO3.exp(p).wxyz)(phi),
+        jax.vmap(lambda p: rd._geometry.rigid.jaxlie.SO3.exp(p).wxyz)(phi),
         jnp.asarray(0.2 * rng.normal(size=(model.num_nodes, 3))),
     )
     exact = float(rd.energy(model, T, kind="generalized", pair_weight="uniform"))

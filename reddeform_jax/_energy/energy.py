@@ -15,7 +15,7 @@ Every energy is ``sum_t m0_t (|Delta_t(mu_t)|^2 + |(R_j - R_k) L_t|_F^2)`` over 
 | `generalized_neighbor` | eq. 7 | both orientations | ``c_jk w_k / int w_k`` |
 
 As written, eq. 3 is half of eq. 2 (each orientation integrates one cell of the union), and
-eq. 4 equals eq. 2 on a cubic grid (see `reddeform_jax._box_moments.common_cells`).
+eq. 4 equals eq. 2 on a cubic grid (see `reddeform_jax._weights.box.common_cells`).
 
 **Pair weights** ``c_jk`` (`pair_weight=`; the paper's eq. 7 choice is ambiguous, design.md §3):
 
@@ -38,7 +38,7 @@ graph with K = `model.k_neighbors`; face adjacency for cells); pass any `(P, 2)`
 of node pairs instead (e.g. `overlap_neighbors`). It is structure: a concrete numpy array.
 
 **Methods.** `"analytic"` uses closed forms (Gaussian products, Gaussian/Wendland single
-weights, boxes, point deltas); `"quadrature"` uses a rule from `reddeform_jax._quadrature`
+weights, boxes, point deltas); `"quadrature"` uses a rule from `reddeform_jax._weights.quadrature`
 (`quadrature=None` picks the default, exact for quadratics wherever one exists).
 """
 

@@ -4,7 +4,7 @@ The systems here act on per-node 6-vectors `(n, 6)`: Gauss–Newton's ``J^T J`` 
 semi-definite) or Newton's exact Hessian (``J^T J`` plus per-node rotation blocks, which
 may be indefinite; CG reports it). The iterative path never forms an ``n x n`` matrix: it
 needs a matrix-vector product, the 6x6 diagonal blocks, the dense block of the nodes under
-handles, and a small coarse level (`reddeform_jax._coarse`); the direct path assembles
+handles, and a small coarse level (`reddeform_jax._linear.coarse`); the direct path assembles
 ``(6n, 6n)`` and is meant for small ``n`` where one factorisation beats many CG
 iterations.
 """
@@ -144,7 +144,7 @@ class LinearSolverConfig(eqx.Module):
       preconditioner's energy norm (`pcg`'s `energy_norm`). The outer solvers tighten
       `cg_rtol` as the gradient shrinks (an inexact-Newton schedule).
     - `max_clusters`: at most this many clusters in PCG's coarse level
-      (`reddeform_jax._coarse`); 0 turns it off.
+      (`reddeform_jax._linear.coarse`); 0 turns it off.
     """
 
     method: str = eqx.field(static=True, default="auto")
@@ -168,7 +168,7 @@ class LinearSolverConfig(eqx.Module):
 def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=None,
                  curvature=None, precondition=None, normal=None, atol=0.0):  # fmt: skip
     """Solve ``(J^T J + damping I) x = rhs`` for the block Jacobian ``jac``: `(n, 6)`; with
-    `curvature` `(n, 3, 3)` (`reddeform_jax._jacobian.curvature`), the Newton system
+    `curvature` `(n, 3, 3)` (`reddeform_jax._linear.jacobian.curvature`), the Newton system
     ``(J^T J + blockdiag(0, S) + damping I) x = rhs`` instead, which need not be positive
     definite (reported in the result's `indefinite`).
 
@@ -222,7 +222,7 @@ def _block_diag(blocks: Float[Array, "n 6 6"]) -> Float[Array, "6n 6n"]:
 def normal_preconditioner(jac, damping=0.0) -> Partial:
     """An approximate inverse of ``J^T J + damping I``: block Jacobi over the nodes, with
     the nodes under handles as exactly inverted blocks (groups of neighbours),
-    plus the coarse correction of ``jac.coarse`` when it has one (`reddeform_jax._coarse`)."""
+    plus the coarse correction of ``jac.coarse`` when it has one (`reddeform_jax._linear.coarse`)."""
     precondition = block_jacobi(jac.block_diagonal(), shift=damping)
     nodes = jac.handle_block_nodes
     if nodes is not None:

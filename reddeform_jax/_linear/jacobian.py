@@ -14,7 +14,7 @@ Pair term ``t`` (hand-derived, checked against autodiff in the tests), with
 ``de = s (v_j + omega_j x a_j - v_k - omega_k x a_k)`` with ``a_i = T_i(mu) - p_i``;
 ``dF[:, c] = s (omega_j x f_jc - omega_k x f_kc)`` with ``f_ic = R_i L[:, c]``.
 Handle ``l``: ``dr_l = sqrt(lambda) sum_k phi_lk (v_k + omega_k x a_lk)``,
-``a_lk = T_k(u_l) - p_k`` (see `reddeform_jax._constraints`).
+``a_lk = T_k(u_l) - p_k`` (see `reddeform_jax._terms.handles`).
 
 Second order (`curvature`): with the exponential update ``T_i(y) -> p_i + v_i +
 exp([omega_i]x) (T_i(y) - p_i)`` every residual is linear in ``v`` and, per node, a sum of
@@ -134,7 +134,7 @@ class BlockJacobian(eqx.Module):
     handle_arm: Float[Array, "L K 3"]
     gram: RotatedGram | None
     handle_block_nodes: Int[Array, "G m"] | None  # nodes under handles, grouped (`handle_block`)
-    coarse: object  # a `reddeform_jax._coarse.CoarseLevel` for the preconditioner, or None
+    coarse: object  # a `reddeform_jax._linear.coarse.CoarseLevel` for the preconditioner, or None
     num_nodes: int = eqx.field(static=True)
 
     @classmethod
@@ -144,7 +144,7 @@ class BlockJacobian(eqx.Module):
     ):  # fmt: skip
         """The blocks at ``transforms``; pass the pose-independent `HandleGram` of the
         handles (built once per problem) to get the O(Q) handle products, and a
-        `reddeform_jax._coarse.CoarseLevel` at this pose to give the preconditioner a
+        `reddeform_jax._linear.coarse.CoarseLevel` at this pose to give the preconditioner a
         coarse level."""
         r = transforms.rotation_matrix
         idx = handles.indices
@@ -370,13 +370,13 @@ def handle_sums(gram: RotatedGram, centres, rotation, moments) -> tuple:
     handles' residuals ``r_l`` against their scales ``c_lk`` and arms ``a_lk =
     R_k (u_l - g_k)`` (`BlockJacobian`), which give the handles' part of ``J^T r``
     (`handle_gradient`) and of the curvature (`curvature`'s `handles`), from the Gram
-    blocks in O(Q) instead of O(L K) (`reddeform_jax._problem.Problem.gradient`).
+    blocks in O(Q) instead of O(L K) (`reddeform_jax._solvers.problem.Problem.gradient`).
 
     With ``X_k = [R_k | p_k]`` (``p_k`` the node centres `centres`) and ``h_lk = [u_l -
     g_k; 1]``, ``r_l = sum_k c_lk X_k h_lk - sqrt(lambda) u'_l``, so ``sum_l c_lk r_l
     h_lk^T = sum_j X_j G_jk - B_k``: ``G`` the handles' Gram sums (here turned into the
     pose, `gram`) and ``B`` the targets' `moments` `(n, 3, 4)`
-    (`reddeform_jax._constraints.target_moments`)."""
+    (`reddeform_jax._terms.handles.target_moments`)."""
     n = centres.shape[0]
     pa, pb = centres[gram.a], centres[gram.b]
     w = gram.w[:, None]

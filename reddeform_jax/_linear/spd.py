@@ -1,6 +1,6 @@
 """Batches of small dense symmetric positive definite matrices, inverted once and applied
 many times: the preconditioners' exact blocks, with at most ``6 * 256`` rows (the coarse
-level, `LinearSolverConfig.max_clusters`) or ``6 * 128`` (`_constraints.MAX_HANDLE_BLOCK`).
+level, `LinearSolverConfig.max_clusters`) or ``6 * 128`` (`reddeform_jax._terms.handles.MAX_HANDLE_BLOCK`).
 
 The inverse is formed explicitly, so that applying it is one matrix-vector product: two
 triangular solves on XLA's CPU backend were measured five times slower (474 rows: 105 us
@@ -50,7 +50,7 @@ def spd_solver(mats: Float[Array, "G d d"]) -> Partial:
 
 
 def _apply(inverse, r):
-    # Blocks of a node or two are applied written out (`reddeform_jax._batched`).
+    # Blocks of a node or two are applied written out (`reddeform_jax._geometry.batched`).
     if inverse.shape[-1] <= _WRITTEN_MAX:
         return matvec(inverse, r)
     return jnp.einsum("gij,gj->gi", inverse, r.astype(inverse.dtype)).astype(r.dtype)

@@ -74,7 +74,7 @@ class _Surface:
     """What a geodesic model binds through: the surface's distinct vertices `(V, 3)` and
     each one's nodes `(V, k)`, nearest along the surface first (static, hashed once).
 
-    ``k`` is `_weights.support_size`: one more than K for `embedded`, whose ``d_max`` is
+    ``k`` is `reddeform_jax._weights.families.support_size`: one more than K for `embedded`, whose ``d_max`` is
     the distance to the last of them.
     """
 
@@ -250,7 +250,7 @@ class ReducedModel(eqx.Module):
 
         **What "geodesic" changes.** Distances are shortest-path lengths along the mesh
         (Dijkstra on its edges and the unfolded diagonals across them, limited in radius:
-        see `reddeform_jax._geodesic` for that choice, its cost and its accuracy, 1.7%
+        see `reddeform_jax._geometry.geodesic` for that choice, its cost and its accuracy, 1.7%
         on average on a sphere):
         - nodes: farthest-point sampling in that distance, among the distinct vertices
           that faces use (the seed picks the first, as in `from_points`);
@@ -456,7 +456,7 @@ class ReducedModel(eqx.Module):
 
     def support_indices(self, points) -> Array:
         """The nodes `(N, k)` int32 that ``points`` `(N, 3)` bind to, nearest first, with
-        ``k = _weights.support_size(...)``: the ``indices`` argument of `_weights.bind`.
+        ``k = _weights.support_size(...)``: the ``indices`` argument of `reddeform_jax._weights.families.bind`.
 
         Euclidean models: the k nearest nodes in space. Geodesic ones (`from_mesh`): the
         node set of each point's nearest surface vertex. Concrete for concrete points

@@ -11,7 +11,7 @@ from .._geometry.rigid import RigidTransforms
 from .._linear.cg import LinearSolverConfig
 
 # The solvers' CG solves a step no further than to about this fraction of `xtol` in the
-# max norm (`reddeform_jax._linalg.pcg`'s `atol`), whatever its relative tolerance: the
+# max norm (`reddeform_jax._linear.cg.pcg`'s `atol`), whatever its relative tolerance: the
 # 10k-node scaling solve's last step took 206 CG iterations to meet its relative
 # tolerance, 57 at 0.01 xtol, for the same answer (the whole solve: 6.5 s -> 5.5 s); at
 # 0.1 xtol the whole solve is another ~8% faster and its answer still within 1e-10 of the

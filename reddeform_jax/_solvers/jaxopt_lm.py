@@ -1,7 +1,7 @@
 """jaxopt's Levenberg–Marquardt as a second backend (jaxopt is unmaintained upstream, so it
 is confined to this module and imported only when this solver is asked for).
 
-jaxopt works on a flat vector, so the chart ``y`` (`reddeform_jax._problem.chart`) is
+jaxopt works on a flat vector, so the chart ``y`` (`reddeform_jax._solvers.problem.chart`) is
 flattened; its normal equations are solved matrix-free by its own CG (``J^T J v`` through
 ``jvp``/``vjp``, no materialised Jacobian), without our structured preconditioner.
 """

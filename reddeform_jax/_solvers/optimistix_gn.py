@@ -1,7 +1,7 @@
 """Gauss–Newton and Levenberg–Marquardt through optimistix, with structured linear algebra.
 
 optimistix drives the iteration (`optx.least_squares`, its trust region, its termination)
-on a flat chart ``y`` of the rigid transforms (`reddeform_jax._problem.chart`). What it
+on a flat chart ``y`` of the rigid transforms (`reddeform_jax._solvers.problem.chart`). What it
 would normally do with a generic Jacobian operator — QR of a materialised matrix — is
 replaced by a *descent* that knows the structure: at the current ``y`` it builds the
 block-sparse Jacobian from hand-derived blocks, solves the normal equations with block-
@@ -143,7 +143,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         of it, so they are solved to `cg_rtol` only if the whole is solved that much
         tighter (armadillo re-solve after a nudge: the share is 7e-3; at ``rtol = 1e-6``
         the update took 7 steps with 1e-3 there, 3 with this). A solve from rest starts at
-        the handles' fitted start (`reddeform_jax._constraints.fitted_start`), whose
+        the handles' fitted start (`reddeform_jax._terms.handles.fitted_start`), whose
         handle residuals are small: the share is about 1 there, and the term `cg_rtol`."""
         base, cg_rtol = self.base, self.options.linear.cg_rtol
         rest = base.is_identity()

@@ -81,7 +81,7 @@ class Problem(eqx.Module):
     def with_rest_preconditioner(self) -> Problem:
         """This problem with the PCG preconditioner of its rest pose (every transform the
         identity) attached: a solver carries it into the pose it is at
-        (`reddeform_jax._linalg.rotated_preconditioner`) instead of building one per
+        (`reddeform_jax._linear.cg.rotated_preconditioner`) instead of building one per
         solve. Its handle blocks do not depend on the targets."""
         n = self.nodes.shape[0]
         jac = self.jacobian(RigidTransforms.identity(n, self.nodes.dtype))
@@ -131,7 +131,7 @@ class Problem(eqx.Module):
 
     def gradient(self, jac: BlockJacobian, t: RigidTransforms, res):
         """``J^T r`` at ``t`` (`jac` its Jacobian, `res` its residuals) and the handles'
-        curvature sums for `reddeform_jax._jacobian.curvature` (None without `gram`).
+        curvature sums for `reddeform_jax._linear.jacobian.curvature` (None without `gram`).
         With `gram` the handles' part comes from the Gram blocks and the targets'
         moments (`handle_sums`), not from the L handle residuals: at the armadillo's
         3,559 handles on 8 nodes each, a scatter of 28k rows per step becomes one of

@@ -12,7 +12,7 @@ the targets, ``lambda``), ``grad_y F(0, theta) = 0``, so by the implicit functio
 
 ``H`` is the *true* Hessian, not the Gauss–Newton ``J^T J``, because the residual is not
 zero at the optimum: ``J^T J`` plus the residual-curvature blocks of
-`reddeform_jax._jacobian.curvature`, exact for this chart. The system is solved
+`reddeform_jax._linear.jacobian.curvature`, exact for this chart. The system is solved
 matrix-free by CG preconditioned like the forward solve.
 """
 
@@ -163,7 +163,7 @@ def _argmin_bwd(solution, grad_out, perturbed, params, support, init, spec, prob
         return jax.grad(lambda y: sum_squares(problem.residuals(chart(base, y))))(y0)
 
     # The chart at y = 0 is the exponential update, so the Hessian of the objective is
-    # 2 (J^T J + blockdiag(0, S)) exactly (`reddeform_jax._jacobian.curvature`; checked
+    # 2 (J^T J + blockdiag(0, S)) exactly (`reddeform_jax._linear.jacobian.curvature`; checked
     # against autodiff in the tests): products with it cost two block-sparse passes.
     jac = fixed.jacobian(base)
     s = curvature(jac, fixed.residuals(base))
@@ -221,7 +221,7 @@ def solve(
     - `init`: transforms to start from (a warm start); identity by default. From the
       identity the iteration begins at the handles' fitted start: each node that supports
       handles at the rigid motion that best fits them, every other node at the identity
-      (`reddeform_jax._constraints.fitted_start`).
+      (`reddeform_jax._terms.handles.fitted_start`).
     - `max_steps`, `rtol`, `xtol`: outer iterations and tolerances (relative objective
       decrease; step size in units of the node bounding-box diagonal), each at least
       ``100 eps`` of the model's dtype.
@@ -252,7 +252,7 @@ def solve(
     `PreparedSolve.solve`, each compiled by itself once per shapes and settings. With a
     concrete model and sources — called directly, or closed over by an enclosing
     `jax.jit`, `jax.vmap` or `jax.grad` — the set-up is done at once, outside any trace,
-    and remembered by content (`reddeform_jax._solve.SETUP_CACHE`): a repeated call with
+    and remembered by content (`reddeform_jax._solvers.solve.SETUP_CACHE`): a repeated call with
     the same model and sources costs about what `PreparedSolve.solve` does, and an
     enclosing program holds only the iterations. With the model or the sources traced
     (arguments of the enclosing jit), the whole set-up is part of the traced program and

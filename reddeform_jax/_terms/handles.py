@@ -143,7 +143,7 @@ def constraint_residuals(handles: Handles, nodes, transforms: RigidTransforms):
 
 def target_moments(handles: Handles, nodes: Float[Array, "n 3"]) -> Float[Array, "n 3 4"]:
     """``B_k = lambda sum_l phi_lk u'_l [u_l - g_k; 1]^T`` per node `(n, 3, 4)`: what the
-    targets contribute to the handles' gradient (`reddeform_jax._jacobian.handle_sums`),
+    targets contribute to the handles' gradient (`reddeform_jax._linear.jacobian.handle_sums`),
     gathered once per set of targets."""
     idx, phi = handles.indices, handles.binding.weights
     rel = handles.sources[:, None, :] - nodes[idx]
@@ -245,7 +245,7 @@ class HandleGram(eqx.Module):
 
     Each unordered pair is kept once, the block ``(b, a)`` being the transpose of ``(a,
     b)``: the sums run over both orders of every clique entry at half weight, so the
-    handle part of ``J^T J`` is ``sum_q (C_q + C_q^T)`` (`reddeform_jax._jacobian.
+    handle part of ``J^T J`` is ``sum_q (C_q + C_q^T)`` (`reddeform_jax._linear.jacobian.
     RotatedGram`), a node's own block ``(a, a)`` included.
     """
 

@@ -7,7 +7,7 @@ For affine maps ``T(x) = M x + b`` and any weighting density ``rho``,
 with mass ``m0``, mean ``mu`` and covariance ``Sigma = L L^T`` of ``rho``. Taking
 ``A = M_j - M_k`` and ``c = b_j - b_k``, a pair term is exactly the squared norm of the
 12-number residual ``sqrt(m0) [A mu + c ; vec(A L)]``. Energies differ only in how their
-moments are computed (closed form or quadrature): see `reddeform_jax._energy`.
+moments are computed (closed form or quadrature): see `reddeform_jax._energy.energy`.
 """
 
 from __future__ import annotations

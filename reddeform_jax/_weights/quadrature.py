@@ -19,7 +19,7 @@ Rules:
 The Gaussian proposal of a node uses a per-family scale ``r_j`` (the weight's own standard
 deviation: ``sigma`` for `gaussian`, ``h/sqrt(15)`` for `wendland`, ``h/sqrt(3)`` for `cells`,
 ``0.31 (K+1)^{1/3} sigma`` for `embedded`), and that of a product the Gaussian-product formula of
-`reddeform_jax._gaussian_moments` applied to these scales.
+`reddeform_jax._weights.gaussian` applied to these scales.
 
 Cost: O(terms x points per term). `embedded` weights (Sumner's ``d_max(x)``, the distance to
 the (K+1)-th nearest node) are not integrable over R^3 (on the outer nodes they decay only like
