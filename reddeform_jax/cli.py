@@ -489,8 +489,13 @@ def _solve_and_deform(quiet, cache, label, model, points, sources, targets, **op
 
 
 def _not_converged(solved: _Solved) -> int:
+    import reddeform_jax as rd
+
+    result = getattr(solved.solution, "result", None)
+    reason = f": {rd.RESULTS[result]}" if result is not None else ""
     print(f"reddeform: error: the solve did not converge after {solved.steps} steps "
-          f"(max handle error {solved.handle_error:.3g}); nothing written", file=sys.stderr)
+          f"(max handle error {solved.handle_error:.3g}){reason}; nothing written",
+          file=sys.stderr)
     return EXIT_NOT_CONVERGED
 
 

@@ -179,9 +179,10 @@ def _fake_solve(converged):
     def solve(model, sources, targets, energy="generalized", solver="gauss_newton", **kw):
         assert sources.shape == targets.shape and sources.shape[1] == 3
         transforms = rd.RigidTransforms.identity(model.num_nodes)
+        result = rd.RESULTS.successful if converged else rd.RESULTS.max_steps_reached
         return types.SimpleNamespace(
             transforms=transforms, converged=np.array(converged), num_steps=np.array(7),
-            energy=np.array(0.5), max_handle_error=np.array(0.25),
+            energy=np.array(0.5), max_handle_error=np.array(0.25), result=result,
         )
     return solve
 
@@ -195,6 +196,7 @@ def test_not_converged_exits_3_and_writes_nothing(tmp_path, mesh_path, capsys, m
                       "--png", str(tmp_path / "p.png"), "--nodes", "10"], capsys)
     assert code == 3
     _assert_one_line_error(err, "did not converge")
+    assert rd.RESULTS[rd.RESULTS.max_steps_reached] in err  # the reason, on the same line
     assert out.read_text() == "precious" and not (tmp_path / "p.png").exists()
 
 

@@ -5,10 +5,11 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Int
+from jaxtyping import Array, Int
 
 from .._geometry.rigid import RigidTransforms
 from .._linear.cg import LinearSolverConfig
+from .results import RESULTS
 
 # The solvers' CG solves a step no further than to about this fraction of `xtol` in the
 # max norm (`reddeform_jax._linear.cg.pcg`'s `atol`), whatever its relative tolerance: the
@@ -37,8 +38,10 @@ class SolverOptions(eqx.Module):
 
 
 class RawResult(eqx.Module):
+    """What a solver returns: its last iterate, why it stopped, and its step count."""
+
     transforms: RigidTransforms  # normalised coordinates
-    converged: Bool[Array, ""]
+    result: RESULTS
     num_steps: Int[Array, ""]
 
 

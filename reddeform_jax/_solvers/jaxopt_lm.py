@@ -14,6 +14,7 @@ import jax.numpy as jnp
 from .._geometry.rigid import RigidTransforms
 from .common import RawResult, SolverOptions
 from .problem import Problem, chart
+from .results import RESULTS
 
 
 def jaxopt_lm(problem: Problem, init: RigidTransforms, options: SolverOptions) -> RawResult:
@@ -40,5 +41,10 @@ def jaxopt_lm(problem: Problem, init: RigidTransforms, options: SolverOptions) -
     y0 = jnp.zeros(6 * n, init.translation.dtype)
     out = lm.run(y0)
     steps = out.state.iter_num
-    converged = steps < options.max_steps
-    return RawResult(chart(init, out.params.reshape(n, 6)), converged, steps)
+    # jaxopt's loop has no failure codes: a non-finite answer or residual is reported as
+    # such, running to `maxiter` as the step limit.
+    finite = jnp.all(jnp.isfinite(out.params)) & jnp.all(jnp.isfinite(out.state.residual))
+    result = RESULTS.where(steps < options.max_steps, RESULTS.successful,
+                           RESULTS.max_steps_reached)  # fmt: skip
+    result = RESULTS.where(finite, result, RESULTS.nonfinite)
+    return RawResult(chart(init, out.params.reshape(n, 6)), result, steps)

@@ -5,6 +5,8 @@ the whole objective exactly quadratic (design.md §4); solves its normal equatio
 Levenberg–Marquardt damping when a step would raise the objective); and projects
 ``A_j`` back to a rigid motion with Horn's quaternion (`RigidTransforms.retract_twist`).
 A step is kept only if it does not increase the objective, so the objective never rises.
+The loop stops, with its reason (`RESULTS`), once converged, at `max_steps`, at a
+non-finite objective or gradient (NaN in traced inputs), or at a non-finite linear solve.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from .._geometry.rigid import RigidTransforms
 from .._linear.cg import solve_normal
 from .common import RawResult, SolverOptions, report_progress
 from .problem import Problem, sum_squares, without_free_motions
+from .results import RESULTS
 
 
 def linearize_project(problem: Problem, init: RigidTransforms, options: SolverOptions):
@@ -25,11 +28,11 @@ def linearize_project(problem: Problem, init: RigidTransforms, options: SolverOp
     dtype = f0.dtype
 
     def cond(state):
-        *_, step, done = state
-        return (~done) & (step < options.max_steps)
+        *_, step, done, result = state
+        return (~done) & (step < options.max_steps) & (result == RESULTS.successful)
 
     def body(state):
-        t, res, f, lam, warm, stalled, step, _ = state
+        t, res, f, lam, warm, stalled, step, _, _ = state
         jac = problem.jacobian(t)
         g = jac.rmv(res)
         gnorm = jnp.linalg.norm(g)
@@ -72,10 +75,19 @@ def linearize_project(problem: Problem, init: RigidTransforms, options: SolverOp
         t, res, f = keep((t_new, res_new, f_new), (t, res, f))
         report_progress(options, problem, step + 1, f, res)
         warm = jnp.where(accept, jnp.zeros_like(sol.value), sol.value)
-        return t, res, f, lam_new, warm, stalled, step + 1, done
+        # A rejected step leaves the point as it was, so a failure ends the loop there.
+        solved = RESULTS.where(
+            jnp.all(jnp.isfinite(sol.value)), RESULTS.successful, RESULTS.linear_solver_failed
+        )
+        result = RESULTS.where(jnp.isfinite(gnorm), solved, RESULTS.nonfinite)
+        return t, res, f, lam_new, warm, stalled, step + 1, done, result
 
     lam0 = jnp.asarray(options.damping, dtype)
     warm0 = jnp.zeros(init.translation.shape[:-1] + (6,), dtype)
-    state = (init, res0, f0, lam0, warm0, jnp.array(0), jnp.array(0), jnp.array(False))
-    t, _, _, _, _, _, steps, done = jax.lax.while_loop(cond, body, state)
-    return RawResult(t, done, steps)
+    start = RESULTS.where(jnp.isfinite(f0) & jnp.isfinite(g0), RESULTS.successful,
+                          RESULTS.nonfinite)  # fmt: skip
+    state = (init, res0, f0, lam0, warm0, jnp.array(0), jnp.array(0), jnp.array(False), start)
+    t, _, _, _, _, _, steps, done, result = jax.lax.while_loop(cond, body, state)
+    result = RESULTS.where(done | (result != RESULTS.successful), result,
+                           RESULTS.max_steps_reached)  # fmt: skip
+    return RawResult(t, result, steps)

@@ -27,6 +27,7 @@ from .._linear.cg import normal_preconditioner, rotated_preconditioner, solve_no
 from .._linear.jacobian import BlockJacobian, curvature
 from .common import RawResult, SolverOptions, report_progress
 from .problem import Problem, chart, sum_squares, tangent_to_chart, without_free_motions
+from .results import from_optimistix
 
 # Radians between coupled nodes (1k nodes: 0.3 rebuilt three times for no fewer CG steps).
 REBUILD_ANGLE = 0.6
@@ -213,7 +214,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         kept = jac if self.damped else None
         return _State(
             y, rtol, kept, grad, newton, size, final, stationary, state.step + 1, objective,
-            stalled, precondition, built_at, refused, optx.RESULTS.successful,
+            stalled, precondition, built_at, refused, _step_result(objective, grad, newton),
         )  # fmt: skip
 
     def _direction(self, jac, grad, residual, rtol, precondition, try_exact, handle_turn=None):
@@ -263,9 +264,20 @@ class StructuredNewtonDescent(optx.AbstractDescent):
                 rtol=state.eta,
                 atol=self.options.step_atol,
             ).value
+            result = _step_result(state.objective, state.grad, increment, state.result)
         else:
-            increment = step_size * state.newton
-        return tangent_to_chart(state.y, increment), state.result
+            increment, result = step_size * state.newton, state.result
+        return tangent_to_chart(state.y, increment), result
+
+
+def _step_result(objective, grad, step, result=optx.RESULTS.successful) -> optx.RESULTS:
+    """`result`, unless the objective or gradient at an accepted point is not finite (NaN
+    in traced inputs: optimistix's `nonfinite`), or the step solved from finite ones is not
+    (a failed linear solve: lineax's `breakdown`). Either ends the loop: optimistix stops at
+    the first unsuccessful result, at the last accepted (finite) point."""
+    finite = jnp.isfinite(objective) & jnp.all(jnp.isfinite(grad))
+    solved = optx.RESULTS.where(jnp.all(jnp.isfinite(step)), result, optx.RESULTS.breakdown)
+    return optx.RESULTS.where(finite, solved, optx.RESULTS.nonfinite)
 
 
 def _preconditioner_of(jac: BlockJacobian):
@@ -297,8 +309,7 @@ def _run(problem: Problem, init: RigidTransforms, options: SolverOptions, damped
         throw=False,
         adjoint=optx.RecursiveCheckpointAdjoint(),
     )
-    converged = sol.result == optx.RESULTS.successful
-    return RawResult(chart(init, sol.value), converged, sol.stats["num_steps"])
+    return RawResult(chart(init, sol.value), from_optimistix(sol.result), sol.stats["num_steps"])
 
 
 class _UntilRoundoff(optx.AbstractSearch):

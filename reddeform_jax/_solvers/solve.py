@@ -40,6 +40,7 @@ from .._weights.families import bind, support_size
 from . import common as _common
 from .common import RawResult, SolverOptions
 from .problem import Problem, chart, sum_squares
+from .results import RESULTS, final_result
 
 SOLVERS = ("gauss_newton", "levenberg_marquardt", "linearize_project", "jaxopt_lm")
 
@@ -62,10 +63,11 @@ class Solution(eqx.Module):
     """What `solve` returns.
 
     **Fields:**
-    - `transforms`: the solved `RigidTransforms` (differentiable, see `solve`).
-    - `converged`: bool, the solver met its tolerance within `max_steps`, the result is
-      finite, and every handle point lies inside some node's support (traced sources
-      outside every support are reported here, since they cannot raise).
+    - `transforms`: the solved `RigidTransforms` (differentiable, see `solve`); where the
+      solve failed, its last finite iterate.
+    - `result`: why the solve stopped, a `RESULTS` code (a traced value: batched under
+      `jax.vmap`, usable inside `jax.jit`); ``RESULTS[sol.result]`` is its message.
+    - `converged` (property): bool array, ``result == RESULTS.successful``.
     - `num_steps`: int, outer iterations taken.
     - `energy`: scalar, deformation energy + constraint energy at the solution.
     - `energy_terms`: ``{"deformation": ..., "constraint": ...}``, the split of `energy`.
@@ -73,11 +75,16 @@ class Solution(eqx.Module):
     """
 
     transforms: RigidTransforms
-    converged: Bool[Array, ""]
+    result: RESULTS
     num_steps: Int[Array, ""]
     energy: Float[Array, ""]
     energy_terms: dict
     max_handle_error: Float[Array, ""]
+
+    @property
+    def converged(self) -> Bool[Array, "*batch"]:
+        """Whether the solve succeeded: ``result == RESULTS.successful``."""
+        return self.result == RESULTS.successful
 
 
 class _Spec(eqx.Module):
@@ -131,7 +138,7 @@ def _argmin(params: _Params, support, init: RigidTransforms, spec: _Spec, proble
     raw = _solver_fn(spec.solver)(problem, start, spec.options)
     t = problem.to_world(raw.transforms)
     finite = jnp.all(jnp.isfinite(t.quat_wxyz)) & jnp.all(jnp.isfinite(t.translation))
-    return RawResult(t, raw.converged & finite, raw.num_steps)
+    return RawResult(t, final_result(raw.result, finite, True), raw.num_steps)
 
 
 @_argmin.def_fwd
@@ -240,7 +247,14 @@ def solve(
       compilation serves every callback. Under an enclosing `jax.jit` it is not called.
       `jaxopt_lm` reports nothing (jaxopt's loop has no hook).
 
-    **Returns:** a `Solution`. Non-convergence is a value (`converged`), never an error.
+    **Returns:** a `Solution`. Failure is a value, never an error: `Solution.result` says
+    why the solve stopped (`reddeform_jax.RESULTS`), and `converged` is
+    ``result == RESULTS.successful``. The codes: `successful`; `max_steps_reached`;
+    `nonfinite` (NaN or inf in traced inputs, such as targets, or in the iteration; the
+    solvers stop at once, and the transforms may then hold NaN); `linear_solver_failed` (a
+    step's linear solve came back non-finite from a finite objective);
+    `handles_outside_support` (traced sources that no node's support reaches; concrete
+    ones raise `ValueError`). Where several apply the last one wins, then `nonfinite`.
 
     Differentiable in reverse mode (`jax.grad`, `jax.vjp`) w.r.t. `targets`, `sources`,
     `constraint_weight` and the model's `nodes` and `sigma`, by implicit differentiation;
@@ -611,11 +625,7 @@ def _solve_jit(params: _Params, support, init: RigidTransforms, spec: _Spec, pro
     # Sources outside every support (possible only when traced: `prepare` refuses
     # concrete ones) have no deformation to move: the solve has failed, whatever it says.
     supported = jnp.all(problem.handles.binding.raw_sum > 0)
-    return Solution(
-        raw.transforms,
-        raw.converged & supported,
-        raw.num_steps,
-        terms["deformation"] + terms["constraint"],
-        terms,
-        handle_error,
-    )
+    energy = terms["deformation"] + terms["constraint"]
+    finite = jnp.isfinite(energy) & jnp.isfinite(handle_error)
+    result = final_result(raw.result, finite, supported)
+    return Solution(raw.transforms, result, raw.num_steps, energy, terms, handle_error)
