@@ -9,11 +9,24 @@ from ._energy.energy import (
     support_table as support_table,
 )
 from ._geometry.rigid import RigidTransforms as RigidTransforms, project_twist as project_twist
+from ._linear.linear_solvers import (
+    CG as CG,
+    AbstractLinearSolver as AbstractLinearSolver,
+    Auto as Auto,
+    Cholesky as Cholesky,
+)
 from ._model.deform import deform as deform
 from ._model.model import (
     DisconnectedGraphWarning as DisconnectedGraphWarning,
     PrecisionWarning as PrecisionWarning,
     ReducedModel as ReducedModel,
+)
+from ._solvers.common import AbstractSolver as AbstractSolver
+from ._solvers.jaxopt_lm import JaxoptLM as JaxoptLM
+from ._solvers.linearize_project import LinearizeProject as LinearizeProject
+from ._solvers.optimistix_gn import (
+    GaussNewton as GaussNewton,
+    LevenbergMarquardt as LevenbergMarquardt,
 )
 from ._solvers.results import RESULTS as RESULTS
 from ._solvers.solve import (

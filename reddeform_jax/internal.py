@@ -23,13 +23,15 @@ from ._linear.jacobian import (
     curvature as curvature,
     pair_jacobian_blocks as pair_jacobian_blocks,
 )
+from ._linear.linear_solvers import as_linear_solver as as_linear_solver
+from ._solvers.common import SolverOptions as SolverOptions
 from ._solvers.problem import (
     Problem as Problem,
     chart as chart,
     sum_squares as sum_squares,
     without_free_motions as without_free_motions,
 )
-from ._solvers.solve import SETUP_CACHE as SETUP_CACHE
+from ._solvers.solve import SETUP_CACHE as SETUP_CACHE, as_solver as as_solver
 from ._terms.handles import (
     CliquePairs as CliquePairs,
     HandleGram as HandleGram,

@@ -39,17 +39,6 @@ def _no_compilation_cache(monkeypatch):
     monkeypatch.setenv("REDDEFORM_CACHE_DIR", "off")
 
 
-@pytest.fixture
-def exact_blocks(monkeypatch):
-    """Preconditioners keep their dense inverses in float64 (`reddeform_jax._linear.spd.STORED`),
-    for tests of their algebra to round-off."""
-    import jax.numpy as jnp
-
-    from reddeform_jax._linear import spd as _spd
-
-    monkeypatch.setattr(_spd, "STORED", jnp.float64)
-
-
 def pytest_addoption(parser):
     parser.addoption(
         "--run-slow", action="store_true",

@@ -218,7 +218,7 @@ def test_handle_block_preconditioner_absorbs_stiff_handles(setup):
 
 
 @pytest.mark.slow
-def test_rotated_preconditioner_follows_a_global_rigid_motion(setup, exact_blocks):
+def test_rotated_preconditioner_follows_a_global_rigid_motion(setup):
     """Under one rigid motion of the whole shape no pair of nodes turns against another,
     so the rest pose's preconditioner, rotated along, is the one built at the moved pose
     (block Jacobi, the exact handle blocks and the coarse level alike); at a deformed
@@ -239,17 +239,18 @@ def test_rotated_preconditioner_follows_a_global_rigid_motion(setup, exact_block
     rotation = np.asarray(jaxlie.SO3.exp(jnp.asarray([0.9, -1.7, 0.4])).as_matrix())
     moved = rest.left_compose_global(model.nodes, rotation, jnp.asarray([2.0, -1.0, 0.5]))
     turn = jnp.broadcast_to(jnp.asarray(rotation), (model.num_nodes, 3, 3))
-    rotated = rotated_preconditioner(normal_preconditioner(jac_at(rest)), turn)
+    working = lambda jac: normal_preconditioner(jac, 0.0, "working")  # inverses to round-off
+    rotated = rotated_preconditioner(working(jac_at(rest)), turn)
 
     b = jnp.asarray(np.random.default_rng(5).normal(size=(model.num_nodes, 6)))
-    built = np.asarray(normal_preconditioner(jac_at(moved))(b))
+    built = np.asarray(working(jac_at(moved))(b))
     np.testing.assert_allclose(
         np.asarray(rotated(b)), built, rtol=1e-9, atol=1e-9 * np.max(np.abs(built))
     )
 
     turn = pose.rotation_matrix  # every node turned its own way: an approximation only
     jac = jac_at(pose)
-    sol = pcg(jac.normal_mv, b, rotated_preconditioner(normal_preconditioner(jac_at(rest)), turn),
+    sol = pcg(jac.normal_mv, b, rotated_preconditioner(working(jac_at(rest)), turn),
               rtol=1e-10, max_steps=2000)  # fmt: skip
     exact = np.linalg.solve(np.asarray(jac.dense_normal()), np.asarray(b).reshape(-1))
     assert bool(sol.converged)

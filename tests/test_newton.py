@@ -140,7 +140,7 @@ def test_farthest_point_clusters(setup):
     assert Clusters.size_for(5, 256) == 1
 
 
-def test_coarse_level_is_the_galerkin_projection(setup, exact_blocks):
+def test_coarse_level_is_the_galerkin_projection(setup):
     """`CoarseLevel.jacobian` gives ``P^T J^T J P`` for the rigid-cluster prolongation
     ``P`` (materialised here by autodiff of `prolong`), `restrict` is ``P^T`` and
     `gram` is ``P^T P``; a global rigid motion of a cluster lies in the coarse space."""
@@ -164,7 +164,7 @@ def test_coarse_level_is_the_galerkin_projection(setup, exact_blocks):
     # The correction solves the coarse system exactly, with its floor on the global rigid
     # motions: (P^T A P + F) x_c = P^T r for x = P x_c.
     damping = 0.3
-    apply = level.correction(jac, damping)
+    apply = level.correction(jac, damping, precision="working")  # to round-off
     a = normal + damping * np.eye(6 * n)
     x = np.asarray(apply(r)).reshape(-1)
     xc = np.linalg.lstsq(p, x, rcond=None)[0]

@@ -21,7 +21,10 @@ from jax.tree_util import Partial
 from jaxtyping import Array, Bool, Float, Int
 
 from .._geometry.batched import matvec, rmatvec
-from .coarse import Clusters
+from .linear_solvers import (
+    AbstractLinearSolver,
+    LinearSolverConfig as LinearSolverConfig,  # the older name
+)
 from .spd import spd_solver
 
 
@@ -135,37 +138,7 @@ def cholesky_solve(matrix: Float[Array, "m m"], b: Float[Array, "n 6"]) -> CGRes
     return CGResult(sol.value.reshape(b.shape), jnp.array(1), ok, ~finite)
 
 
-class LinearSolverConfig(eqx.Module):
-    """How the normal equations are solved (static configuration).
-
-    - `method`: `"cg"` (block-Jacobi PCG, matrix-free), `"cholesky"` (dense, assembled) or
-      `"auto"` (Cholesky up to `dense_max_nodes` nodes, PCG above).
-    - `cg_rtol`, `cg_max_steps`: PCG stopping rule ``|r| <= cg_rtol |b|`` in the
-      preconditioner's energy norm (`pcg`'s `energy_norm`). The outer solvers tighten
-      `cg_rtol` as the gradient shrinks (an inexact-Newton schedule).
-    - `max_clusters`: at most this many clusters in PCG's coarse level
-      (`reddeform_jax._linear.coarse`); 0 turns it off.
-    """
-
-    method: str = eqx.field(static=True, default="auto")
-    cg_rtol: float = eqx.field(static=True, default=1e-3)
-    cg_max_steps: int = eqx.field(static=True, default=300)
-    dense_max_nodes: int = eqx.field(static=True, default=64)
-    max_clusters: int = eqx.field(static=True, default=256)
-
-    def num_clusters(self, num_nodes: int) -> int:
-        """Clusters of the coarse level for ``num_nodes`` nodes (0: none)."""
-        if self.use_dense(num_nodes) or self.max_clusters <= 0:
-            return 0
-        return Clusters.size_for(num_nodes, self.max_clusters)
-
-    def use_dense(self, num_nodes: int) -> bool:
-        if self.method == "auto":
-            return num_nodes <= self.dense_max_nodes
-        return self.method == "cholesky"
-
-
-def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=None,
+def solve_normal(jac, rhs, damping, config: AbstractLinearSolver, x0=None, rtol=None,
                  curvature=None, precondition=None, normal=None, atol=0.0):  # fmt: skip
     """Solve ``(J^T J + damping I) x = rhs`` for the block Jacobian ``jac``: `(n, 6)`; with
     `curvature` `(n, 3, 3)` (`reddeform_jax._linear.jacobian.curvature`), the Newton system
@@ -178,7 +151,8 @@ def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=No
     from ``J^T J`` alone, so it stays positive definite whatever ``S``. A `precondition`
     built earlier (`normal_preconditioner`, at a nearby pose) may be passed instead, and
     so may ``normal = jac.assembled()``. PCG stops on `rtol` in the preconditioner's
-    energy norm, or on `atol` (`pcg`)."""
+    energy norm, or on `atol` (`pcg`). `config` (`reddeform_jax._linear.linear_solvers`)
+    picks the path and PCG's settings."""
     n = jac.num_nodes
     if config.use_dense(n):
         h = jac.dense_normal()
@@ -188,7 +162,7 @@ def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=No
         h = h + damping * jnp.eye(6 * n, dtype=h.dtype)
         return cholesky_solve(h, rhs)
     if precondition is None:
-        precondition = normal_preconditioner(jac, damping)
+        precondition = normal_preconditioner(jac, damping, config.inverse_precision)
     if normal is None:
         normal = jac.assembled()
     if curvature is None:
@@ -219,16 +193,19 @@ def _block_diag(blocks: Float[Array, "n 6 6"]) -> Float[Array, "6n 6n"]:
     return jnp.einsum("ij,iab->iajb", eye, blocks).reshape(6 * n, 6 * n)
 
 
-def normal_preconditioner(jac, damping=0.0) -> Partial:
+def normal_preconditioner(jac, damping=0.0, precision="single") -> Partial:
     """An approximate inverse of ``J^T J + damping I``: block Jacobi over the nodes, with
-    the nodes under handles as exactly inverted blocks (groups of neighbours),
-    plus the coarse correction of ``jac.coarse`` when it has one (`reddeform_jax._linear.coarse`)."""
+    the nodes under handles as exactly inverted blocks (groups of neighbours), plus the
+    coarse correction of ``jac.coarse`` when it has one (`reddeform_jax._linear.coarse`).
+    `precision`: of the large blocks' stored inverses (`CG.inverse_precision`)."""
     precondition = block_jacobi(jac.block_diagonal(), shift=damping)
     nodes = jac.handle_block_nodes
     if nodes is not None:
-        precondition = Partial(_with_block, precondition, nodes, jac.handle_block(damping))
+        block = jac.handle_block(damping, precision)
+        precondition = Partial(_with_block, precondition, nodes, block)
     if jac.coarse is not None:
-        precondition = Partial(_additive, precondition, jac.coarse.correction(jac, damping))
+        coarse = jac.coarse.correction(jac, damping, precision)
+        precondition = Partial(_additive, precondition, coarse)
     return precondition
 
 

@@ -123,8 +123,9 @@ class CoarseLevel(eqx.Module):
         blocks = _point_gram(jnp.ones_like(self.offset[:, 0]), self.offset) + eye
         return jax.ops.segment_sum(blocks, self.clusters.labels, self.clusters.num)
 
-    def correction(self, jac: BlockJacobian, damping=0.0) -> Partial:
-        """``r -> P (P^T (J^T J + damping I) P)^-1 P^T r``, factorised once."""
+    def correction(self, jac: BlockJacobian, damping=0.0, precision="single") -> Partial:
+        """``r -> P (P^T (J^T J + damping I) P)^-1 P^T r``, factorised once; `precision`
+        of its stored inverse as for `reddeform_jax._linear.spd.spd_solver`."""
         num = self.clusters.num
         mat = self.jacobian(jac).dense_normal()
         damp = jnp.zeros((num, num, 6, 6), mat.dtype).at[jnp.arange(num), jnp.arange(num)].set(
@@ -136,7 +137,7 @@ class CoarseLevel(eqx.Module):
         scale = jnp.trace(mat) / mat.shape[0]
         eye = jnp.eye(6 * num, dtype=mat.dtype)
         mat = mat + (1e-10 * scale + jnp.finfo(mat.dtype).tiny) * eye
-        return Partial(_correct, self, spd_solver(mat[None]))
+        return Partial(_correct, self, spd_solver(mat[None], precision))
 
     def _rigid_floor(self, jac: BlockJacobian) -> Float[Array, "6c 6c"]:
         """``nu Q Q^T`` for ``Q`` an orthonormal basis of the global rigid motions in the

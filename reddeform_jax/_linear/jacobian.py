@@ -280,13 +280,14 @@ class BlockJacobian(eqx.Module):
         trace = jnp.trace(mm, axis1=-2, axis2=-1)[:, None, None]
         return jnp.concatenate([top, jnp.concatenate([skew(m1), trace * eye - mm], -1)], -2)
 
-    def handle_block(self, damping):
+    def handle_block(self, damping, precision="single"):
         """``r_H -> (A_HH + damping I)^-1 r_H`` for the nodes ``H`` under handles, with
         ``A = J^T J`` assembled densely on them: one block per group of
         `handle_block_nodes` `(G, m)` (padded with ``num_nodes``), coupling between groups
         left out. Stiff handles (a large ``lambda``) couple these nodes far more strongly
         than the energy does; inverting their blocks exactly takes that stiffness out of
-        the conditioning that CG sees."""
+        the conditioning that CG sees. `precision` of the stored inverses as for
+        `reddeform_jax._linear.spd.spd_solver`."""
         groups, n = self.handle_block_nodes, self.num_nodes
         num, m = groups.shape
         # (group, slot) of every node; other nodes and pairs across groups go to the spare
@@ -312,7 +313,7 @@ class BlockJacobian(eqx.Module):
         scale = jnp.trace(mat, axis1=-2, axis2=-1)[:, None, None] / (6 * m)
         eye = jnp.eye(6 * m, dtype=mat.dtype)
         mat = mat + (damping + 1e-12 * scale + jnp.finfo(mat.dtype).tiny) * eye
-        return Partial(_grouped, spd_solver(mat))
+        return Partial(_grouped, spd_solver(mat, precision))
 
     def dense_normal(self) -> Float[Array, "6n 6n"]:
         """``J^T J`` as a dense `(6n, 6n)` matrix, assembled from blocks (small ``n`` only)."""

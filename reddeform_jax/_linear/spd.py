@@ -1,6 +1,6 @@
 """Batches of small dense symmetric positive definite matrices, inverted once and applied
 many times: the preconditioners' exact blocks, with at most ``6 * 256`` rows (the coarse
-level, `LinearSolverConfig.max_clusters`) or ``6 * 128`` (`reddeform_jax._terms.handles.MAX_HANDLE_BLOCK`).
+level, `CG.max_clusters`) or ``6 * 128`` (`reddeform_jax._terms.handles.MAX_HANDLE_BLOCK`).
 
 The inverse is formed explicitly, so that applying it is one matrix-vector product: two
 triangular solves on XLA's CPU backend were measured five times slower (474 rows: 105 us
@@ -22,18 +22,23 @@ from .._geometry.batched import matvec
 _BATCHED_MAX = 32  # larger matrices are inverted one at a time (see `spd_solver`)
 _WRITTEN_MAX = 12
 
-# Inverses of more than `_WRITTEN_MAX` rows are stored and applied in single precision.
-# They only precondition CG, whose own arithmetic stays in the working precision, so their
-# rounding costs some iterations, never accuracy; and applying them is the dearest part
-# of a CG iteration at a few hundred nodes, bound by reading the matrices (armadillo
-# re-solve, 300 nodes: three 192-row handle blocks and a 210-row coarse level; ~10% more
-# CG iterations, ~15% less time per update; 10k-node full solve ~15% faster).
-STORED = jnp.float32
+# With ``precision="single"`` (the default of `CG.inverse_precision`), inverses of more
+# than `_WRITTEN_MAX` rows are stored and applied in single precision. They only
+# precondition CG, whose own arithmetic stays in the working precision, so their rounding
+# costs some iterations, never accuracy; and applying them is the dearest part of a CG
+# iteration at a few hundred nodes, bound by reading the matrices (armadillo re-solve, 300
+# nodes: three 192-row handle blocks and a 210-row coarse level; ~10% more CG iterations,
+# ~15% less time per update; 10k-node full solve ~15% faster).
+PRECISIONS = ("single", "working")
 
 
-def spd_solver(mats: Float[Array, "G d d"]) -> Partial:
+def spd_solver(mats: Float[Array, "G d d"], precision: str = "single") -> Partial:
     """``r -> mats^-1 r`` for ``r`` `(G, d)`, as a `jax.tree_util.Partial` whose inverses
-    are pytree leaves (a solver can keep it in its loop state)."""
+    are pytree leaves (a solver can keep it in its loop state). `precision`: the inverses
+    of more than `_WRITTEN_MAX` rows are kept in float32 (``"single"``) or in the
+    matrices' dtype (``"working"``); smaller ones always in the matrices' dtype."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     d = mats.shape[-1]
 
     def inverse(m):
@@ -44,8 +49,8 @@ def spd_solver(mats: Float[Array, "G d d"]) -> Partial:
     # Batched dense factorisations of large matrices inside one XLA CPU program were seen
     # to stall; `lax.map` inverts them one at a time.
     inverses = inverse(mats) if d <= _BATCHED_MAX else jax.lax.map(inverse, mats)
-    if d > _WRITTEN_MAX:
-        inverses = inverses.astype(STORED)
+    if d > _WRITTEN_MAX and precision == "single":
+        inverses = inverses.astype(jnp.float32)
     return Partial(_apply, inverses)
 
 

@@ -1,14 +1,20 @@
-"""What every solver takes and returns."""
+"""What every solver is, takes and returns."""
 
 from __future__ import annotations
+
+import abc
+import functools
+import math
+import numbers
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Int
+from jaxtyping import Array, Bool, Int
 
 from .._geometry.rigid import RigidTransforms
-from .._linear.cg import LinearSolverConfig
+from .._linear.linear_solvers import AbstractLinearSolver, Auto
 from .results import RESULTS
 
 # The solvers' CG solves a step no further than to about this fraction of `xtol` in the
@@ -21,15 +27,19 @@ STEP_ATOL = 0.1
 
 
 class SolverOptions(eqx.Module):
-    """Static options shared by the solvers (see `reddeform_jax.solve`)."""
+    """Static options of one run of a solver, as its loop reads them: the solver's own
+    (`AbstractSolver.options` fills them in) with the linear solver and the progress
+    callback of the call."""
 
     max_steps: int = eqx.field(static=True, default=100)
     rtol: float = eqx.field(static=True, default=1e-10)
     xtol: float = eqx.field(static=True, default=1e-9)
-    damping: float = eqx.field(static=True, default=0.0)
-    linear: LinearSolverConfig = LinearSolverConfig()
-    progress: bool = eqx.field(static=True, default=False)
-    exact_hessian: bool = eqx.field(static=True, default=True)  # gauss_newton's steps
+    damping: float = eqx.field(static=True, default=0.0)  # `LinearizeProject`'s
+    linear: AbstractLinearSolver = Auto()
+    # ``progress(step, energy, max_handle_error)``, called from the compiled loop; part of
+    # the static configuration, so the compiled program is specific to it.
+    progress: Callable | None = eqx.field(static=True, default=None)
+    exact_hessian: bool = eqx.field(static=True, default=True)  # `GaussNewton`'s
 
     @property
     def step_atol(self) -> float:
@@ -44,24 +54,68 @@ class RawResult(eqx.Module):
     result: RESULTS
     num_steps: Int[Array, ""]
 
-
-# The user's progress callback lives here, not in the compiled program, so that any callback
-# reuses one compilation; `reddeform_jax.solve` sets it around a call and waits for the
-# result before clearing it.
-PROGRESS: list = [None]
+    @property
+    def converged(self) -> Bool[Array, ""]:
+        return self.result == RESULTS.successful
 
 
-def _dispatch(step, energy, handle_error):
-    fn = PROGRESS[0]
-    if fn is not None:
-        fn(int(step), float(energy), float(handle_error))
+class AbstractSolver(eqx.Module):
+    """A solver of the least-squares problem over node transforms, with its options.
+
+    Every option is static configuration (`eqx.field(static=True)`): two equal solver
+    objects give the same compiled program. Each solver has
+
+    - `max_steps`: outer iterations at most;
+    - `rtol`: relative decrease of the objective below which it has converged;
+    - `xtol`: step size, in units of the node bounding-box diagonal, below which it has
+      converged (both raised to ``100 eps`` of the model's dtype when below it),
+
+    and options of its own. `minimise` runs it on a problem, from transforms in the
+    problem's normalised coordinates.
+    """
+
+    max_steps: eqx.AbstractVar[int]
+    rtol: eqx.AbstractVar[float]
+    xtol: eqx.AbstractVar[float]
+
+    def __check_init__(self):
+        if not (isinstance(self.max_steps, numbers.Integral) and self.max_steps >= 1):
+            raise ValueError(f"max_steps must be a positive int, got {self.max_steps!r}")
+        for name in ("rtol", "xtol"):
+            value = getattr(self, name)
+            if not (isinstance(value, numbers.Real) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be positive and finite, got {value!r}")
+
+    def options(
+        self, linear: AbstractLinearSolver, progress: Callable | None = None
+    ) -> SolverOptions:
+        """The options its loop reads: its own, with `linear` and `progress`."""
+        return SolverOptions(
+            max_steps=self.max_steps, rtol=self.rtol, xtol=self.xtol, linear=linear,
+            progress=progress,
+        )  # fmt: skip
+
+    @property
+    def uses_rest_preconditioner(self) -> bool:
+        """Whether its undamped PCG steps start from a preconditioner built at rest
+        (`reddeform_jax._solvers.problem.Problem.with_rest_preconditioner`)."""
+        return False
+
+    @abc.abstractmethod
+    def minimise(self, problem, init: RigidTransforms, options: SolverOptions) -> RawResult:
+        """Minimise `problem`'s objective from `init` (normalised coordinates)."""
+
+
+def _call(fn, step, energy, handle_error):
+    fn(int(step), float(energy), float(handle_error))
 
 
 def report_progress(options: SolverOptions, problem, step, objective, residuals):
     """Report ``(step, energy, max handle error)`` (world units) to the host from inside the
-    compiled loop, when the solve was asked for progress."""
-    if not options.progress:
+    compiled loop through `jax.debug.callback`, when the solve was given a callback."""
+    if options.progress is None:
         return
     s = problem.scale
     handle = jnp.max(jnp.linalg.norm(residuals[1], axis=-1)) * s / jnp.sqrt(problem.handles.weight)
-    jax.debug.callback(_dispatch, step, objective * s**2, handle, ordered=True)
+    callback = functools.partial(_call, options.progress)
+    jax.debug.callback(callback, step, objective * s**2, handle, ordered=True)

@@ -8,16 +8,32 @@ flattened; its normal equations are solved matrix-free by its own CG (``J^T J v`
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from .._geometry.rigid import RigidTransforms
-from .common import RawResult, SolverOptions
+from .common import AbstractSolver, RawResult, SolverOptions
 from .problem import Problem, chart
 from .results import RESULTS
 
 
+class JaxoptLM(AbstractSolver):
+    """jaxopt's Levenberg–Marquardt on the flattened chart, with its own matrix-free CG
+    (no structured preconditioner) and Madsen–Nielsen's stopping rule; `rtol` is its
+    `tol` and `gtol`. It reports no progress (jaxopt's loop has no hook). Options: see
+    `AbstractSolver`."""
+
+    max_steps: int = eqx.field(static=True, default=100)
+    rtol: float = eqx.field(static=True, default=1e-10)
+    xtol: float = eqx.field(static=True, default=1e-9)
+
+    def minimise(self, problem, init, options) -> RawResult:
+        return jaxopt_lm(problem, init, options)
+
+
 def jaxopt_lm(problem: Problem, init: RigidTransforms, options: SolverOptions) -> RawResult:
+    """`JaxoptLM`'s run with the options of one run."""
     try:
         import jaxopt
     except ImportError as e:  # pragma: no cover - jaxopt is a declared dependency

@@ -11,17 +11,46 @@ non-finite objective or gradient (NaN in traced inputs), or at a non-finite line
 
 from __future__ import annotations
 
+import dataclasses
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from .._geometry.rigid import RigidTransforms
 from .._linear.cg import solve_normal
-from .common import RawResult, SolverOptions, report_progress
+from .common import AbstractSolver, RawResult, SolverOptions, report_progress
 from .problem import Problem, sum_squares, without_free_motions
 from .results import RESULTS
 
 
+class LinearizeProject(AbstractSolver):
+    """The paper's solver: linearise every transform, solve the exact quadratic, project
+    back to rigid motions; a step is kept only if the objective does not rise.
+
+    - `max_steps`, `rtol`, `xtol`: see `AbstractSolver`.
+    - `damping`: the initial Levenberg–Marquardt damping of its normal equations (it
+      grows when a step is refused and decays once steps succeed).
+    """
+
+    max_steps: int = eqx.field(static=True, default=100)
+    rtol: float = eqx.field(static=True, default=1e-10)
+    xtol: float = eqx.field(static=True, default=1e-9)
+    damping: float = eqx.field(static=True, default=0.0)
+
+    def __check_init__(self):
+        if not self.damping >= 0:
+            raise ValueError(f"damping must be >= 0, got {self.damping!r}")
+
+    def options(self, linear, progress=None) -> SolverOptions:
+        return dataclasses.replace(super().options(linear, progress), damping=self.damping)
+
+    def minimise(self, problem, init, options) -> RawResult:
+        return linearize_project(problem, init, options)
+
+
 def linearize_project(problem: Problem, init: RigidTransforms, options: SolverOptions):
+    """`LinearizeProject`'s loop with the options of one run."""
     res0 = problem.residuals(init)
     f0 = sum_squares(res0)
     g0 = jnp.linalg.norm(problem.jacobian(init).rmv(res0))

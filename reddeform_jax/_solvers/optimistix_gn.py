@@ -12,6 +12,7 @@ solver would receive only a matrix-free operator and no preconditioner (lineax #
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import equinox as eqx
@@ -25,7 +26,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .._geometry.rigid import RigidTransforms
 from .._linear.cg import normal_preconditioner, rotated_preconditioner, solve_normal
 from .._linear.jacobian import BlockJacobian, curvature
-from .common import RawResult, SolverOptions, report_progress
+from .common import AbstractSolver, RawResult, SolverOptions, report_progress
 from .problem import Problem, chart, sum_squares, tangent_to_chart, without_free_motions
 from .results import from_optimistix
 
@@ -53,7 +54,7 @@ class _State(eqx.Module):
 
 class StructuredNewtonDescent(optx.AbstractDescent):
     """Newton step (``damped=False``: with the exact Hessian where it is positive
-    definite, when `SolverOptions.exact_hessian`; Gauss–Newton's ``J^T J`` otherwise) or
+    definite, when `GaussNewton.exact_hessian`; Gauss–Newton's ``J^T J`` otherwise) or
     damped Gauss–Newton step ``(J^T J + I / step_size)`` (``damped=True``, for a trust
     region) from the problem's block Jacobian."""
 
@@ -95,7 +96,8 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         if self.problem.rest_preconditioner is not None:
             eye = jnp.broadcast_to(jnp.eye(3, dtype=rotation.dtype), rotation.shape)
             return self.problem.rest_preconditioner, eye
-        return _zeros(eqx.filter_eval_shape(_preconditioner_of, jac)), rotation
+        precision = self.options.linear.inverse_precision
+        return _zeros(eqx.filter_eval_shape(_preconditioner_of, jac, precision)), rotation
 
     def _refresh(self, jac, rotation, state):
         """The preconditioner at node rotations `rotation`: the last one built, turned
@@ -112,8 +114,9 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         # cos of the angle of turn_a^T turn_b is (tr(turn_a^T turn_b) - 1) / 2.
         cos = [(jnp.sum(turn[a] * turn[b], axis=(-2, -1)) - 1.0) / 2.0 for a, b in pairs]
         stale = jnp.min(jnp.concatenate(cos)) < np.cos(REBUILD_ANGLE)
+        precision = self.options.linear.inverse_precision
         precondition = jax.lax.cond(
-            stale, lambda: _preconditioner_of(jac), lambda: state.precondition
+            stale, lambda: _preconditioner_of(jac, precision), lambda: state.precondition
         )
         built_at = jnp.where(stale, rotation, state.built_at)
         turn = jnp.where(stale, jnp.eye(3, dtype=turn.dtype), turn)
@@ -280,9 +283,9 @@ def _step_result(objective, grad, step, result=optx.RESULTS.successful) -> optx.
     return optx.RESULTS.where(finite, solved, optx.RESULTS.nonfinite)
 
 
-def _preconditioner_of(jac: BlockJacobian):
+def _preconditioner_of(jac: BlockJacobian, precision: str):
     """The undamped steps' PCG preconditioner: of ``J^T J`` with its regularisation."""
-    return normal_preconditioner(jac, jac.regularisation())
+    return normal_preconditioner(jac, jac.regularisation(), precision)
 
 
 def _zeros(shapes):
@@ -362,11 +365,52 @@ class _StructuredGaussNewton(optx.AbstractGaussNewton):
         return done | state.descent_state.stationary, result
 
 
+class GaussNewton(AbstractSolver):
+    """Gauss–Newton through optimistix: the structured Newton direction with an Armijo
+    backtracking search (the default solver).
+
+    - `max_steps`, `rtol`, `xtol`: see `AbstractSolver`.
+    - `exact_hessian`: take Newton steps with the exact Hessian (``J^T J`` plus the
+      residual's curvature, which converges quadratically although the residual is not
+      zero at the optimum) wherever it is positive definite, and Gauss–Newton steps
+      elsewhere; `False`: Gauss–Newton steps only. Applies to the PCG path; the dense
+      path (small models) takes Gauss–Newton steps.
+    """
+
+    max_steps: int = eqx.field(static=True, default=100)
+    rtol: float = eqx.field(static=True, default=1e-10)
+    xtol: float = eqx.field(static=True, default=1e-9)
+    exact_hessian: bool = eqx.field(static=True, default=True)
+
+    def options(self, linear, progress=None) -> SolverOptions:
+        options = super().options(linear, progress)
+        return dataclasses.replace(options, exact_hessian=self.exact_hessian)
+
+    @property
+    def uses_rest_preconditioner(self) -> bool:
+        return True
+
+    def minimise(self, problem, init, options) -> RawResult:
+        return gauss_newton(problem, init, options)
+
+
+class LevenbergMarquardt(AbstractSolver):
+    """Levenberg–Marquardt through optimistix: damped Gauss–Newton steps, the damping set
+    by its classical trust region. Options: see `AbstractSolver`."""
+
+    max_steps: int = eqx.field(static=True, default=100)
+    rtol: float = eqx.field(static=True, default=1e-10)
+    xtol: float = eqx.field(static=True, default=1e-9)
+
+    def minimise(self, problem, init, options) -> RawResult:
+        return levenberg_marquardt(problem, init, options)
+
+
 def gauss_newton(problem: Problem, init: RigidTransforms, options: SolverOptions) -> RawResult:
-    """Gauss–Newton: the structured Newton direction with an Armijo backtracking search."""
+    """`GaussNewton`'s loop with the options of one run."""
     return _run(problem, init, options, damped=False)
 
 
 def levenberg_marquardt(problem, init, options) -> RawResult:
-    """Levenberg–Marquardt: optimistix's classical trust region sets the damping."""
+    """`LevenbergMarquardt`'s loop with the options of one run."""
     return _run(problem, init, options, damped=True)

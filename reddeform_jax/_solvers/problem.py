@@ -78,16 +78,17 @@ class Problem(eqx.Module):
         problem = cls(moments, handles, nodes, centre, scale, gram, clusters, pinned=pinned)
         return problem._with_moments()
 
-    def with_rest_preconditioner(self) -> Problem:
+    def with_rest_preconditioner(self, precision: str = "single") -> Problem:
         """This problem with the PCG preconditioner of its rest pose (every transform the
         identity) attached: a solver carries it into the pose it is at
         (`reddeform_jax._linear.cg.rotated_preconditioner`) instead of building one per
-        solve. Its handle blocks do not depend on the targets."""
+        solve. Its handle blocks do not depend on the targets. `precision`: of its
+        stored inverses (`reddeform_jax.CG.inverse_precision`)."""
         n = self.nodes.shape[0]
         jac = self.jacobian(RigidTransforms.identity(n, self.nodes.dtype))
         return eqx.tree_at(
             lambda p: p.rest_preconditioner, self,
-            normal_preconditioner(jac, jac.regularisation()),
+            normal_preconditioner(jac, jac.regularisation(), precision),
             is_leaf=lambda x: x is None,
         )
 

@@ -26,6 +26,8 @@ class RESULTS(eqx.Enumeration):
       refused with a `ValueError`) lie outside every node's support, so no node moves them.
     """
 
+    __module__ = "reddeform_jax"  # where users find it: its repr is `reddeform_jax.RESULTS<...>`
+
     successful = ""
     max_steps_reached = "the solver took max_steps steps without meeting its tolerances"
     nonfinite = "NaN or inf appeared (in traced inputs or during the iteration)"

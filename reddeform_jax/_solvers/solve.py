@@ -32,31 +32,51 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .._geometry.rigid import RigidTransforms
 from .._geometry.validate import check_choice, check_points, is_concrete, is_traced
-from .._linear.cg import LinearSolverConfig, normal_preconditioner, pcg, rotation_mv
+from .._linear.cg import normal_preconditioner, pcg, rotation_mv
 from .._linear.jacobian import curvature
+from .._linear.linear_solvers import AbstractLinearSolver, as_linear_solver
 from .._model.model import ReducedModel, _StaticArray
 from .._terms.handles import CliquePairs, Handles, fitted_start
 from .._weights.families import bind, support_size
-from . import common as _common
-from .common import RawResult, SolverOptions
+from .common import AbstractSolver, RawResult, SolverOptions
+from .jaxopt_lm import JaxoptLM
+from .linearize_project import LinearizeProject
+from .optimistix_gn import GaussNewton, LevenbergMarquardt
 from .problem import Problem, chart, sum_squares
 from .results import RESULTS, final_result
 
-SOLVERS = ("gauss_newton", "levenberg_marquardt", "linearize_project", "jaxopt_lm")
+# The solvers' string aliases.
+SOLVER_CLASSES = {
+    "gauss_newton": GaussNewton,
+    "levenberg_marquardt": LevenbergMarquardt,
+    "linearize_project": LinearizeProject,
+    "jaxopt_lm": JaxoptLM,
+}
+SOLVERS = tuple(SOLVER_CLASSES)
 
 
-def _solver_fn(name: str) -> Callable:
-    if name == "linearize_project":
-        from .linearize_project import linearize_project
-
-        return linearize_project
-    if name == "jaxopt_lm":
-        from .jaxopt_lm import jaxopt_lm
-
-        return jaxopt_lm
-    from . import optimistix_gn
-
-    return getattr(optimistix_gn, name)
+def as_solver(solver: str | AbstractSolver = "gauss_newton", **given) -> AbstractSolver:
+    """The solver object for `solver`, an `AbstractSolver` or one of the strings of
+    `SOLVERS`, with the options in `given` that are not None (the keyword form of
+    `solve`: ``max_steps``, ``rtol``, ``xtol``, ``damping``, ``exact_hessian``). A
+    string's solver takes those it has and ignores the others' (``damping`` with
+    ``"gauss_newton"``), as the keyword form always did; an object refuses an option it
+    does not have."""
+    given = {k: v for k, v in given.items() if v is not None}
+    if isinstance(solver, str):
+        check_choice(solver, "solver", SOLVERS)
+        cls = SOLVER_CLASSES[solver]
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in given.items() if k in names})
+    if not isinstance(solver, AbstractSolver):
+        raise TypeError(
+            f"solver must be a string or an AbstractSolver, got {type(solver).__name__}"
+        )
+    names = {f.name for f in dataclasses.fields(solver)}
+    unknown = sorted(set(given) - names)
+    if unknown:
+        raise ValueError(f"{type(solver).__name__} has no option {', '.join(unknown)}")
+    return dataclasses.replace(solver, **given) if given else solver
 
 
 class Solution(eqx.Module):
@@ -64,7 +84,7 @@ class Solution(eqx.Module):
 
     **Fields:**
     - `transforms`: the solved `RigidTransforms` (differentiable, see `solve`); where the
-      solve failed, its last finite iterate.
+      solve failed, its last iterate (which may hold NaN when `result` is `nonfinite`).
     - `result`: why the solve stopped, a `RESULTS` code (a traced value: batched under
       `jax.vmap`, usable inside `jax.jit`); ``RESULTS[sol.result]`` is its message.
     - `converged` (property): bool array, ``result == RESULTS.successful``.
@@ -88,14 +108,21 @@ class Solution(eqx.Module):
 
 
 class _Spec(eqx.Module):
-    """Static description of a solve (hashable: strings, numbers, callables)."""
+    """Static description of a solve (hashable: strings, numbers, callables, and the
+    solver objects, whose options are static fields)."""
 
     kind: str = eqx.field(static=True)
     method: str = eqx.field(static=True)
     pair_weight: object = eqx.field(static=True)
-    solver: str = eqx.field(static=True)
-    options: SolverOptions
+    solver: AbstractSolver
+    linear: AbstractLinearSolver
     pinned: bool = eqx.field(static=True, default=False)  # `Problem.pinned`
+    progress: Callable | None = eqx.field(static=True, default=None)
+
+    @property
+    def options(self) -> SolverOptions:
+        """What the solver's loop reads."""
+        return self.solver.options(self.linear, self.progress)
 
 
 class _Params(eqx.Module):
@@ -122,7 +149,7 @@ def _problem(params: _Params, support, spec: _Spec) -> Problem:
     indices, cliques = support
     binding = bind(m.weight, m.nodes, m.sigma, params.sources, m.k_support, indices)
     handles = Handles(params.sources, params.targets, binding, params.weight, cliques)
-    num_clusters = spec.options.linear.num_clusters(m.num_nodes)
+    num_clusters = spec.linear.num_clusters(m.num_nodes)
     return Problem.build(m.nodes, moments, handles, num_clusters, m.sigma, spec.pinned)
 
 
@@ -135,7 +162,7 @@ def _argmin(params: _Params, support, init: RigidTransforms, spec: _Spec, proble
     start = problem.to_local(init)
     fitted = lambda: fitted_start(problem.handles, problem.nodes)
     start = jax.lax.cond(start.is_identity(), fitted, lambda: start)
-    raw = _solver_fn(spec.solver)(problem, start, spec.options)
+    raw = spec.solver.minimise(problem, start, spec.options)
     t = problem.to_world(raw.transforms)
     finite = jnp.all(jnp.isfinite(t.quat_wxyz)) & jnp.all(jnp.isfinite(t.translation))
     return RawResult(t, final_result(raw.result, finite, True), raw.num_steps)
@@ -175,7 +202,7 @@ def _argmin_bwd(solution, grad_out, perturbed, params, support, init, spec, prob
     jac = fixed.jacobian(base)
     s = curvature(jac, fixed.residuals(base))
     hvp = lambda z: 2.0 * (jac.normal_mv(z) + rotation_mv(s, z))
-    gauss_newton = normal_preconditioner(jac)  # H ~ 2 J^T J
+    gauss_newton = normal_preconditioner(jac, 0.0, spec.linear.inverse_precision)  # H ~ 2 J^T J
     precondition = lambda r: 0.5 * gauss_newton(r)
     # The true Hessian is positive definite at a strict minimiser; where handles leave a
     # motion free (null space) CG returns the minimum-norm-like solution in the range.
@@ -199,22 +226,22 @@ def solve(
     sources: Float[Array, "L 3"],
     targets: Float[Array, "L 3"],
     energy: str = "generalized",
-    solver: str = "gauss_newton",
+    solver: str | AbstractSolver = "gauss_newton",
     constraint_weight: float | None = None,
     init: RigidTransforms | None = None,
     *,
     method: str = "analytic",
     pair_weight: str | None = None,
     quadrature=None,
-    max_steps: int = 100,
-    rtol: float = 1e-10,
-    xtol: float = 1e-9,
-    linear_solver: str = "auto",
-    cg_rtol: float = 1e-3,
-    cg_max_steps: int = 300,
-    damping: float = 0.0,
-    exact_hessian: bool = True,
+    linear_solver: str | AbstractLinearSolver = "auto",
     progress: Callable | None = None,
+    max_steps: int | None = None,
+    rtol: float | None = None,
+    xtol: float | None = None,
+    cg_rtol: float | None = None,
+    cg_max_steps: int | None = None,
+    damping: float | None = None,
+    exact_hessian: bool | None = None,
 ) -> Solution:
     """Solve for the node transforms that move handle points ``sources`` to ``targets``.
 
@@ -223,29 +250,34 @@ def solve(
     - `sources`, `targets`: `(L, 3)` handle points ``u_l`` in the rest pose and their goals.
     - `energy`: the deformation energy's kind (see `reddeform_jax.energy`), with `method`,
       `pair_weight` and `quadrature` passed on to it.
-    - `solver`: `"gauss_newton" | "levenberg_marquardt" | "linearize_project" | "jaxopt_lm"`.
+    - `solver`: a solver object with its options — `GaussNewton(max_steps, rtol, xtol,
+      exact_hessian)` (the default), `LevenbergMarquardt(...)`,
+      `LinearizeProject(..., damping)`, `JaxoptLM(...)` — or its name,
+      `"gauss_newton" | "levenberg_marquardt" | "linearize_project" | "jaxopt_lm"`.
     - `constraint_weight`: ``lambda`` of eq. 8; default `default_constraint_weight`.
     - `init`: transforms to start from (a warm start); identity by default. From the
       identity the iteration begins at the handles' fitted start: each node that supports
       handles at the rigid motion that best fits them, every other node at the identity
       (`reddeform_jax._terms.handles.fitted_start`).
-    - `max_steps`, `rtol`, `xtol`: outer iterations and tolerances (relative objective
-      decrease; step size in units of the node bounding-box diagonal), each at least
-      ``100 eps`` of the model's dtype.
-    - `linear_solver`: `"auto" | "cg" | "cholesky"` for the normal equations
-      (`cg_rtol`, `cg_max_steps` for PCG: its loosest relative tolerance, in the
-      preconditioner's energy norm, and its iteration cap; no step is solved further
-      than about ``xtol / 10`` in the max norm); `damping`: initial LM damping of
-      `linearize_project`.
-    - `exact_hessian`: `gauss_newton` takes Newton steps with the exact Hessian (``J^T J``
-      plus the residual's curvature, which converges quadratically although the
-      residual is not zero at the optimum) wherever it is positive definite, and
-      Gauss–Newton steps elsewhere; `False`: Gauss–Newton steps only. Applies to the PCG
-      path; the dense path (small models) takes Gauss–Newton steps.
+    - `linear_solver`: how each step's normal equations are solved: `Auto()` (the
+      default: `Cholesky()` up to 64 nodes, PCG above), `CG(rtol, max_steps, ...)` or
+      `Cholesky()`, or their names `"auto" | "cg" | "cholesky"`. No step is solved
+      further than about ``xtol / 10`` in the max norm.
     - `progress`: optional ``progress(step, energy, max_handle_error)`` called on the host
-      at every accepted iteration (world units), while `solve` waits for the result; one
-      compilation serves every callback. Under an enclosing `jax.jit` it is not called.
-      `jaxopt_lm` reports nothing (jaxopt's loop has no hook).
+      at every accepted iteration (world units), through `jax.debug.callback`; `solve`
+      returns once every call is made. Also under an enclosing `jax.jit` (and once per
+      batch element under `jax.vmap`). The callable is part of the compiled program:
+      the same callable reuses the compilation, a new one (a fresh ``lambda`` per call)
+      compiles the solve again (seconds; on the demo's bar about as long as the first
+      solve), and a program with a callback is never written to JAX's persistent
+      compilation cache. `JaxoptLM` reports nothing (jaxopt's loop has no hook).
+    - The keyword form of the options, kept as aliases: `max_steps`, `rtol`, `xtol`,
+      `damping`, `exact_hessian` set the solver's options of those names (a solver given
+      by name takes those it has and ignores the others; an object refuses one it does not
+      have), `cg_rtol`, `cg_max_steps` the `rtol`, `max_steps` of the linear solver's CG.
+      ``solve(..., solver="gauss_newton", max_steps=50, linear_solver="cg", cg_rtol=1e-4)``
+      is ``solve(..., solver=GaussNewton(max_steps=50), linear_solver=CG(rtol=1e-4))``.
+      Tolerances below ``100 eps`` of the model's dtype are raised to it.
 
     **Returns:** a `Solution`. Failure is a value, never an error: `Solution.result` says
     why the solve stopped (`reddeform_jax.RESULTS`), and `converged` is
@@ -276,9 +308,9 @@ def solve(
     """
     prepared = prepare(
         model, sources, energy, solver, constraint_weight, method=method,
-        pair_weight=pair_weight, quadrature=quadrature, max_steps=max_steps, rtol=rtol,
-        xtol=xtol, linear_solver=linear_solver, cg_rtol=cg_rtol, cg_max_steps=cg_max_steps,
-        damping=damping, exact_hessian=exact_hessian,
+        pair_weight=pair_weight, quadrature=quadrature, linear_solver=linear_solver,
+        max_steps=max_steps, rtol=rtol, xtol=xtol, cg_rtol=cg_rtol,
+        cg_max_steps=cg_max_steps, damping=damping, exact_hessian=exact_hessian,
     )  # fmt: skip
     return prepared.solve(targets, init, progress=progress)
 
@@ -323,35 +355,32 @@ class PreparedSolve(eqx.Module):
         params = eqx.tree_at(lambda p: p.targets, self.params, targets)
         if progress is None:
             return _solve_jit(params, self.support, init, self.spec, self.problem)
-        options = dataclasses.replace(self.spec.options, progress=True)
-        spec = dataclasses.replace(self.spec, options=options)
-        _common.PROGRESS[0] = progress
-        try:
-            return jax.block_until_ready(
-                _solve_jit(params, self.support, init, spec, self.problem)
-            )
-        finally:
-            _common.PROGRESS[0] = None
+        if not callable(progress):
+            raise TypeError(f"progress must be callable, got {type(progress).__name__}")
+        spec = dataclasses.replace(self.spec, progress=progress)
+        sol = _solve_jit(params, self.support, init, spec, self.problem)
+        # Every call of `progress` has been made once the result is ready.
+        return sol if is_traced(sol.energy) else jax.block_until_ready(sol)
 
 
 def prepare(
     model: ReducedModel,
     sources: Float[Array, "L 3"],
     energy: str = "generalized",
-    solver: str = "gauss_newton",
+    solver: str | AbstractSolver = "gauss_newton",
     constraint_weight: float | None = None,
     *,
     method: str = "analytic",
     pair_weight: str | None = None,
     quadrature=None,
-    max_steps: int = 100,
-    rtol: float = 1e-10,
-    xtol: float = 1e-9,
-    linear_solver: str = "auto",
-    cg_rtol: float = 1e-3,
-    cg_max_steps: int = 300,
-    damping: float = 0.0,
-    exact_hessian: bool = True,
+    linear_solver: str | AbstractLinearSolver = "auto",
+    max_steps: int | None = None,
+    rtol: float | None = None,
+    xtol: float | None = None,
+    cg_rtol: float | None = None,
+    cg_max_steps: int | None = None,
+    damping: float | None = None,
+    exact_hessian: bool | None = None,
 ) -> PreparedSolve:
     """Everything of `solve` that does not depend on the targets, done once for repeated
     solves with the same model and handle points (an interactive drag): returns a
@@ -373,12 +402,12 @@ def prepare(
         sol = prepared.solve(targets, init=sol.transforms)
     ```
     """
-    check_choice(solver, "solver", SOLVERS)
-    settings = (energy, solver, method, pair_weight, max_steps, rtol, xtol, linear_solver,
-                cg_rtol, cg_max_steps, damping, exact_hessian)  # fmt: skip
+    solver = as_solver(solver, max_steps=max_steps, rtol=rtol, xtol=xtol, damping=damping,
+                       exact_hessian=exact_hessian)  # fmt: skip
+    linear = as_linear_solver(linear_solver, cg_rtol, cg_max_steps)
+    settings = (energy, solver, method, pair_weight, linear)
     args = (model, sources, energy, solver, constraint_weight, method, pair_weight,
-            quadrature, max_steps, rtol, xtol, linear_solver, cg_rtol, cg_max_steps, damping,
-            exact_hessian)  # fmt: skip
+            quadrature, linear)  # fmt: skip
     if not is_concrete(model, sources, constraint_weight, quadrature):
         return _prepare(*args)
     key = _content_key((model, sources, constraint_weight, quadrature), settings)
@@ -391,9 +420,8 @@ def prepare(
     return prepared
 
 
-def _prepare(model, sources, energy, solver, constraint_weight, method, pair_weight,
-             quadrature, max_steps, rtol, xtol, linear_solver, cg_rtol, cg_max_steps,
-             damping, exact_hessian) -> PreparedSolve:  # fmt: skip
+def _prepare(model, sources, energy, solver: AbstractSolver, constraint_weight, method,
+             pair_weight, quadrature, linear: AbstractLinearSolver) -> PreparedSolve:  # fmt: skip
     """`prepare` without its cache."""
     sources = check_points(sources, "sources", dtype=model.nodes.dtype)
     if constraint_weight is None:
@@ -420,20 +448,15 @@ def _prepare(model, sources, energy, solver, constraint_weight, method, pair_wei
     cliques = None
     if not is_traced(indices):  # handles sharing node pairs are summed per pair
         cliques = CliquePairs.from_indices(np.asarray(indices)[:, : min(model.k_support, k)])
-    linear = LinearSolverConfig(linear_solver, cg_rtol, cg_max_steps)
 
     # Tolerances below the working precision cannot be met (float32 has eps ~ 1e-7).
     floor = 100 * float(jnp.finfo(model.nodes.dtype).eps)
-    options = SolverOptions(
-        max_steps=max_steps,
-        rtol=max(rtol, floor),
-        xtol=max(xtol, floor),
-        damping=damping,
-        linear=linear,
-        exact_hessian=exact_hessian,
-    )
+    if solver.rtol < floor or solver.xtol < floor:
+        solver = dataclasses.replace(
+            solver, rtol=max(solver.rtol, floor), xtol=max(solver.xtol, floor)
+        )
     pinned = sources_value is not None and _spans_plane(sources_value)
-    spec = _Spec(energy, method, pair_weight, solver, options, pinned)
+    spec = _Spec(energy, method, pair_weight, solver, linear, pinned)
     weight = jnp.asarray(constraint_weight, model.nodes.dtype)
     # The targets are filled in by each solve; nothing prepared depends on them.
     params = _Params(model, sources, sources, weight, quadrature)
@@ -511,9 +534,9 @@ def _check_init(init: RigidTransforms | None, model: ReducedModel) -> RigidTrans
 @eqx.filter_jit
 def _prepare_jit(params: _Params, support, spec: _Spec):
     problem = _problem(params, support, spec)
-    options = spec.options
-    if spec.solver == "gauss_newton" and not options.linear.use_dense(params.model.num_nodes):
-        problem = problem.with_rest_preconditioner()
+    dense = spec.linear.use_dense(params.model.num_nodes)
+    if spec.solver.uses_rest_preconditioner and not dense:
+        problem = problem.with_rest_preconditioner(spec.linear.inverse_precision)
     return problem, jnp.min(problem.handles.binding.raw_sum)
 
 
