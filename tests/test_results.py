@@ -10,7 +10,9 @@ import trimesh
 import reddeform_jax as rd
 from reddeform_jax._linear import cg as _cg
 
-SOLVERS = ["gauss_newton", "levenberg_marquardt", "linearize_project", "jaxopt_lm"]
+# jaxopt's programs take long to compile: its cases run with the slow tests.
+SOLVERS = ["gauss_newton", "levenberg_marquardt", "linearize_project",
+           pytest.param("jaxopt_lm", marks=pytest.mark.slow)]  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +70,7 @@ def test_traced_sources_outside_every_support(bar):
     assert solve(sources, targets).result == rd.RESULTS.successful
 
 
-@pytest.mark.parametrize("solver", SOLVERS[:3])
+@pytest.mark.parametrize("solver", ["gauss_newton", "levenberg_marquardt", "linearize_project"])
 def test_a_failing_linear_solve(bar, solver, monkeypatch):
     """The dense path's Cholesky made to return NaN (as it does for a matrix that is not
     positive definite) while the objective stays finite. The compiled solves are dropped

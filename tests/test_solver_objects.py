@@ -31,7 +31,7 @@ SOLVER_FORMS = [
      rd.GaussNewton(max_steps=50, rtol=1e-8, exact_hessian=False)),
     ("levenberg_marquardt", dict(xtol=1e-8), rd.LevenbergMarquardt(xtol=1e-8)),
     ("linearize_project", dict(damping=0.1), rd.LinearizeProject(damping=0.1)),
-    ("jaxopt_lm", dict(max_steps=30), rd.JaxoptLM(max_steps=30)),
+    ("jaxopt_lm", dict(max_steps=30), rd.JaxoptLM(max_steps=30)),  # compared, not solved
     # Options of another solver are ignored by a solver given by name, as they always were.
     ("gauss_newton", dict(damping=0.1), rd.GaussNewton()),
 ]  # fmt: skip
@@ -65,9 +65,12 @@ def test_the_former_linear_configuration_is_an_alias():
     assert LinearSolverConfig("cholesky", 1e-12, 5000) == rd.Cholesky()
 
 
-@pytest.mark.parametrize(
-    "name,keywords,obj", [f for f in SOLVER_FORMS if f[0] != "jaxopt_lm"]
-)
+# Each setting compiles a solve of its own: the default run keeps two of them.
+IDENTICAL = [pytest.param(*f, marks=pytest.mark.slow) if i in (2, 3) else f
+             for i, f in enumerate(SOLVER_FORMS) if f[0] != "jaxopt_lm"]  # fmt: skip
+
+
+@pytest.mark.parametrize("name,keywords,obj", IDENTICAL)
 def test_both_forms_give_identical_solutions(bar, name, keywords, obj):
     model, sources, targets = bar
     old = rd.solve(model, sources, targets, solver=name, **keywords)
