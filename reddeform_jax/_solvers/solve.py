@@ -267,10 +267,11 @@ def solve(
       at every accepted iteration (world units), through `jax.debug.callback`; `solve`
       returns once every call is made. Also under an enclosing `jax.jit` (and once per
       batch element under `jax.vmap`). The callable is part of the compiled program:
-      the same callable reuses the compilation, a new one (a fresh ``lambda`` per call)
-      compiles the solve again (seconds; on the demo's bar about as long as the first
-      solve), and a program with a callback is never written to JAX's persistent
-      compilation cache. `JaxoptLM` reports nothing (jaxopt's loop has no hook).
+      the same callable reuses the compilation; a new one (a fresh ``lambda`` per call)
+      compiles the solve again, about as long as its first call takes, and JAX keeps
+      that program while the callable lives. A program with a callback is never written
+      to JAX's persistent compilation cache. `JaxoptLM` reports nothing (jaxopt's loop
+      has no hook).
     - The keyword form of the options, kept as aliases: `max_steps`, `rtol`, `xtol`,
       `damping`, `exact_hessian` set the solver's options of those names (a solver given
       by name takes those it has and ignores the others; an object refuses one it does not
@@ -286,7 +287,8 @@ def solve(
     solvers stop at once, and the transforms may then hold NaN); `linear_solver_failed` (a
     step's linear solve came back non-finite from a finite objective);
     `handles_outside_support` (traced sources that no node's support reaches; concrete
-    ones raise `ValueError`). Where several apply the last one wins, then `nonfinite`.
+    ones raise `ValueError`). Where several apply, `handles_outside_support` is reported
+    before `nonfinite`, and both before the solver's own code.
 
     Differentiable in reverse mode (`jax.grad`, `jax.vjp`) w.r.t. `targets`, `sources`,
     `constraint_weight` and the model's `nodes` and `sigma`, by implicit differentiation;
@@ -319,12 +321,13 @@ class PreparedSolve(eqx.Module):
     """`solve` for one model and one set of handle points, with everything that does not
     depend on the targets done once (`prepare`): the neighbour search and energy moments,
     the handles' Gram blocks, the preconditioner's coarse clusters and, for
-    `"gauss_newton"` with PCG, the preconditioner itself, built at rest and turned with the
+    `GaussNewton` with PCG, the preconditioner itself, built at rest and turned with the
     nodes by every solve — what libigl's `arap_precomputation` is to `arap_solve`. A
     pytree: pass it through `jax.jit` and `jax.vmap` like any other argument.
 
     `solve(targets, init=None, progress=None)` is `reddeform_jax.solve` with this model,
-    these sources and these settings. Gradients w.r.t. the targets are exact; w.r.t. the
+    these sources and these settings (`progress` as there: the same callable reuses one
+    compilation, a new callable compiles again). Gradients w.r.t. the targets are exact; w.r.t. the
     model, sources or constraint weight they are too when `prepare` is called inside the
     differentiated function (`reddeform_jax.solve` does exactly that).
     """
