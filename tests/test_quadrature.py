@@ -5,13 +5,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.integrate
-from reddeform_jax._weights.box import cube_density
-from reddeform_jax._weights.density import moments_from_samples, safe_cholesky
-from reddeform_jax._weights.wendland import wendland_node_density
 
 import reddeform_jax as rd
 from reddeform_jax._energy.energy import _Analytic
+from reddeform_jax._weights.box import cube_density
+from reddeform_jax._weights.density import moments_from_samples, safe_cholesky
 from reddeform_jax._weights.families import bind
+from reddeform_jax._weights.wendland import wendland_node_density
 
 
 def _model(weight, n=10, seed=0, k_support=8):

@@ -222,7 +222,8 @@ def _block_diag(blocks: Float[Array, "n 6 6"]) -> Float[Array, "6n 6n"]:
 def normal_preconditioner(jac, damping=0.0) -> Partial:
     """An approximate inverse of ``J^T J + damping I``: block Jacobi over the nodes, with
     the nodes under handles as exactly inverted blocks (groups of neighbours),
-    plus the coarse correction of ``jac.coarse`` when it has one (`reddeform_jax._linear.coarse`)."""
+    plus the coarse correction of ``jac.coarse`` when it has one
+    (`reddeform_jax._linear.coarse`)."""
     precondition = block_jacobi(jac.block_diagonal(), shift=damping)
     nodes = jac.handle_block_nodes
     if nodes is not None:

@@ -1,6 +1,7 @@
 """Batches of small dense symmetric positive definite matrices, inverted once and applied
 many times: the preconditioners' exact blocks, with at most ``6 * 256`` rows (the coarse
-level, `LinearSolverConfig.max_clusters`) or ``6 * 128`` (`reddeform_jax._terms.handles.MAX_HANDLE_BLOCK`).
+level, `LinearSolverConfig.max_clusters`) or ``6 * 128``
+(`reddeform_jax._terms.handles.MAX_HANDLE_BLOCK`).
 
 The inverse is formed explicitly, so that applying it is one matrix-vector product: two
 triangular solves on XLA's CPU backend were measured five times slower (474 rows: 105 us

@@ -74,7 +74,8 @@ class _Surface:
     """What a geodesic model binds through: the surface's distinct vertices `(V, 3)` and
     each one's nodes `(V, k)`, nearest along the surface first (static, hashed once).
 
-    ``k`` is `reddeform_jax._weights.families.support_size`: one more than K for `embedded`, whose ``d_max`` is
+    ``k`` is `reddeform_jax._weights.families.support_size`: one more than K for `embedded`,
+    whose ``d_max`` is
     the distance to the last of them.
     """
 
@@ -456,7 +457,8 @@ class ReducedModel(eqx.Module):
 
     def support_indices(self, points) -> Array:
         """The nodes `(N, k)` int32 that ``points`` `(N, 3)` bind to, nearest first, with
-        ``k = _weights.support_size(...)``: the ``indices`` argument of `reddeform_jax._weights.families.bind`.
+        ``k = support_size(...)``: the ``indices`` argument of
+        `reddeform_jax._weights.families.bind`.
 
         Euclidean models: the k nearest nodes in space. Geodesic ones (`from_mesh`): the
         node set of each point's nearest surface vertex. Concrete for concrete points
