@@ -53,6 +53,21 @@ def test_under_jit_matches_concrete(method):
     assert 0 < int(eager.num_valid) < len(source)  # both gates bite somewhere
 
 
+def test_one_trace_for_new_points():
+    import equinox as eqx
+
+    source, target = _clouds(seed=10)
+
+    @jax.jit
+    @eqx.debug.assert_max_traces(max_traces=1)
+    def associate(s, limit):
+        return closest_points(s, target, max_distance=limit).indices
+
+    for shift in (0.0, 0.1, 0.2):
+        out = associate(jnp.asarray(source + shift), 0.5 + shift)
+        np.testing.assert_array_equal(np.asarray(out), _brute(source + shift, target)[0])
+
+
 def test_under_vmap():
     source, target = _clouds(n_source=50, seed=3)
     batch = np.stack([source, source + 0.1, source - 0.2])

@@ -1,4 +1,5 @@
-"""Closest-point correspondences from deformed source points to a target cloud, gated.
+"""Closest-point correspondences from deformed source points to a target cloud, gated
+(design.md §7).
 
 For each source point ``s_i`` the nearest target point ``t_{c(i)}`` (Euclidean), found by
 the neighbour search of `reddeform_jax._geometry.neighbours` with ``k = 1``: scipy's

@@ -1,4 +1,5 @@
-"""Scans in: a mesh or a point cloud as points with unit normals, from a file or arrays.
+"""Scans in: a mesh or a point cloud as points with unit normals, from a file or arrays
+(design.md §7).
 
 `load_scan` reads PLY and OBJ through trimesh's readers (which keep per-vertex normals,
 also for files without faces), XYZ with numpy (trimesh's XYZ reader takes a fourth to

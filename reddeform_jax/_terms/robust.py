@@ -1,4 +1,5 @@
-"""Robust kernels for iteratively reweighted least squares (IRLS), and scale annealing.
+"""Robust kernels for iteratively reweighted least squares (IRLS), and scale annealing
+(design.md §7).
 
 A kernel ``rho`` replaces the squared residual's half, ``r^2 / 2``, by a function that grows
 more slowly for large ``|r|``. IRLS minimises ``sum rho(r_i)`` by a sequence of weighted
