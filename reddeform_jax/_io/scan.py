@@ -195,17 +195,32 @@ def orient_normals(points, normals, *, k: int = 16, neighbours=None, viewpoint=N
     graph = graph.maximum(graph.T)
     tree = scipy.sparse.csgraph.minimum_spanning_tree(graph)
     parts, label = scipy.sparse.csgraph.connected_components(tree, directed=False)
-    out = n.copy()
-    for part in range(parts):
-        members = np.flatnonzero(label == part)
-        order, parent = scipy.sparse.csgraph.breadth_first_order(
-            tree, members[0], directed=False, return_predecessors=True)
-        for i in order[1:]:  # parents come before their children in BFS order
-            if out[i] @ out[parent[i]] < 0:
-                out[i] = -out[i]
-        if np.sum(out[members] * (p[members] - p[members].mean(axis=0))) < 0:
-            out[members] = -out[members]
-    return out
+    # Every part's first node is its root; one search from an extra node joined to every
+    # root gives each node its parent in its part's tree (a root is its own parent).
+    roots = np.unique(label, return_index=True)[1]
+    edges = tree.tocoo()
+    joined = scipy.sparse.coo_matrix(
+        (np.concatenate([edges.data, np.ones(parts)]),
+         (np.concatenate([edges.row, np.full(parts, num)]),
+          np.concatenate([edges.col, roots]))), shape=(num + 1, num + 1)).tocsr()
+    _, parent = scipy.sparse.csgraph.breadth_first_order(
+        joined, num, directed=False, return_predecessors=True)
+    parent = parent[:num]
+    parent[roots] = roots
+    # A node's sign is the product of the flips along its path to the root, each flip
+    # saying whether a normal opposes its parent's. Pointer jumping multiplies them up the
+    # tree in O(log depth) vectorised rounds: `sign[i]` is the product from `i` up to
+    # `up[i]` (exclusive), and a root, its own parent, keeps +1.
+    sign = np.where(np.sum(n * n[parent], axis=1) < 0, -1.0, 1.0)
+    up = parent
+    while np.any(up != up[up]):
+        sign, up = sign * sign[up], up[up]
+    out = n * sign[:, None]
+    # Each part turned as a whole: away from its centroid on balance.
+    count = np.bincount(label, minlength=parts)
+    centre = np.stack([np.bincount(label, p[:, d], parts) for d in range(3)], 1) / count[:, None]
+    vote = np.bincount(label, np.sum(out * (p - centre[label]), axis=1), parts)
+    return np.where((vote[label] < 0)[:, None], -out, out)
 
 
 # ---------------------------------------------------------------------------------------
