@@ -13,12 +13,14 @@ noise, each with its triangle's normal. The posed vertices are the truth. Scenes
   landmarks: vertices picked by farthest-point sampling with their true positions.
 
 Methods take a `FitScene` and return the fitted source vertices `(V, 3)`: `METHODS` maps
-a row's name to that callable, so another method is one function and one entry. The
+a row's name to that callable, so another method is one function and one entry; every
+method that is not a baseline gets the issue's targets against `nricp_sumner`. The
 baselines are `trimesh.registration.nricp_sumner` and `nricp_amberg` with trimesh's
 default schedules (``use_faces=False``: the target is a point cloud). Metric: the mean
 (and max) distance of the fitted vertices to the truth, in percent of the rest mesh's
 bounding-box diagonal. Each method is timed on its first call (``first_s``, with any
-compilation) and on up to ``repeats`` further calls within a time budget.
+compilation) and then in interleaved rounds (every method once per round) within a time
+budget.
 
 Run alone with ``python -m benchmarks.suite_fit [--quick|--smoke] [--out DIR]``.
 """
@@ -44,8 +46,8 @@ COLUMNS = [
 #: The row every other is compared against, and the untimed reference row.
 SUMNER = "trimesh nricp_sumner"
 REST = "rest pose (unfitted)"
-# Seconds of repeated timing per method and scene after its first call.
-TIME_BUDGET_S = 30.0
+# Seconds of timed rounds per scene after the first calls (a round calls every method once).
+TIME_BUDGET_S = 90.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -213,21 +215,35 @@ BASELINES = frozenset(METHODS)
 # ---------------------------------------------------------------------------------------
 
 
-def _timed(fn, repeats: int, budget_s: float) -> dict:
-    """The first call's time, then up to ``repeats`` more within ``budget_s``; outputs
-    are made numpy arrays inside the timing (which also waits for JAX results)."""
-    t = time.perf_counter()
-    out = np.asarray(fn())
-    first = time.perf_counter() - t
-    runs = int(min(repeats, max(0, budget_s // max(first, 1e-9))))
-    times = []
-    for _ in range(runs):
+def _timed_interleaved(ctx, scene, methods: dict, repeats: int, budget_s: float) -> dict:
+    """Time every method on ``scene``: first calls in order (``first``, with any
+    compilation), then up to ``repeats`` rounds of one call of each method in turn, as many
+    as fit in ``budget_s``, so that swings of a shared machine's load fall on every method
+    alike. Outputs become numpy arrays inside the timing (which also waits for JAX).
+    Returns name -> {"first", "n", "out"[, "median", "min", "max"]}."""
+
+    def call(name):
         t = time.perf_counter()
-        out = np.asarray(fn())
-        times.append(time.perf_counter() - t)
-    stats = {"first": first, "n": runs, "out": out}
-    if times:
-        stats.update(median=float(np.median(times)), min=min(times), max=max(times))
+        out = np.asarray(methods[name](scene))
+        return time.perf_counter() - t, out
+
+    stats, times = {}, {name: [] for name in methods}
+    for name in methods:
+        ctx.advance(f"{scene.name}: {name}")
+        first, out = call(name)
+        stats[name] = {"first": first, "out": out}
+    one_round = sum(st["first"] for st in stats.values())
+    rounds = int(min(repeats, budget_s // max(one_round, 1e-9)))
+    for _ in range(rounds):
+        for name in methods:
+            ctx.advance(f"{scene.name}: {name} (timed round)")
+            elapsed, stats[name]["out"] = call(name)
+            times[name].append(elapsed)
+    for name, st in stats.items():
+        st["n"] = len(times[name])
+        if times[name]:
+            st.update(median=float(np.median(times[name])), min=min(times[name]),
+                      max=max(times[name]))
     return stats
 
 
@@ -251,9 +267,8 @@ def run(ctx: C.Context, methods: dict | None = None):
         mean, worst = vertex_error_pct(scene, scene.vertices)
         rows.append({**base, "method": REST, "mean_error_pct": mean, "max_error_pct": worst})
         by_name = {}
-        for name, fit in methods.items():
-            ctx.advance(f"{scene.name}: {name}")
-            t = _timed(lambda fit=fit: fit(scene), repeats, TIME_BUDGET_S)
+        timings = _timed_interleaved(ctx, scene, methods, repeats, TIME_BUDGET_S)
+        for name, t in timings.items():
             mean, worst = vertex_error_pct(scene, t["out"])
             row = {**base, "method": name, "first_s": t["first"], "mean_error_pct": mean,
                    "max_error_pct": worst}
@@ -295,9 +310,10 @@ def run(ctx: C.Context, methods: dict | None = None):
         "default schedules and distance_threshold (0.1, absolute), use_faces=False "
         "(point-cloud target), and the scene's landmarks where it has them. Timing: "
         "first_s is the first call; time_* are up to "
-        f"{repeats} further calls within {TIME_BUDGET_S:.0f} s per method and scene "
-        "(time_runs says how many). The ratios use time_median_s where measured, else "
-        "first_s.")
+        f"{repeats} further rounds, each calling every method once in turn (interleaved, "
+        f"so that the shared machine's load falls on all alike), as many as fit in "
+        f"{TIME_BUDGET_S:.0f} s per scene (time_runs says how many). The ratios use "
+        "time_median_s where measured, else first_s.")
     return rows, targets, notes
 
 
