@@ -117,6 +117,7 @@ def as_scan(points, normals=None, faces=None, *, k: int = 16, viewpoint=None,
 
 
 def _scan(points, file_normals, faces, *, normals, k, viewpoint, where) -> Scan:
+    k = _check_k(k)
     points = _as_points(points, where)
     faces = _as_faces(faces, len(points), where)
     if normals not in ("auto", "file"):
