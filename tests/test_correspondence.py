@@ -175,3 +175,12 @@ def test_errors():
             closest_points(source, target, max_distance=bad)
     with pytest.raises(ValueError, match="method"):
         closest_points(source, target, method="octree")
+
+
+def test_float32_points():
+    source, target = _clouds(seed=11)
+    c = closest_points(source.astype(np.float32), target.astype(np.float32), max_distance=0.3)
+    assert c.distances.dtype == np.float32 and c.indices.dtype == np.int32
+    idx, dist = _brute(source.astype(np.float32).astype(float), target.astype(np.float32))
+    np.testing.assert_array_equal(np.asarray(c.indices), idx)
+    np.testing.assert_allclose(np.asarray(c.distances), dist, rtol=1e-6)
