@@ -139,6 +139,9 @@ def test_gradient_at_fixed_indices():
     expect_t = np.zeros_like(target)
     np.add.at(expect_t, idx, -unit)
     np.testing.assert_allclose(np.asarray(gt), expect_t, atol=1e-14)
+    # the same through the traced search (host callback) under jit
+    gs_jit = jax.jit(jax.grad(total))(jnp.asarray(source), jnp.asarray(target))
+    np.testing.assert_allclose(np.asarray(gs_jit), unit, atol=1e-14)
     # central differences on one coordinate of one point (indices unchanged by the step)
     h = 1e-6
     e = np.zeros_like(source)

@@ -237,3 +237,20 @@ def test_face_normals_area_weighted_against_a_hand_case():
     # a vertex in no face has a zero row, and load/as_scan fill it by PCA
     v5 = np.vstack([v, [[5.0, 5.0, 5.0]]])
     assert np.all(face_normals_at_vertices(v5, f)[4] == 0)
+
+
+def test_binary_ply_point_cloud_with_float32_normals(tmp_path):
+    p = _sphere_points(300, seed=7)
+    rows = np.zeros(len(p), dtype=[(c, "<f4") for c in ("x", "y", "z", "nx", "ny", "nz")])
+    for i, c in enumerate("xyz"):
+        rows[c], rows["n" + c] = p[:, i], p[:, i]
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {len(p)}\n"
+              + "".join(f"property float {c}\n" for c in ("x", "y", "z", "nx", "ny", "nz"))
+              + "end_header\n")
+    path = tmp_path / "scanner.ply"
+    path.write_bytes(header.encode() + rows.tobytes())
+    scan = load_scan(path)
+    assert scan.normals_from == "file" and scan.points.dtype == np.float64
+    np.testing.assert_allclose(scan.points, p, atol=1e-7)
+    np.testing.assert_allclose(scan.normals, p, atol=1e-6)
