@@ -254,3 +254,21 @@ def test_binary_ply_point_cloud_with_float32_normals(tmp_path):
     assert scan.normals_from == "file" and scan.points.dtype == np.float64
     np.testing.assert_allclose(scan.points, p, atol=1e-7)
     np.testing.assert_allclose(scan.normals, p, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["bunny.off", "spot.ply", "cow-low-resolution.obj"])
+def test_shared_meshes_keep_load_mesh_order(name):
+    """A scan read from a mesh file has `load_mesh`'s vertices and faces, in its order (so
+    that vertex indices, landmarks among them, mean the same in both)."""
+    from benchmarks._common import MESH_DIR
+    from reddeform_jax._io.mesh import load_mesh
+
+    path = MESH_DIR / name
+    if not path.is_file():
+        pytest.skip(f"{path} not found")
+    scan, mesh = load_scan(path), load_mesh(path)
+    np.testing.assert_array_equal(scan.points, mesh.vertices)
+    np.testing.assert_array_equal(scan.faces, mesh.faces)
+    assert scan.normals_from == "faces"
+    # area-weighted against trimesh's angle-weighted vertex normals: close, same side
+    assert np.mean(np.sum(scan.normals * mesh.vertex_normals, axis=1) > 0.9) > 0.99
