@@ -10,7 +10,7 @@ import time
 import traceback
 from pathlib import Path
 
-SUITES = ("libigl", "scipy", "naive", "solvers", "scaling", "gradients", "natural")
+SUITES = ("libigl", "scipy", "naive", "solvers", "scaling", "gradients", "natural", "fit")
 
 
 def _parse(argv):

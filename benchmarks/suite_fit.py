@@ -326,8 +326,6 @@ def main(argv=None) -> int:
     alone, through the benchmarks' runner."""
     from . import __main__ as runner
 
-    if "fit" not in runner.SUITES:  # until the runner lists the suite itself
-        runner.SUITES = (*runner.SUITES, "fit")
     return runner.main(["run", "--suite", "fit", *(sys.argv[1:] if argv is None else argv)])
 
 

@@ -3,12 +3,17 @@ solver's problem and its linear algebra, the handle term, the binding and the
 set-up cache. Names here are kept stable between releases more loosely than those of
 `reddeform_jax`; modules not re-exported here may move without notice."""
 
+from ._geometry.correspondence import (
+    Correspondences as Correspondences,
+    closest_points as closest_points,
+)
 from ._geometry.neighbours import nearest_nodes as nearest_nodes
 from ._geometry.rigid import (
     matrix_to_quat_wxyz as matrix_to_quat_wxyz,
     quat_wxyz_to_matrix as quat_wxyz_to_matrix,
     skew as skew,
 )
+from ._io.scan import Scan as Scan, as_scan as as_scan, load_scan as load_scan
 from ._linear.cg import (
     LinearSolverConfig as LinearSolverConfig,
     block_jacobi as block_jacobi,
