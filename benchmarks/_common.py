@@ -76,6 +76,20 @@ def timed(fn: Callable, repeats: int = 5, warmup: int = 1) -> dict:
     }
 
 
+def without_setup_cache(fn: Callable) -> Callable:
+    """``fn`` with `rd.prepare`'s set-up cache emptied of set-ups before each call: a timed
+    `rd.solve` (or `rd.prepare`) then pays its set-up as a first solve with that model
+    does, never a cache hit. The term counts per model shape, which depend on shapes
+    only, stay cached."""
+    from reddeform_jax.internal import SETUP_CACHE
+
+    def call(*args, **kwargs):
+        SETUP_CACHE.clear("prepare")
+        return fn(*args, **kwargs)
+
+    return call
+
+
 def fmt_t(seconds: float | None) -> str:
     if seconds is None or not np.isfinite(seconds):
         return "n/a"

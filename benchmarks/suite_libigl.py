@@ -173,13 +173,17 @@ def _rd(ctx, scene, num_nodes, kw, label, full=True):
         model = rd.ReducedModel.from_points(scene.vertices, num_nodes=num_nodes, seed=0)
         return model, model.bind(v), rd.prepare(model, src, **kw)
 
-    setup_t = C.timed(setup, repeats=ctx.repeats if full else 1, warmup=1)
+    # Every timed set-up builds afresh: `rd.prepare` would answer a model and sources of
+    # the same content from its cache.
+    setup_t = C.timed(C.without_setup_cache(setup), repeats=ctx.repeats if full else 1,
+                      warmup=1)
     model, binding, prepared = setup_t["out"]
 
     # The prepared solve compiles itself (once per shape and setting), so it is called
-    # directly; an enclosing jax.jit would bake the mesh into the program as constants,
-    # which XLA's CPU backend runs several times slower. Deforming all vertices is one more
-    # jitted call.
+    # directly. (An enclosing jax.jit was once several times slower: under a trace the
+    # binding fell back to a brute-force top_k search, which XLA's CPU backend runs
+    # slowly; the search is now a host KD-tree there too.) Deforming all vertices is one
+    # more jitted call.
     deform = jax.jit(lambda t: rd.deform(model, t, v, binding=binding))
 
     def solve_and_deform(targets, init):

@@ -54,8 +54,10 @@ def run(ctx: C.Context):
             t = time.perf_counter()
             jax.block_until_ready(rd.solve(model, src, tg, solver=name).transforms)
             cold_rd = time.perf_counter() - t
-            tr = C.timed(lambda name=name: rd.solve(model, src, tg, solver=name),
-                         repeats=ctx.repeats, warmup=0)
+            # Set-up included (not a cache hit), as the naive side's time includes its own.
+            tr = C.timed(C.without_setup_cache(
+                lambda name=name: rd.solve(model, src, tg, solver=name)),
+                repeats=ctx.repeats, warmup=0)
             s = tr["out"]
             side_rows.append({**base, "side": f"rd.solve {name}", "cold_s": cold_rd,
                               **C.stats_row("time", tr), "iterations": int(s.num_steps),

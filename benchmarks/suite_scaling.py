@@ -53,11 +53,12 @@ def run(ctx: C.Context):
         src, tg = jnp.asarray(scene.sources), jnp.asarray(scene.targets)
         ident = rd.RigidTransforms.identity(n, src.dtype)
         kw = {"max_steps": 2} if n in one_iteration_only else {}
-        # rd.solve is called directly, as its docstring advises for repeated solves (it
-        # compiles itself once per shape and setting); an enclosing jax.jit would bake the
-        # model in as constants (measured 2.8x slower at 1k nodes on this CPU).
-        solve = lambda tg, init, model=model, src=src, kw=kw: rd.solve(
-            model, src, tg, init=init, **kw)
+        # rd.solve is called directly (it compiles itself once per shape and setting). A
+        # full solve includes its set-up, so the set-up cache is emptied before each call.
+        # (An enclosing jax.jit was once 2.8x slower at 1k nodes: under a trace the binding
+        # fell back to a brute-force top_k search; it is now a host KD-tree there too.)
+        solve = C.without_setup_cache(lambda tg, init, model=model, src=src, kw=kw: rd.solve(
+            model, src, tg, init=init, **kw))
         with C.PeakRSS() as mem:
             t = time.perf_counter()
             first = jax.block_until_ready(solve(tg, ident))

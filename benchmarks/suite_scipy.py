@@ -64,7 +64,9 @@ def run(ctx: C.Context):
         fun = lambda y: np.asarray(res_jit(jnp.asarray(y)))
         fun(y0)  # compile outside the timing
 
-        tm_rd = C.timed(lambda: rd.solve(model, src, tg, rtol=1e-8), repeats=ctx.repeats)
+        # Set-up included, as scipy's time includes all of its work.
+        tm_rd = C.timed(C.without_setup_cache(lambda: rd.solve(model, src, tg, rtol=1e-8)),
+                        repeats=ctx.repeats)
         sol = tm_rd["out"]
         e_rd = float(sol.energy)
 
@@ -105,6 +107,7 @@ def run(ctx: C.Context):
              "energy is the objective in world units (as Solution.energy reports it); "
              "energy_rel_diff is relative to the lower of the two. scipy's time includes its "
              "finite-difference Jacobians (the residual function is jitted and compiled "
-             "before timing); reddeform_jax's time is a warm rd.solve call. status is scipy's "
+             "before timing); reddeform_jax's time is a warm rd.solve call, its set-up "
+             "included (the set-up cache is emptied before each timed call). status is scipy's "
              "(1-4 converged, 0 hit max_nfev=1000).")
     return rows, targets, notes

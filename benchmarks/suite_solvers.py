@@ -35,8 +35,10 @@ def run(ctx: C.Context):
             t = time.perf_counter()
             jax.block_until_ready(rd.solve(model, src, tg, solver=solver).transforms)
             cold = time.perf_counter() - t
-            tm = C.timed(lambda solver=solver: rd.solve(model, src, tg, solver=solver),
-                         repeats=ctx.repeats, warmup=0)
+            # Full solves, set-up included (not a cache hit).
+            tm = C.timed(C.without_setup_cache(
+                lambda solver=solver: rd.solve(model, src, tg, solver=solver)),
+                repeats=ctx.repeats, warmup=0)
             s = tm["out"]
             group.append({"problem": f"{label} ({len(scene.vertices)} v)", "nodes": n,
                           "handles": int(src.shape[0]), "solver": solver, "cold_s": cold,

@@ -29,3 +29,31 @@ def test_benchmarks_run_writes_results(tmp_path):
         assert isinstance(doc["rows"], list) and isinstance(doc["targets"], list)
         assert (out / f"{suite}.md").read_text().startswith("# ")
     assert (out / "targets.md").is_file()
+
+
+def test_timed_solves_pay_their_set_up(monkeypatch):
+    """`without_setup_cache` empties the set-up cache of set-ups before each call, so a
+    timed `rd.solve` builds its set-up every time; term counts per shape stay cached."""
+    import numpy as np
+
+    import reddeform_jax as rd
+    from benchmarks import _common as C
+    from reddeform_jax._solvers import solve as _solve
+
+    cache = _solve.SetupCache(maxsize=8)
+    monkeypatch.setattr(_solve, "SETUP_CACHE", cache)
+    monkeypatch.setattr("reddeform_jax.internal.SETUP_CACHE", cache)
+    builds = []
+    make = _solve._prepare
+    monkeypatch.setattr(_solve, "_prepare", lambda *a: builds.append(1) or make(*a))
+    pts = np.random.default_rng(0).uniform(size=(200, 3)) * [1.0, 4.0, 1.0]
+    model = rd.ReducedModel.from_points(pts, num_nodes=12, seed=0)
+    src = pts[:8]
+    rd.prepare(model, src)
+    rd.prepare(model, src)
+    assert len(builds) == 1  # the cache answers the same content
+    timed = C.without_setup_cache(lambda: rd.prepare(model, src))
+    timed()
+    timed()
+    assert len(builds) == 3
+    assert [k[0] for k in cache._entries] == ["num_terms", "prepare"]

@@ -585,10 +585,16 @@ class SetupCache:
             while len(self._entries) > self.maxsize:
                 self._entries.popitem(last=False)
 
-    def clear(self) -> None:
+    def clear(self, kind: str | None = None) -> None:
+        """Empty the cache (and its counters), or drop only the entries of one ``kind``:
+        ``"prepare"`` (set-ups) or ``"num_terms"`` (term counts per model shape)."""
         with self._lock:
-            self._entries.clear()
-            self.hits = self.misses = 0
+            if kind is None:
+                self._entries.clear()
+                self.hits = self.misses = 0
+                return
+            for key in [k for k in self._entries if k[0] == kind]:
+                del self._entries[key]
 
     def __len__(self) -> int:
         return len(self._entries)
