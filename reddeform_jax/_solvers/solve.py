@@ -28,6 +28,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_batching import custom_vmap
 from jaxtyping import Array, Bool, Float, Int
 
 from .._geometry.rigid import RigidTransforms
@@ -125,6 +126,10 @@ def _argmin(params: _Params, support, init: RigidTransforms, spec: _Spec, proble
     built by the caller, without gradients) with its implicit gradient w.r.t. ``params``,
     from `init`; from rest (every transform the identity) its first step is to the
     handles' fitted start."""
+    return one_at_a_time(_minimise, problem, init, spec)
+
+
+def _minimise(problem, init: RigidTransforms, spec: _Spec) -> RawResult:
     start = problem.to_local(init)
     fitted = lambda: fitted_start(problem.handles, problem.nodes)
     start = jax.lax.cond(start.is_identity(), fitted, lambda: start)
@@ -132,6 +137,42 @@ def _argmin(params: _Params, support, init: RigidTransforms, spec: _Spec, proble
     t = problem.to_world(raw.transforms)
     finite = jnp.all(jnp.isfinite(t.quat_wxyz)) & jnp.all(jnp.isfinite(t.translation))
     return RawResult(t, raw.converged & finite, raw.num_steps)
+
+
+def one_at_a_time(fn: Callable, *args):
+    """``fn(*args)``, whose `jax.vmap` runs ``fn`` once per batch element, one after
+    another (`lax.map`), rather than batching its body.
+
+    A solver's loops and branches under `jax.vmap` run every branch for the whole batch
+    (a `lax.cond` on a batched predicate becomes a `select`) and every loop until its
+    slowest element is done: the batched re-solve of the armadillo rebuilt its
+    preconditioner and ran the Gauss–Newton fallback solve at every step. One solve per
+    element takes each element's own path: the same steps and the same answer as a loop
+    of single solves. Arguments the vmap leaves unbatched (a prepared problem) are shared,
+    not copied per element. ``args``' non-array leaves are static.
+    """
+    dynamic, static = eqx.partition(args, eqx.is_array)
+
+    @custom_vmap
+    def run(dynamic):
+        return fn(*eqx.combine(dynamic, static))
+
+    @run.def_vmap
+    def _rule(axis_size, in_batched, dynamic):
+        (batched,) = in_batched
+        leaves, treedef = jax.tree_util.tree_flatten(dynamic)
+        flags = treedef.flatten_up_to(batched)
+        mapped = [x for x, b in zip(leaves, flags) if b]
+
+        def one(xs):
+            it = iter(xs)
+            picked = [next(it) if b else x for x, b in zip(leaves, flags)]
+            return run(jax.tree_util.tree_unflatten(treedef, picked))
+
+        out = jax.lax.map(one, mapped)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return run(dynamic)
 
 
 @_argmin.def_fwd
