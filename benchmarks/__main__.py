@@ -26,6 +26,9 @@ def _parse(argv):
     r.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
     r.add_argument("--repeats", type=int, default=5, help="timed runs after warm-up (>= 5)")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    r.add_argument("--rows", action="append", default=[],
+                   help="run only the rows whose name contains this (repeatable; the "
+                        "natural suite), e.g. --rows 'solve:'")
     return p.parse_args(argv)
 
 
@@ -59,7 +62,8 @@ def main(argv=None) -> int:
 
     console = Console(stderr=True)
     ctx = _common.Context(quick=args.quick or args.smoke, smoke=args.smoke,
-                          repeats=max(2 if args.smoke else 5, args.repeats), device=args.device)
+                          repeats=max(2 if args.smoke else 5, args.repeats), device=args.device,
+                          rows=tuple(args.rows))
     info = _common.machine_info()
     console.print(f"[bold]benchmarks[/] on {info['cpu_model']} ({info['cores']} cores), "
                   f"{info['device']}, jax {info['jax']}; "

@@ -37,6 +37,7 @@ class Context:
     smoke: bool = False
     repeats: int = 5
     device: str = "cpu"
+    rows: tuple = ()  # substrings: suites with named rows run only the rows matching one
     advance: Callable[[str], None] = lambda text: None
     log: Callable[[str], None] = print
 

@@ -24,7 +24,7 @@ COLUMNS = ["call", "time_median_s", "time_min_s", "time_max_s", "time_runs", "tu
 MESH = "armadillo.obj"
 NUM_NODES = 300
 BATCH = 16
-SOLVE_BATCH = 2  # target sets of the vmapped solve (4 did not finish in 150 s, tuned too)
+SOLVE_BATCH = 8  # target sets of the vmapped solves
 NUDGES = 4  # target sets the solve rows cycle through (the interactive drag's updates)
 
 
@@ -325,18 +325,44 @@ def _solve_plain(f: Fixture) -> Case:
                 _tuned_solve(f), "prepare once, prepared.solve")
 
 
-def _solve_vmap(f: Fixture) -> Case:
+def _solve_batch(f: Fixture):
+    """`SOLVE_BATCH` target sets stacked (the nudges, cycled), and the tuned call over
+    them: `prepared.solve` per set, one after another (so the row's ratio is per update
+    against the tuned per-update time)."""
     import jax
     import jax.numpy as jnp
 
     import reddeform_jax as rd
 
-    batch = jnp.stack(f.nudges[:SOLVE_BATCH])
-    fn = jax.jit(jax.vmap(lambda tg: rd.solve(f.model, f.sources, tg, init=f.start).transforms))
+    sets = [f.nudges[i % len(f.nudges)] + 1e-4 * f.diag * (i // len(f.nudges))
+            for i in range(SOLVE_BATCH)]
     prepared = rd.prepare(f.model, f.sources)
-    tuned = jax.jit(jax.vmap(lambda p, tg: p.solve(tg, f.start).transforms, in_axes=(None, 0)))
-    return Case(lambda: fn(batch), lambda: tuned(prepared, batch),
-                f"jit(vmap) of prepared.solve over {SOLVE_BATCH} target sets", repeats=7)
+
+    def tuned():
+        out = [prepared.solve(tg, init=f.start).transforms for tg in sets]
+        return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *out)
+
+    return jnp.stack(sets), prepared, tuned
+
+
+def _solve_vmap(f: Fixture) -> Case:
+    import jax
+
+    import reddeform_jax as rd
+
+    batch, _, tuned = _solve_batch(f)
+    fn = jax.jit(jax.vmap(lambda tg: rd.solve(f.model, f.sources, tg, init=f.start).transforms))
+    return Case(lambda: fn(batch), tuned, f"prepared.solve on each of {SOLVE_BATCH} target sets",
+                repeats=7)
+
+
+def _solve_vmap_prepared(f: Fixture) -> Case:
+    import jax
+
+    batch, prepared, tuned = _solve_batch(f)
+    fn = jax.jit(jax.vmap(lambda p, tg: p.solve(tg, f.start).transforms, in_axes=(None, 0)))
+    return Case(lambda: fn(prepared, batch), tuned,
+                f"prepared.solve on each of {SOLVE_BATCH} target sets", repeats=7)
 
 
 def _solve_grad(f: Fixture) -> Case:
@@ -378,11 +404,10 @@ ROWS: list[tuple[str, Callable[[Fixture], Case]]] = [
     ("solve: jit, PreparedSolve traced", _solve_prepared_traced),
     ("solve: plain rd.solve per update", _solve_plain),
     ("solve: jit(value_and_grad w.r.t. targets) of a loss of deform(solve)", _solve_grad),
+    (f"solve: jit(vmap over {SOLVE_BATCH} target sets), model closed over", _solve_vmap),
+    (f"solve: jit(vmap over {SOLVE_BATCH} target sets) of prepared.solve",
+     _solve_vmap_prepared),
 ]
-# Not in ROWS: on the armadillo the vmapped solve (tuned or natural) sometimes never
-# returns on this 2-core machine (the process idles in a futex wait inside XLA).
-SLOW_ROWS = [(f"solve: jit(vmap over {SOLVE_BATCH} target sets), model closed over",
-              _solve_vmap)]
 
 
 def _fixture(ctx: C.Context) -> tuple[Fixture, str] | None:
@@ -464,6 +489,8 @@ def run(ctx: C.Context):
     repeats = max(ctx.repeats, 2 if ctx.smoke else 21)
     rows = []
     for name, setup in ROWS:
+        if ctx.rows and not any(part in name for part in ctx.rows):
+            continue
         ctx.advance(name)
         case = setup(fx)
         t, tuned = _timed_pair(case.call, case.tuned, min(repeats, case.repeats or repeats))
@@ -480,15 +507,21 @@ def run(ctx: C.Context):
     for name in ("deform: jit closing over model and numpy points",
                  "deform: jit, points traced (same points each call)",
                  "deform: jit, model traced, points closed over"):
-        r = by_name[name]
+        r = by_name.get(name)
+        if r is None:  # not run (--rows)
+            continue
         targets.append(C.target(f"{name} vs binding given", "<= 1.5x",
                                 f"{r['ratio_vs_tuned']:.2f}x", r["ratio_vs_tuned"] <= 1.5))
     for name, goal in (("solve: jit closing over model and numpy sources", 1.5),
                        ("solve: plain rd.solve per update", 1.5),
                        ("solve: jit, model and sources traced", 2.0),
                        ("solve: jit(value_and_grad w.r.t. targets) of a loss of deform(solve)",
-                        4.0)):
-        r = by_name[name]
+                        4.0),
+                       (f"solve: jit(vmap over {SOLVE_BATCH} target sets), model closed over",
+                        1.5)):
+        r = by_name.get(name)
+        if r is None:
+            continue
         targets.append(C.target(f"{name} vs {r['tuned']}", f"<= {goal:g}x",
                                 f"{r['ratio_vs_tuned']:.2f}x", r["ratio_vs_tuned"] <= goal))
     notes = (f"{mesh}: {len(fx.points)} vertices, {fx.model.num_nodes} nodes, K = "
@@ -498,5 +531,8 @@ def run(ctx: C.Context):
              "the output's largest entry (gradients). Rows with traced points or model "
              "re-evaluate the binding's weights (O(N K), with gathers) every call, which the "
              "tuned call does not; their search is a host KD-tree callback that answers a "
-             "repeated query from memory (the 'new points' row searches every call).")
+             "repeated query from memory (the 'new points' row searches every call). The vmapped "
+             f"solve rows solve {SOLVE_BATCH} target sets per call; their tuned call solves "
+             "the same sets one after another with prepared.solve, so their ratio is per "
+             "update against the tuned per-update time.")
     return rows, targets, notes
