@@ -57,13 +57,12 @@ def test_vmapped_inverses_keep_every_lapack_call_inline(num, d):
     np.testing.assert_allclose(fn(mats), np.linalg.inv(mats), rtol=1e-9, atol=1e-12)
 
 
-@pytest.fixture(scope="module")
-def bar():
+def _bar(num_nodes):
     mesh = trimesh.creation.box(extents=[4.0, 1.0, 1.0])
     for _ in range(3):
         mesh = mesh.subdivide()
     pts = np.asarray(mesh.vertices)
-    model = rd.ReducedModel.from_points(pts, num_nodes=80, seed=0)
+    model = rd.ReducedModel.from_points(pts, num_nodes=num_nodes, seed=0)
     x = pts[:, 0]
     left, right = np.flatnonzero(x < x.min() + 0.2), np.flatnonzero(x > x.max() - 0.2)
     src = pts[np.r_[left, right]]
@@ -71,16 +70,13 @@ def bar():
     turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     tg = src.copy()
     tg[len(left):] = src[len(left):] @ turn.T + [0.0, 0.5, 0.0]
-    prepared = rd.prepare(model, src)
-    assert not prepared.spec.options.linear.use_dense(80)  # the PCG path
-    return pts, model, prepared, jnp.asarray(tg)
+    return pts, model, rd.prepare(model, src), jnp.asarray(tg)
 
 
-def test_vmapped_solve_is_a_loop_of_solves(bar):
+def _check_vmapped_solve(pts, model, prepared, tg):
     """The vmapped prepared solve keeps every branch of the solver a branch (as many
     `cond`s as one solve has: none became a `select`), has no LAPACK call jaxlib would
     split, and gives each target set the answer and step count of its own solve."""
-    pts, model, prepared, tg = bar
     batch = jnp.stack([tg, tg + 0.05, tg - jnp.asarray([0.0, 0.1, 0.05])])
     one = lambda p, t: p.solve(t)
     vmapped = jax.vmap(one, in_axes=(None, 0))
@@ -100,3 +96,19 @@ def test_vmapped_solve_is_a_loop_of_solves(bar):
         moved = rd.deform(model, mine, pts, binding=binding)
         ref = rd.deform(model, single.transforms, pts, binding=binding)
         assert float(jnp.max(jnp.abs(moved - ref))) <= 1e-9 * scale
+
+
+def test_vmapped_dense_solve_is_a_loop_of_solves():
+    """A small model (dense Cholesky steps; its vmap once stalled at 30 nodes, a batch
+    of 5)."""
+    pts, model, prepared, tg = _bar(30)
+    assert prepared.spec.options.linear.use_dense(30)
+    _check_vmapped_solve(pts, model, prepared, tg)
+
+
+@pytest.mark.slow
+def test_vmapped_pcg_solve_is_a_loop_of_solves():
+    """The PCG path: handle blocks and a coarse level inverted in every rebuild."""
+    pts, model, prepared, tg = _bar(80)
+    assert not prepared.spec.options.linear.use_dense(80)
+    _check_vmapped_solve(pts, model, prepared, tg)
