@@ -273,7 +273,7 @@ def test_handle_groups_keep_connected_sets_whole(monkeypatch):
     """`handle_groups` puts every node under handles in exactly one group, never splits
     a connected set of nodes (nodes that share handles) of up to `MAX_HANDLE_BLOCK`, cuts
     larger ones, and packs small sets together."""
-    import reddeform_jax._terms.handles as constraints
+    import reddeform_jax._terms.cliques as constraints
 
     # Sets {0, 1, 2} (a chain), {5, 6} and {9} (a node under handles of its own).
     pairs = np.array([[0, 1], [1, 2], [0, 0], [5, 6], [9, 9]])
@@ -297,7 +297,7 @@ def test_handle_groups_keep_connected_sets_whole(monkeypatch):
 def test_grouped_handle_blocks(setup, monkeypatch):
     """With the nodes under handles cut into small groups (every node in exactly one,
     padding aside) the grouped preconditioner still lets PCG reach the exact solution."""
-    import reddeform_jax._terms.handles as constraints
+    import reddeform_jax._terms.cliques as constraints
     from reddeform_jax._linear.cg import normal_preconditioner
 
     model, moments, handles, pose, _ = setup

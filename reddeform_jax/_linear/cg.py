@@ -3,10 +3,10 @@
 The systems here act on per-node 6-vectors `(n, 6)`: Gauss–Newton's ``J^T J`` (positive
 semi-definite) or Newton's exact Hessian (``J^T J`` plus per-node rotation blocks, which
 may be indefinite; CG reports it). The iterative path never forms an ``n x n`` matrix: it
-needs a matrix-vector product, the 6x6 diagonal blocks, the dense block of the nodes under
-handles, and a small coarse level (`reddeform_jax._linear.coarse`); the direct path assembles
-``(6n, 6n)`` and is meant for small ``n`` where one factorisation beats many CG
-iterations.
+needs a matrix-vector product, the 6x6 diagonal blocks, the dense blocks of the groups of
+nodes the terms offer (those under handles), and a small coarse level
+(`reddeform_jax._linear.coarse`); the direct path assembles ``(6n, 6n)`` and is meant for
+small ``n`` where one factorisation beats many CG iterations.
 """
 
 from __future__ import annotations
@@ -172,9 +172,9 @@ def solve_normal(jac, rhs, damping, config: LinearSolverConfig, x0=None, rtol=No
     ``(J^T J + blockdiag(0, S) + damping I) x = rhs`` instead, which need not be positive
     definite (reported in the result's `indefinite`).
 
-    PCG's preconditioner is block Jacobi over the nodes, except that the nodes under
-    handles (when ``jac`` knows them) form blocks of neighbours that are inverted
-    exactly (`BlockJacobian.handle_block`), plus a coarse level; it is built
+    PCG's preconditioner is block Jacobi over the nodes, except that the groups of nodes
+    the terms offer (`BlockJacobian.groups`: the nodes under handles) form blocks that are
+    inverted exactly (`BlockJacobian.grouped_block`), plus a coarse level; it is built
     from ``J^T J`` alone, so it stays positive definite whatever ``S``. A `precondition`
     built earlier (`normal_preconditioner`, at a nearby pose) may be passed instead, and
     so may ``normal = jac.assembled()``. PCG stops on `rtol` in the preconditioner's
@@ -221,12 +221,12 @@ def _block_diag(blocks: Float[Array, "n 6 6"]) -> Float[Array, "6n 6n"]:
 
 def normal_preconditioner(jac, damping=0.0) -> Partial:
     """An approximate inverse of ``J^T J + damping I``: block Jacobi over the nodes, with
-    the nodes under handles as exactly inverted blocks (groups of neighbours),
-    plus the coarse correction of ``jac.coarse`` when it has one (`reddeform_jax._linear.coarse`)."""
+    the groups the terms offer (`BlockJacobian.groups`: the nodes under handles, as
+    groups of neighbours) as exactly inverted blocks, plus the coarse correction of
+    ``jac.coarse`` when it has one (`reddeform_jax._linear.coarse`)."""
     precondition = block_jacobi(jac.block_diagonal(), shift=damping)
-    nodes = jac.handle_block_nodes
-    if nodes is not None:
-        precondition = Partial(_with_block, precondition, nodes, jac.handle_block(damping))
+    if jac.groups is not None:
+        precondition = Partial(_with_block, precondition, jac.groups, jac.grouped_block(damping))
     if jac.coarse is not None:
         precondition = Partial(_additive, precondition, jac.coarse.correction(jac, damping))
     return precondition

@@ -8,9 +8,10 @@ rigid increment ``(V, Omega)`` about its centre ``c``; node ``i`` of the cluster
 which is exactly how a rigid motion of the cluster moves its nodes, so a global rigid
 motion is in the coarse space and costs no energy there.
 
-In the arms-and-scales form of `BlockJacobian` the coarse Jacobian ``J P`` is again a
-`BlockJacobian`, over the clusters: every arm measured from a node centre ``p_i`` is
-measured from its cluster's centre instead (``a -> a + p_i - c``). Its normal matrix
+In the arms-and-scales form of the terms' Jacobians the coarse Jacobian ``J P`` is again a
+`BlockJacobian`, over the clusters: every term re-measures each arm from its cluster's
+centre instead of the node centre ``p_i`` (``a -> a + p_i - c``,
+`AbstractTermJacobian.coarsened`). Its normal matrix
 ``P^T J^T J P`` is small, assembled densely and factorised once per linear solve; the
 preconditioner adds its correction ``P (P^T J^T J P)^-1 P^T`` to block Jacobi (two-level
 additive Schwarz).
@@ -24,7 +25,8 @@ import jax.numpy as jnp
 from jax.tree_util import Partial
 from jaxtyping import Array, Float, Int
 
-from .jacobian import BlockJacobian, RotatedGram, _point_gram
+from .._terms.term import point_gram
+from .jacobian import BlockJacobian
 from .spd import spd_solver
 
 NODES_PER_CLUSTER = 8
@@ -96,31 +98,15 @@ class CoarseLevel(eqx.Module):
         return jax.ops.segment_sum(rc, self.clusters.labels, self.clusters.num)
 
     def jacobian(self, jac: BlockJacobian) -> BlockJacobian:
-        """``J P`` as a `BlockJacobian` over the clusters (arms re-measured from the
-        cluster centres)."""
-        lab, d = self.clusters.labels, self.offset
-        gram = None
-        if jac.gram is not None:
-            g = jac.gram
-            da, db = d[g.a], d[g.b]
-            w = g.w[:, None]
-            ra, rb = g.ra + w * da, g.rb + w * db
-            mr = (
-                g.mr + g.ra[:, :, None] * db[:, None, :] + da[:, :, None] * g.rb[:, None, :]
-                + w[..., None] * da[:, :, None] * db[:, None, :]
-            )  # fmt: skip
-            gram = RotatedGram(lab[g.a], lab[g.b], g.w, ra, rb, mr)
-        return BlockJacobian(
-            lab[jac.pair_j], lab[jac.pair_k], jac.pair_scale,
-            jac.arm_j + d[jac.pair_j], jac.arm_k + d[jac.pair_k], jac.dir_j, jac.dir_k,
-            lab[jac.handle_nodes], jac.handle_scale, jac.handle_arm + d[jac.handle_nodes],
-            gram, None, None, self.clusters.num,
-        )  # fmt: skip
+        """``J P`` as a `BlockJacobian` over the clusters (every term's arms re-measured
+        from the cluster centres)."""
+        lab, d, num = self.clusters.labels, self.offset, self.clusters.num
+        return BlockJacobian(tuple(t.coarsened(lab, d, num) for t in jac.terms), None, None, num)
 
     def gram(self) -> Float[Array, "c 6 6"]:
         """``P^T P`` per cluster (the coarse image of a damping ``mu I``)."""
         eye = jnp.zeros((6, 6), self.offset.dtype).at[3:, 3:].set(jnp.eye(3))
-        blocks = _point_gram(jnp.ones_like(self.offset[:, 0]), self.offset) + eye
+        blocks = point_gram(jnp.ones_like(self.offset[:, 0]), self.offset) + eye
         return jax.ops.segment_sum(blocks, self.clusters.labels, self.clusters.num)
 
     def correction(self, jac: BlockJacobian, damping=0.0) -> Partial:

@@ -62,12 +62,12 @@ class StructuredNewtonDescent(optx.AbstractDescent):
     damped: bool = eqx.field(static=True)
 
     def _linearise(self, y, residual):
-        """The Jacobian, the gradient ``J^T r``, the handles' curvature sums (or None;
-        `Problem.gradient`) and the node rotations at ``y``."""
+        """The Jacobian, the gradient ``J^T r``, the terms' curvature sums (None where a
+        term computed none; `Problem.gradient`) and the node rotations at ``y``."""
         t = chart(self.base, y)
         jac = self.problem.jacobian(t)
-        grad, handle_turn = self.problem.gradient(jac, t, residual)
-        return jac, grad, handle_turn, t.rotation_matrix
+        grad, sums = self.problem.gradient(jac, t, residual)
+        return jac, grad, sums, t.rotation_matrix
 
     def init(self, y, f_info_struct):
         # optimistix queries the start before any step, so nothing is linearised here:
@@ -105,9 +105,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         if state.precondition is None:
             return None, state.built_at, None
         turn = jnp.einsum("nab,ncb->nac", rotation, state.built_at)
-        pairs = [(jac.pair_j, jac.pair_k)]
-        if jac.gram is not None:
-            pairs.append((jac.gram.a, jac.gram.b))
+        pairs = [p for p in (t.coupled() for t in jac.terms) if p is not None]
         # cos of the angle of turn_a^T turn_b is (tr(turn_a^T turn_b) - 1) / 2.
         cos = [(jnp.sum(turn[a] * turn[b], axis=(-2, -1)) - 1.0) / 2.0 for a, b in pairs]
         stale = jnp.min(jnp.concatenate(cos)) < np.cos(REBUILD_ANGLE)
@@ -147,9 +145,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         handle residuals are small: the share is about 1 there, and the term `cg_rtol`."""
         base, cg_rtol = self.base, self.options.linear.cg_rtol
         rest = base.is_identity()
-        pairs, handles = residual
-        energy = jnp.sum(pairs**2)
-        total = energy + jnp.sum(handles**2)
+        energy, total = self.problem.energy_share(residual)
         share = jnp.sqrt(energy / jnp.maximum(total, jnp.finfo(total.dtype).tiny))
         warm = jnp.clip(cg_rtol * share, 1e-3 * cg_rtol, cg_rtol)
         return jnp.where(rest, cg_rtol, warm).astype(total.dtype)
@@ -170,22 +166,24 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         return jax.lax.cond(done, answer, lambda: self._newton(y, f_info, state, objective))
 
     def _newton(self, y, f_info, state, objective):
-        jac, grad, handle_turn, rotation = self._linearise(y, f_info.residual)
+        jac, grad, sums, rotation = self._linearise(y, f_info.residual)
         # An inexact Newton step is still a descent step, so CG running out is no failure.
         rtol = self._cg_rtol(state, grad, f_info.residual)
         precondition, built_at, turned = self._refresh(jac, rotation, state)
         # The first step's Hessian takes the curvature of the energy's residuals only. The
-        # handles' residuals there are mostly the jump of their targets, which this step
-        # removes: their curvature describes the start, not the minimiser the step aims
-        # at, and made it indefinite (a re-solve after a nudge fell back to Gauss–Newton
-        # every time, and its next step was 5x larger: one more solve per update).
+        # other terms' residuals there are mostly the jump of their targets (the handles'),
+        # which this step removes: their curvature describes the start, not the minimiser
+        # the step aims at, and made it indefinite (a re-solve after a nudge fell back to
+        # Gauss–Newton every time, and its next step was 5x larger: one more solve per
+        # update).
         first = state.step == 0
-        pairs, handles = f_info.residual
-        curved = (pairs, jnp.where(first, 0.0, handles))
-        if handle_turn is not None:
-            handle_turn = jnp.where(first, 0.0, handle_turn)
+        drop = lambda term, x: x if term.regularises else jnp.where(first, 0.0, x)
+        terms = self.problem.terms
+        curved = tuple(drop(term, r) for term, r in zip(terms, f_info.residual, strict=True))
+        sums = tuple(None if s is None else drop(term, s)
+                     for term, s in zip(terms, sums, strict=True))  # fmt: skip
         newton, exact, refused = self._direction(
-            jac, grad, curved, rtol, turned, ~state.refused, handle_turn
+            jac, grad, curved, rtol, turned, ~state.refused, sums
         )
         exact = exact & ~first
         newton = without_free_motions(
@@ -216,13 +214,13 @@ class StructuredNewtonDescent(optx.AbstractDescent):
             stalled, precondition, built_at, refused, optx.RESULTS.successful,
         )  # fmt: skip
 
-    def _direction(self, jac, grad, residual, rtol, precondition, try_exact, handle_turn=None):
+    def _direction(self, jac, grad, residual, rtol, precondition, try_exact, sums=None):
         """The Newton direction with the exact Hessian when it is positive definite along
         the CG iterates and points downhill; the Gauss–Newton direction otherwise (far
         from a minimiser the residual curvature can make the Hessian indefinite), or
         at once when not `try_exact`. Also whether it is the exact Newton direction,
         solved to the requested tolerance, and whether the exact Hessian was tried and
-        refused. `handle_turn`: the handles' curvature sums (`Problem.gradient`), if known.
+        refused. `sums`: the terms' curvature sums (`Problem.gradient`), where known.
 
         A refused attempt is the dearest CG solve of its step (it runs until the negative
         curvature shows), so after one the next step does not try (10k nodes from the
@@ -244,7 +242,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         normal = jac.assembled()  # one assembly for the Newton solve and its fallback
 
         def newton():
-            sol = solve(curvature(jac, residual, handle_turn), normal)
+            sol = solve(curvature(jac, residual, sums), normal)
             downhill = jnp.sum(sol.value * grad) < 0
             usable = ~sol.indefinite & jnp.all(jnp.isfinite(sol.value)) & downhill
             return sol.value, usable, usable & sol.converged

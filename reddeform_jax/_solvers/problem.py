@@ -1,4 +1,4 @@
-"""The least-squares problem every solver works on: energy terms plus handle terms.
+"""The least-squares problem every solver works on: a sum of terms over the node transforms.
 
 Solvers see the problem in *normalised* coordinates (``x -> (x - c) / s`` with ``c`` the
 node centroid and ``s`` the node bounding-box diagonal), so that their tolerances mean the
@@ -24,9 +24,10 @@ from .._geometry.rigid import (
 )
 from .._linear.cg import normal_preconditioner
 from .._linear.coarse import Clusters, CoarseLevel
-from .._linear.jacobian import BlockJacobian, handle_gradient, handle_sums
-from .._terms.handles import HandleGram, Handles, constraint_residuals, target_moments
-from .._weights.density import PairMoments, pair_residuals
+from .._linear.jacobian import BlockJacobian
+from .._terms.pairs import PairTerm
+from .._terms.points import PointTerm
+from .._weights.density import PairMoments
 
 # `without_free_motions`: a global rigid motion is free when ``J`` sees it at most this
 # many times the steps' regularisation (per unit length of the motion).
@@ -34,30 +35,40 @@ FREE_MOTION = 1e3
 
 
 class Problem(eqx.Module):
-    """Pair moments and handles in normalised coordinates, with the normalisation."""
+    """A sum of terms (`reddeform_jax._terms.term.AbstractTerm`) over the node
+    transforms, in normalised coordinates, with the normalisation.
 
-    moments: PairMoments
-    handles: Handles
+    `terms`: the terms, in the order of `residuals`; `solve` builds (the energy's
+    `PairTerm`, the handles' `PointTerm`), and further terms follow those.
+    """
+
+    terms: tuple
     nodes: Float[Array, "n 3"]
     centre: Float[Array, " 3"]
     scale: Float[Array, ""]
-    gram: HandleGram | None
     clusters: Clusters | None  # the preconditioner's coarse level
     rest_preconditioner: object = None  # `normal_preconditioner` at rest, or None
-    # Where `sums_handles`: the targets' moments (`target_moments`), for `gradient`.
-    target_moments: Float[Array, "n 3 4"] | None = None
     # The handle points span a plane, so no global rigid motion is free and the steps
     # skip `without_free_motions` (known only for concrete sources; False when traced).
     pinned: bool = eqx.field(static=True, default=False)
 
     @classmethod
     def build(
-        cls, nodes, moments: PairMoments, handles: Handles, num_clusters: int = 0, sigma=None,
-        pinned: bool = False,
+        cls, nodes, moments: PairMoments, handles: PointTerm, num_clusters: int = 0, sigma=None,
+        pinned: bool = False, extra: tuple = (),
     ) -> Problem:
-        """`num_clusters`: clusters of the preconditioner's coarse level (0: none).
-        `sigma` `(n,)`: the node widths, whose largest is the length scale of a model whose
-        nodes span no length (a single node). `pinned`: see the field."""
+        """The energy's pair terms `moments`, the `handles` and any `extra` terms, in world
+        units (see `of_terms`)."""
+        return cls.of_terms(nodes, (PairTerm(moments), handles, *extra), num_clusters, sigma,
+                            pinned)  # fmt: skip
+
+    @classmethod
+    def of_terms(cls, nodes, terms, num_clusters: int = 0, sigma=None,
+                 pinned: bool = False) -> Problem:  # fmt: skip
+        """`terms` in world units, normalised here and `prepared`. `num_clusters`:
+        clusters of the preconditioner's coarse level (0: none). `sigma` `(n,)`: the node
+        widths, whose largest is the length scale of a model whose nodes span no length (a
+        single node). `pinned`: see the field."""
         # The normalisation does not change the minimiser, so it carries no gradient.
         centre = jax.lax.stop_gradient(jnp.mean(nodes, axis=0))
         extent = jax.lax.stop_gradient(jnp.max(nodes, axis=0) - jnp.min(nodes, axis=0))
@@ -65,24 +76,37 @@ class Problem(eqx.Module):
         if sigma is not None:
             scale = jnp.where(scale > 0, scale, jax.lax.stop_gradient(jnp.max(sigma)))
         scale = jnp.maximum(scale, jnp.finfo(nodes.dtype).tiny)
-        to = lambda x: (x - centre) / scale
-        moments = eqx.tree_at(
-            lambda m: (m.mean, m.chol), moments, (to(moments.mean), moments.chol / scale)
-        )
-        handles = eqx.tree_at(
-            lambda h: (h.sources, h.targets), handles, (to(handles.sources), to(handles.targets))
-        )
-        nodes = to(nodes)
-        gram = None if handles.cliques is None else HandleGram.build(handles, nodes)
+        nodes = (nodes - centre) / scale
+        terms = tuple(t.normalised(centre, scale).prepared(nodes) for t in terms)
         clusters = Clusters.farthest_point(nodes, num_clusters) if num_clusters else None
-        problem = cls(moments, handles, nodes, centre, scale, gram, clusters, pinned=pinned)
-        return problem._with_moments()
+        return cls(terms, nodes, centre, scale, clusters, pinned=pinned)
+
+    @property
+    def moments(self) -> PairMoments:
+        """The first `PairTerm`'s moments (the energy's)."""
+        return next(t for t in self.terms if isinstance(t, PairTerm)).moments
+
+    @property
+    def handle_index(self) -> int:
+        """Where the handles are among `terms`: the first `PointTerm`."""
+        return next(i for i, t in enumerate(self.terms) if isinstance(t, PointTerm))
+
+    @property
+    def handles(self) -> PointTerm:
+        return self.terms[self.handle_index]
+
+    @property
+    def gram(self):
+        """The handles' `HandleGram` (None without clique pairs)."""
+        return self.handles.gram
 
     def with_rest_preconditioner(self) -> Problem:
         """This problem with the PCG preconditioner of its rest pose (every transform the
         identity) attached: a solver carries it into the pose it is at
         (`reddeform_jax._linear.cg.rotated_preconditioner`) instead of building one per
-        solve. Its handle blocks do not depend on the targets."""
+        solve. Terms whose normal matrix depends on their targets (none do: handles and
+        point-to-plane data alike see only where their points are bound) would make it
+        stale with new targets."""
         n = self.nodes.shape[0]
         jac = self.jacobian(RigidTransforms.identity(n, self.nodes.dtype))
         return eqx.tree_at(
@@ -92,23 +116,17 @@ class Problem(eqx.Module):
         )
 
     def with_targets(self, targets: Float[Array, "L 3"]) -> Problem:
-        """The same problem with the handles' targets replaced (world units); of the rest
-        only `target_moments` depends on them, and is refreshed."""
+        """The same problem with the handles' targets replaced (world units); the sums
+        that depend on them (`PointTerm.with_targets`) are refreshed."""
         local = (targets - self.centre) / self.scale
-        return eqx.tree_at(lambda p: p.handles.targets, self, local)._with_moments()
+        i = self.handle_index
+        handles = self.terms[i].with_targets(local, self.nodes)
+        return self.with_term(i, handles)
 
-    def _with_moments(self) -> Problem:
-        """This problem with `target_moments` of its targets, where `gradient` uses them."""
-        if not self.sums_handles:
-            return self
-        moments = target_moments(self.handles, self.nodes)
-        return eqx.tree_at(lambda p: p.target_moments, self, moments, is_leaf=lambda x: x is None)
-
-    @property
-    def sums_handles(self) -> bool:
-        """Whether `gradient` takes the handles' part from the Gram blocks and the targets'
-        moments: with `gram`, in float64 (see `gradient`)."""
-        return self.gram is not None and jnp.finfo(self.nodes.dtype).eps < 1e-10
+    def with_term(self, i: int, term) -> Problem:
+        """The same problem with term ``i`` replaced (by one in normalised units)."""
+        terms = self.terms[:i] + (term,) + self.terms[i + 1 :]
+        return eqx.tree_at(lambda p: p.terms, self, terms)
 
     def to_local(self, t: RigidTransforms) -> RigidTransforms:
         return RigidTransforms(t.quat_wxyz, t.translation / self.scale)
@@ -116,34 +134,36 @@ class Problem(eqx.Module):
     def to_world(self, t: RigidTransforms) -> RigidTransforms:
         return RigidTransforms(t.quat_wxyz, t.translation * self.scale)
 
-    def residuals(self, t: RigidTransforms):
-        """``(pair residuals (T, 12), handle residuals (L, 3))`` in normalised units."""
-        return (
-            pair_residuals(self.moments, self.nodes, t),
-            constraint_residuals(self.handles, self.nodes, t),
-        )
+    def residuals(self, t: RigidTransforms) -> tuple:
+        """One array per term, in normalised units (``(pair residuals (T, 12), handle
+        residuals (L, 3), ...)`` for `solve`'s problems)."""
+        return tuple(term.residuals(self.nodes, t) for term in self.terms)
 
     def jacobian(self, t: RigidTransforms) -> BlockJacobian:
         coarse = None
         if self.clusters is not None:
             coarse = CoarseLevel.build(self.clusters, self.nodes + t.translation)
-        return BlockJacobian.build(self.moments, self.handles, self.nodes, t, self.gram, coarse)
+        return BlockJacobian.of_terms(self.terms, self.nodes, t, coarse)
 
     def gradient(self, jac: BlockJacobian, t: RigidTransforms, res):
-        """``J^T r`` at ``t`` (`jac` its Jacobian, `res` its residuals) and the handles'
-        curvature sums for `reddeform_jax._linear.jacobian.curvature` (None without `gram`).
-        With `gram` the handles' part comes from the Gram blocks and the targets'
-        moments (`handle_sums`), not from the L handle residuals: at the armadillo's
-        3,559 handles on 8 nodes each, a scatter of 28k rows per step becomes one of
-        1.2k. That form subtracts sums of size ``lambda |u|^2`` to get the residuals'
-        share, so it loses about ``|u| / |D(u) - u'|`` ulps: in float64 solutions move
-        by ~1e-12 of the diagonal (the armadillo), in float32 it would swamp the
-        gradient near a minimiser, which therefore keeps the sum over the handles."""
-        if not self.sums_handles:
-            return jac.rmv(res), None
-        centres = self.nodes + t.translation
-        force, moment = handle_sums(jac.gram, centres, t.rotation_matrix, self.target_moments)
-        return jac.rmv(res, handles=handle_gradient(force, moment)), moment
+        """``J^T r`` at ``t`` (`jac` its Jacobian, `res` its residuals) and per term the
+        curvature sums it computed on the way, or None (for
+        `reddeform_jax._linear.jacobian.curvature`): each term's `AbstractTerm.gradient`,
+        which may take sums prepared ahead of time (the handles' Gram blocks and targets'
+        moments) instead of its residuals."""
+        parts = [term.gradient(self.nodes, t, tj, r)
+                 for term, tj, r in zip(self.terms, jac.terms, res, strict=True)]  # fmt: skip
+        grad = parts[0][0]
+        for g, _ in parts[1:]:
+            grad = grad + g
+        return grad, tuple(s for _, s in parts)
+
+    def energy_share(self, res) -> tuple:
+        """``(energy, total)``: the sum of squares of the regularising terms' residuals and
+        of all of them."""
+        energy = sum(jnp.sum(r**2) for term, r in zip(self.terms, res, strict=True)
+                     if term.regularises)  # fmt: skip
+        return energy, sum_squares(res)
 
 
 def without_free_motions(
@@ -160,32 +180,25 @@ def without_free_motions(
     change along such a motion, so removing it loses no descent.
 
     ``J m`` of a global motion ``(v, omega)`` about the node centroid ``c`` needs no
-    product with ``J``: it turns every 3-vector of a pair residual (``e`` and the columns
-    of ``F``) by ``omega x``, and moves each handle point's ``D(u)`` by ``v + omega x
-    (D(u) - c)``; so ``J^T J`` on the six motions is a sum over the residuals, O(terms).
+    product with ``J``: every term gives ``J^T J`` on the six motions as a sum over its
+    residuals, O(terms) (`AbstractTerm.motion_gram`: a pair residual's 3-vectors turn by
+    ``omega x``, a point's ``D(u)`` moves by ``v + omega x (D(u) - c)``).
     A `Problem.pinned` problem returns ``x`` as it is."""
     if problem.pinned:
         return x
-    pairs, handles = residual
     centres = problem.nodes + t.translation
     n, dtype = centres.shape[0], x.dtype
     c = jnp.mean(centres, axis=0)
     eye = jnp.eye(3, dtype=dtype)
 
-    def spin_gram(w):  # sum of [w]x^T [w]x = |w|^2 I - w w^T over 3-vectors w `(m, 3)`
-        return jnp.sum(w * w) * eye - w.T @ w
-
     # |J m|^2 on the motions (translations, then rotations about c).
-    root = jnp.sqrt(problem.handles.weight)
-    arm = handles / root + problem.handles.targets - c  # D(u_l) - c
-    cross = -root**2 * jnp.sum(skew(arm), axis=0)
-    columns = jnp.swapaxes(pairs[:, 3:].reshape(-1, 3, 3), -1, -2).reshape(-1, 3)  # of F
-    turned = spin_gram(pairs[:, :3]) + spin_gram(columns) + root**2 * spin_gram(arm)
-    seen = jnp.block([[root**2 * arm.shape[0] * eye, cross], [cross.T, turned]])
+    seen = sum(term.motion_gram(problem.nodes, t, r, c)
+               for term, r in zip(problem.terms, residual, strict=True))  # fmt: skip
     # The motions' own Gram |m|^2, and the motions as steps `(6, n, 6)`.
     offset = centres - c
     zero = jnp.zeros_like(eye)
-    length = jnp.block([[n * eye, zero], [zero, n * eye + spin_gram(offset)]])
+    spin = jnp.sum(offset * offset) * eye - offset.T @ offset
+    length = jnp.block([[n * eye, zero], [zero, n * eye + spin]])
     ones = jnp.broadcast_to(eye, (n, 3, 3))
     moves = jnp.concatenate([ones, jnp.zeros_like(ones)], -1)  # (n, a, 6)
     turns = jnp.concatenate([skew(offset), ones], -1)  # rows a: (e_a x offset, e_a)

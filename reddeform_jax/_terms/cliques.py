@@ -1,0 +1,146 @@
+"""Clique structure of point terms: node pairs that share points, summed once.
+
+A point bound to K nodes couples them pairwise (a K-clique), but many points share the
+same pairs. `CliquePairs` finds the distinct pairs once per set of bound points (host
+work, from concrete indices); `HandleGram` sums the points' share of ``J^T J`` per pair in
+the rest frame, so that at any pose it costs O(Q) per product instead of O(L K^2)
+(`reddeform_jax._terms.points.PointJacobian`). `handle_groups` cuts the nodes under the
+points into the groups the preconditioner inverts exactly.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+
+class CliquePairs(eqx.Module):
+    """The distinct unordered node pairs ``a <= b`` that share a handle, found once.
+
+    Handles couple their K nodes pairwise (a K-clique each), but many handles share the
+    same pairs; the handle part of ``J^T J`` is summed per distinct pair (`HandleGram`),
+    which costs O(Q) per product instead of O(L K^2).
+
+    **Fields:** `pairs` `(Q, 2)` int, ``a <= b``; `index` `(L, K, K)` int, the pair of
+    ``(l, p, q)`` (in either order); `nodes` `(h,)` int, the distinct nodes under some
+    handle; `groups` `(G, m)` int, those nodes as the preconditioner inverts them
+    together (`handle_groups`), padded with -1.
+    """
+
+    pairs: Int[Array, "Q 2"]
+    index: Int[Array, "L K K"]
+    nodes: Int[Array, " h"]  # the distinct nodes that support some handle
+    groups: Int[Array, "G m"]
+
+    @classmethod
+    def from_indices(cls, indices) -> CliquePairs:
+        """From concrete `(L, K)` handle indices (numpy work, at the Python boundary)."""
+        idx = np.asarray(indices, dtype=np.int64)
+        n = int(idx.max(initial=0)) + 1
+        lo = np.minimum(idx[:, :, None], idx[:, None, :])
+        hi = np.maximum(idx[:, :, None], idx[:, None, :])
+        code = (lo * n + hi).reshape(-1)  # (a, b) as one integer
+        codes, inverse = np.unique(code, return_inverse=True)
+        pairs = np.stack([codes // n, codes % n], axis=1)
+        index = inverse.reshape(idx.shape + idx.shape[-1:])
+        nodes = np.unique(idx)
+        return cls(
+            jnp.asarray(pairs, jnp.int32), jnp.asarray(index, jnp.int32),
+            jnp.asarray(nodes, jnp.int32), jnp.asarray(handle_groups(pairs, nodes), jnp.int32),
+        )  # fmt: skip
+
+
+# The nodes under handles are inverted exactly in groups (`BlockJacobian.grouped_block` of
+# `reddeform_jax._linear.jacobian`): every connected set of them (nodes that share handles,
+# directly or through others) of up to MAX_HANDLE_BLOCK nodes is one piece, a larger one is
+# cut into pieces of at most MAX_HANDLE_GROUP neighbours, and the pieces are packed into
+# groups as large as the largest. Handles couple nothing across sets, so a group needs no
+# more than the largest set: the armadillo's 79 nodes under handles form sets of 32, 20, 19
+# and 8 nodes, so three groups of 192 rows instead of one block of 474, for the same CG
+# iterations (re-solve -5%). Cutting sets below MAX_HANDLE_BLOCK costs iterations (the
+# bunny's set of 76 cut in two: 27 -> 41 ms per re-solve); keeping very large ones whole
+# costs inversions (the 1k-node scaling solve: 193 nodes in one factorised block of 1158
+# rows 0.64 s, in four inverted groups 0.42 s).
+MAX_HANDLE_BLOCK = 128
+MAX_HANDLE_GROUP = 64
+
+
+def handle_groups(pairs: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+    """Groups `(G, m)` of the nodes under handles, padded with -1, from the node pairs
+    `(Q, 2)` that share a handle (see `MAX_HANDLE_BLOCK`): connected sets in reverse
+    Cuthill–McKee order (neighbours together), cut where too large, packed first-fit by
+    decreasing size."""
+    from scipy import sparse
+    from scipy.sparse import csgraph
+
+    h = len(nodes)
+    if h == 0:
+        return np.full((0, 1), -1, np.int64)
+    local = np.searchsorted(nodes, pairs)
+    graph = sparse.coo_matrix((np.ones(len(pairs)), (local[:, 0], local[:, 1])), (h, h))
+    graph = (graph + graph.T).tocsr()
+    num, label = csgraph.connected_components(graph, directed=False)
+    order = csgraph.reverse_cuthill_mckee(graph, symmetric_mode=True)
+    pieces = []
+    for c in range(num):
+        members = order[label[order] == c]
+        cuts = 1 if len(members) <= MAX_HANDLE_BLOCK else -(-len(members) // MAX_HANDLE_GROUP)
+        pieces += np.array_split(members, cuts)
+    pieces.sort(key=len, reverse=True)
+    size = len(pieces[0])
+    groups: list[list] = []
+    for piece in pieces:
+        room = [g for g in groups if sum(map(len, g)) + len(piece) <= size]
+        if room:
+            room[0].append(piece)
+        else:
+            groups.append([piece])
+    out = np.full((len(groups), size), -1, np.int64)
+    for i, g in enumerate(groups):
+        members = nodes[np.concatenate(g)]
+        out[i, : len(members)] = members
+    return out
+
+
+class HandleGram(eqx.Module):
+    """Per distinct pair ``q = (a, b)`` of `CliquePairs`, the sums over the points that
+    share it, with ``c_lk = sqrt(lambda w_l) phi_lk`` (`PointTerm.scales`) and ``d_lk =
+    u_l - g_k`` (rest frame): ``w = sum c_la c_lb``, ``da = sum c_la c_lb d_la``, ``db =
+    sum c_la c_lb d_lb`` and ``m = sum c_la c_lb d_la d_lb^T``. With the arms ``R_k d_lk``
+    every block of the points' ``J^T J`` is bilinear in them, so these sums give it exactly
+    (`reddeform_jax._terms.points.rotated_gram`).
+
+    Each unordered pair is kept once, the block ``(b, a)`` being the transpose of ``(a,
+    b)``: the sums run over both orders of every clique entry at half weight, so the
+    points' part of ``J^T J`` is ``sum_q (C_q + C_q^T)`` (`reddeform_jax._terms.term.
+    RotatedGram`), a node's own block ``(a, a)`` included.
+    """
+
+    a: Int[Array, " Q"]
+    b: Int[Array, " Q"]
+    w: Float[Array, " Q"]
+    da: Float[Array, "Q 3"]
+    db: Float[Array, "Q 3"]
+    m: Float[Array, "Q 3 3"]
+
+    @classmethod
+    def build(cls, handles, nodes) -> HandleGram:
+        """From a `reddeform_jax._terms.points.PointTerm` with `cliques`, unprojected."""
+        cl, idx = handles.cliques, handles.indices
+        c = handles.scales
+        d = handles.sources[:, None, :] - nodes[idx]
+        cc = 0.5 * (c[:, :, None] * c[:, None, :]).reshape(-1)
+        shape = idx.shape + idx.shape[-1:] + (3,)
+        dp = jnp.broadcast_to(d[:, :, None, :], shape).reshape(-1, 3)
+        dq = jnp.broadcast_to(d[:, None, :, :], shape).reshape(-1, 3)
+        # Entry (p, q) belongs to the pair (min, max) of its nodes.
+        swapped = (idx[:, :, None] > idx[:, None, :]).reshape(-1, 1)
+        da, db = jnp.where(swapped, dq, dp), jnp.where(swapped, dp, dq)
+        q, num = cl.index.reshape(-1), cl.pairs.shape[0]
+        seg = lambda x: jax.ops.segment_sum(x, q, num)
+        m = seg(cc[:, None, None] * da[:, :, None] * db[:, None, :])
+        return cls(cl.pairs[:, 0], cl.pairs[:, 1], seg(cc), seg(cc[:, None] * da),
+                   seg(cc[:, None] * db), m)  # fmt: skip
