@@ -1,7 +1,8 @@
 """What tests, benchmarks and advanced users reach for below the public surface: the
-solver's problem and its linear algebra, the handle term, the binding and the
-set-up cache. Names here are kept stable between releases more loosely than those of
-`reddeform_jax`; modules not re-exported here may move without notice."""
+solver's problem and its linear algebra, the terms (the energy's pair terms, point terms
+such as the handles), the binding and the set-up cache. Names here are kept stable
+between releases more loosely than those of `reddeform_jax`; modules not re-exported here
+may move without notice."""
 
 from ._geometry.neighbours import nearest_nodes as nearest_nodes
 from ._geometry.rigid import (
@@ -36,5 +37,12 @@ from ._terms.handles import (
     Handles as Handles,
     constraint_residuals as constraint_residuals,
     fitted_start as fitted_start,
+)
+from ._terms.pairs import PairJacobian as PairJacobian, PairTerm as PairTerm
+from ._terms.points import PointJacobian as PointJacobian, PointTerm as PointTerm
+from ._terms.term import (
+    AbstractTerm as AbstractTerm,
+    AbstractTermJacobian as AbstractTermJacobian,
+    RotatedGram as RotatedGram,
 )
 from ._weights.families import bind as bind, support_size as support_size

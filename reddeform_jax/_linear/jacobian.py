@@ -1,4 +1,4 @@
-"""The block-sparse Jacobian of a sum of terms w.r.t. per-node left increments (design.md §6).
+"""The block-sparse Jacobian of a sum of terms w.r.t. per-node left increments (design.md §7).
 
 A `BlockJacobian` is a tuple of the terms' own Jacobians
 (`reddeform_jax._terms.term.AbstractTermJacobian`), in the problem's term order, so its

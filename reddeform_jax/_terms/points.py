@@ -9,7 +9,7 @@ them) and an optional projector ``P_l`` `(m, 3)` per point. Its residual is
 ``m`` numbers per point (3 without a projector). Point-to-plane data takes ``P = n^T``
 (the scalar ``n . (D(u) - t)``) or ``P = n n^T``; both give the same objective.
 
-Under node-centred left increments (design.md §4, §6), with ``c_lk = sqrt(lambda w_l)
+Under node-centred left increments (design.md §4, §7), with ``c_lk = sqrt(lambda w_l)
 phi_lk`` and the arm ``a_lk = T_k(u_l) - p_k``:
 ``dr_l = P_l sum_k c_lk (v_k + omega_k x a_lk)``, so ``J^T r`` sums ``(c rho, c a x rho)``
 with ``rho = P^T r``, and the curvature sums ``c rho a^T`` (`reddeform_jax._terms.term`).

@@ -1,4 +1,4 @@
-"""What a term of the least-squares problem gives the solvers (design.md §6).
+"""What a term of the least-squares problem gives the solvers (design.md §7).
 
 The objective over the node transforms is a sum of terms, ``sum_t |r_t(T)|^2``. A term
 (`AbstractTerm`) gives its residuals at a pose, its linearisation there
