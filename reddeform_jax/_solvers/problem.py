@@ -104,9 +104,9 @@ class Problem(eqx.Module):
         """This problem with the PCG preconditioner of its rest pose (every transform the
         identity) attached: a solver carries it into the pose it is at
         (`reddeform_jax._linear.cg.rotated_preconditioner`) instead of building one per
-        solve. Terms whose normal matrix depends on their targets (none do: handles and
-        point-to-plane data alike see only where their points are bound) would make it
-        stale with new targets."""
+        solve. ``J^T J`` depends on where the terms' points are bound, on their weights and
+        projectors, never on their targets: `with_targets` keeps it, new weights or
+        projectors (a robust reweighting) call for a new one."""
         n = self.nodes.shape[0]
         jac = self.jacobian(RigidTransforms.identity(n, self.nodes.dtype))
         return eqx.tree_at(
