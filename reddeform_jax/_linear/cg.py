@@ -201,7 +201,8 @@ def normal_preconditioner(jac, damping=0.0, precision="single") -> Partial:
     the large blocks' stored inverses (`CG.inverse_precision`)."""
     precondition = block_jacobi(jac.block_diagonal(), shift=damping)
     if jac.groups is not None:
-        precondition = Partial(_with_block, precondition, jac.groups, jac.grouped_block(damping, precision))
+        block = jac.grouped_block(damping, precision)
+        precondition = Partial(_with_block, precondition, jac.groups, block)
     if jac.coarse is not None:
         coarse = jac.coarse.correction(jac, damping, precision)
         precondition = Partial(_additive, precondition, coarse)

@@ -179,10 +179,6 @@ class BlockJacobian(eqx.Module):
         mat = mat + (damping + 1e-12 * scale + jnp.finfo(mat.dtype).tiny) * eye
         return Partial(_grouped, spd_solver(mat, precision))
 
-    def handle_block(self, damping, precision="single"):
-        """`grouped_block`, by its former name."""
-        return self.grouped_block(damping, precision)
-
     def dense_normal(self) -> Float[Array, "6n 6n"]:
         """``J^T J`` as a dense `(6n, 6n)` matrix, assembled from blocks (small ``n`` only)."""
         n = self.num_nodes
