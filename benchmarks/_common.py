@@ -37,6 +37,7 @@ class Context:
     smoke: bool = False
     repeats: int = 5
     device: str = "cpu"
+    rows: tuple = ()  # substrings: suites with named rows run only the rows matching one
     advance: Callable[[str], None] = lambda text: None
     log: Callable[[str], None] = print
 
@@ -74,6 +75,20 @@ def timed(fn: Callable, repeats: int = 5, warmup: int = 1) -> dict:
         "n": len(times),
         "out": out,
     }
+
+
+def without_setup_cache(fn: Callable) -> Callable:
+    """``fn`` with `rd.prepare`'s set-up cache emptied of set-ups before each call: a timed
+    `rd.solve` (or `rd.prepare`) then pays its set-up as a first solve with that model
+    does, never a cache hit. The term counts per model shape, which depend on shapes
+    only, stay cached."""
+    from reddeform_jax.internal import SETUP_CACHE
+
+    def call(*args, **kwargs):
+        SETUP_CACHE.clear("prepare")
+        return fn(*args, **kwargs)
+
+    return call
 
 
 def fmt_t(seconds: float | None) -> str:

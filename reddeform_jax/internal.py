@@ -1,14 +1,20 @@
 """What tests, benchmarks and advanced users reach for below the public surface: the
-solver's problem and its linear algebra, the handle term, the binding and the
-set-up cache. Names here are kept stable between releases more loosely than those of
-`reddeform_jax`; modules not re-exported here may move without notice."""
+solver's problem and its linear algebra, the terms (the energy's pair terms, point terms
+such as the handles), the binding and the set-up cache. Names here are kept stable
+between releases more loosely than those of `reddeform_jax`; modules not re-exported here
+may move without notice."""
 
+from ._geometry.correspondence import (
+    Correspondences as Correspondences,
+    closest_points as closest_points,
+)
 from ._geometry.neighbours import nearest_nodes as nearest_nodes
 from ._geometry.rigid import (
     matrix_to_quat_wxyz as matrix_to_quat_wxyz,
     quat_wxyz_to_matrix as quat_wxyz_to_matrix,
     skew as skew,
 )
+from ._io.scan import Scan as Scan, as_scan as as_scan, load_scan as load_scan
 from ._linear.cg import (
     LinearSolverConfig as LinearSolverConfig,
     block_jacobi as block_jacobi,
@@ -38,5 +44,12 @@ from ._terms.handles import (
     Handles as Handles,
     constraint_residuals as constraint_residuals,
     fitted_start as fitted_start,
+)
+from ._terms.pairs import PairJacobian as PairJacobian, PairTerm as PairTerm
+from ._terms.points import PointJacobian as PointJacobian, PointTerm as PointTerm
+from ._terms.term import (
+    AbstractTerm as AbstractTerm,
+    AbstractTermJacobian as AbstractTermJacobian,
+    RotatedGram as RotatedGram,
 )
 from ._weights.families import bind as bind, support_size as support_size
