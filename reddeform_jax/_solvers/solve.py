@@ -36,7 +36,7 @@ from .._geometry.validate import check_choice, check_points, is_concrete, is_tra
 from .._linear.cg import LinearSolverConfig, normal_preconditioner, pcg, rotation_mv
 from .._linear.jacobian import curvature
 from .._model.model import ReducedModel, _StaticArray
-from .._terms.handles import CliquePairs, Handles, fitted_start
+from .._terms.handles import MAX_HANDLE_BLOCK, CliquePairs, Handles, fitted_start, handle_groups
 from .._weights.families import bind, support_size
 from . import common as _common
 from .common import RawResult, SolverOptions
@@ -444,9 +444,11 @@ def _prepare(model, sources, energy, solver, constraint_weight, method, pair_wei
             indices = primal.support_indices(sources_value)
     else:
         indices = model.support_indices(sources)
-    cliques = None
+    clique_columns = min(model.k_support, k)
     if not is_traced(indices):  # handles sharing node pairs are summed per pair
-        cliques = CliquePairs.from_indices(np.asarray(indices)[:, : min(model.k_support, k)])
+        cliques = CliquePairs.from_indices(np.asarray(indices)[:, :clique_columns])
+    else:
+        cliques = traced_cliques(indices[:, :clique_columns], model.num_nodes)
     linear = LinearSolverConfig(linear_solver, cg_rtol, cg_max_steps)
 
     # Tolerances below the working precision cannot be met (float32 has eps ~ 1e-7).
@@ -473,6 +475,65 @@ def _prepare(model, sources, energy, solver, constraint_weight, method, pair_wei
         )
     repeated = None if sources_value is None else _repeated_sources(sources_value)
     return PreparedSolve(params, support, spec, problem, repeated)
+
+
+def traced_cliques(indices: Int[Array, "L K"], num_nodes: int) -> CliquePairs:
+    """`CliquePairs.from_indices` of traced handle indices, found on the host by a
+    `jax.pure_callback`, in arrays of static sizes: the bounds the indices' shape and the
+    node count allow, padded.
+
+    - `pairs` `(Q_max, 2)`, ``Q_max = min(n (n + 1) / 2, L K (K + 1) / 2)``: the real pairs
+      first, then ``(0, 0)``, which no entry of `index` refers to, so that its Gram blocks
+      are zero and every product is the unpadded one;
+    - `index` `(L, K, K)` as is; `nodes` `(h_max,)`, ``h_max = min(n, L K)``, padded with -1;
+    - `groups` `(G_max, m)`, ``m = min(MAX_HANDLE_BLOCK, h_max)``, ``G_max = 2 h_max // m +
+      1``, padded with -1: the concrete groups row by row when they fit (the same
+      preconditioner), else those rows packed first-fit, largest first, into rows of
+      ``m`` (first fit leaves at most one row half empty, hence ``G_max``).
+
+    Without this the traced set-up had no clique structure, and its solve used neither
+    the handles' Gram sums nor their exact preconditioner blocks (armadillo, 300 nodes: 9
+    Newton steps and 9 s per re-solve against 4 steps and 27 ms).
+    """
+    num, k = indices.shape
+    q_max = min(num_nodes * (num_nodes + 1) // 2, num * k * (k + 1) // 2)
+    h_max = min(num_nodes, num * k)
+    m = max(1, min(MAX_HANDLE_BLOCK, h_max))
+    g_max = 2 * h_max // m + 1
+
+    def host(idx):
+        # `CliquePairs.from_indices` in numpy (no jax inside a callback).
+        idx = np.asarray(idx, dtype=np.int64)
+        n = int(idx.max(initial=0)) + 1
+        lo = np.minimum(idx[:, :, None], idx[:, None, :])
+        hi = np.maximum(idx[:, :, None], idx[:, None, :])
+        codes, inverse = np.unique((lo * n + hi).reshape(-1), return_inverse=True)
+        found = np.stack([codes // n, codes % n], axis=1)
+        pairs = np.zeros((q_max, 2), np.int32)
+        pairs[: len(found)] = found
+        index = inverse.reshape(idx.shape + idx.shape[-1:]).astype(np.int32)
+        distinct = np.unique(idx)
+        nodes = np.full(h_max, -1, np.int32)
+        nodes[: len(distinct)] = distinct
+        rows = [r[r >= 0] for r in handle_groups(found, distinct)]
+        if len(rows) > g_max or any(len(r) > m for r in rows):  # pack rows into rows of m
+            packed: list[list] = []
+            for r in sorted(rows, key=len, reverse=True):
+                fits = [p for p in packed if len(p) + len(r) <= m]
+                fits[0].extend(r) if fits else packed.append(list(r))
+            rows = packed
+        groups = np.full((g_max, m), -1, np.int32)
+        for i, r in enumerate(rows):
+            groups[i, : len(r)] = r
+        return pairs, index, nodes, groups
+
+    shapes = (jax.ShapeDtypeStruct((q_max, 2), jnp.int32),
+              jax.ShapeDtypeStruct((num, k, k), jnp.int32),
+              jax.ShapeDtypeStruct((h_max,), jnp.int32),
+              jax.ShapeDtypeStruct((g_max, m), jnp.int32))  # fmt: skip
+    out = jax.pure_callback(host, shapes, jax.lax.stop_gradient(indices),
+                            vmap_method="sequential")  # fmt: skip
+    return CliquePairs(*out)
 
 
 def _primal(x):

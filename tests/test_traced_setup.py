@@ -1,0 +1,74 @@
+"""The set-up of a solve with traced model and sources keeps the handles' clique
+structure (found on the host through a callback, padded to static sizes), so the traced
+solve takes the steps of the concrete one and gives its answer."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+import reddeform_jax as rd
+from reddeform_jax._solvers import solve as _solve
+from reddeform_jax._terms.handles import CliquePairs
+
+
+def _bar(num_nodes=80):
+    mesh = trimesh.creation.box(extents=[4.0, 1.0, 1.0])
+    for _ in range(3):
+        mesh = mesh.subdivide()
+    pts = np.asarray(mesh.vertices)
+    model = rd.ReducedModel.from_points(pts, num_nodes=num_nodes, seed=0)
+    x = pts[:, 0]
+    left, right = np.flatnonzero(x < x.min() + 0.2), np.flatnonzero(x > x.max() - 0.2)
+    src = pts[np.r_[left, right]]
+    c, s = np.cos(0.6), np.sin(0.6)
+    turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    tg = src.copy()
+    tg[len(left):] = src[len(left):] @ turn.T + [0.0, 0.5, 0.0]
+    return pts, model, src, tg
+
+
+@pytest.mark.parametrize("cut", [False, True])
+def test_traced_cliques_are_the_concrete_ones_padded(cut, monkeypatch):
+    """Pairs, index and nodes are the concrete ones followed by padding; the groups are
+    the concrete rows (or, when those do not fit the static layout, the same nodes packed
+    into rows of `MAX_HANDLE_BLOCK`), each node once."""
+    pts, model, src, _ = _bar()
+    if cut:  # tiny pieces: more concrete rows than the static layout has
+        monkeypatch.setattr("reddeform_jax._terms.handles.MAX_HANDLE_BLOCK", 2)
+        monkeypatch.setattr("reddeform_jax._terms.handles.MAX_HANDLE_GROUP", 1)
+    indices = np.asarray(model.support_indices(src))[:, : model.k_support]
+    ref = CliquePairs.from_indices(indices)
+    got = jax.jit(lambda i: _solve.traced_cliques(i, model.num_nodes))(jnp.asarray(indices))
+    num, k = indices.shape
+    n = model.num_nodes
+    q = len(ref.pairs)
+    assert got.pairs.shape == (min(n * (n + 1) // 2, num * k * (k + 1) // 2), 2)
+    np.testing.assert_array_equal(got.pairs[:q], ref.pairs)
+    assert not np.any(np.asarray(got.pairs[q:]))
+    np.testing.assert_array_equal(got.index, ref.index)
+    h = len(ref.nodes)
+    np.testing.assert_array_equal(got.nodes[:h], ref.nodes)
+    assert np.all(np.asarray(got.nodes[h:]) == -1)
+    groups = np.asarray(got.groups)
+    members = groups[groups >= 0]
+    np.testing.assert_array_equal(np.sort(members), np.asarray(ref.nodes))
+    if not cut:
+        g, m = ref.groups.shape
+        np.testing.assert_array_equal(groups[:g, :m], ref.groups)
+        assert np.all(groups[g:] == -1) and np.all(groups[:, m:] == -1)
+
+
+@pytest.mark.slow
+def test_solve_with_traced_model_and_sources_takes_the_concrete_steps():
+    pts, model, src, tg = _bar()
+    concrete = rd.solve(model, src, tg)
+    traced = jax.jit(lambda m, s, t: rd.solve(m, s, t))(model, jnp.asarray(src), jnp.asarray(tg))
+    assert bool(traced.converged)
+    assert int(traced.num_steps) == int(concrete.num_steps)
+    binding = model.bind(pts)
+    moved = rd.deform(model, traced.transforms, pts, binding=binding)
+    ref = rd.deform(model, concrete.transforms, pts, binding=binding)
+    scale = float(np.linalg.norm(pts.max(0) - pts.min(0)))
+    assert float(jnp.max(jnp.abs(moved - ref))) <= 1e-9 * scale
