@@ -153,3 +153,19 @@ def test_progress_reports_every_accepted_step_also_under_jit(bar):
     count = len(first)
     solve(targets, lambda *a: second.append(a))
     assert len(first) == count and len(second) == count
+
+
+def test_a_new_progress_callable_reuses_the_compiled_solve(bar):
+    """Called directly, the prepared solve compiles its channel in, not the callable: a
+    fresh ``lambda`` per call compiles nothing new, and each call's reports reach its
+    own callable only."""
+    from benchmarks._common import CompileCounter
+
+    model, sources, targets = bar
+    prepared = rd.prepare(model, sources)
+    first, second = [], []
+    prepared.solve(targets, progress=lambda *a: first.append(a))
+    with CompileCounter() as compiled:
+        sol = prepared.solve(targets, progress=lambda *a: second.append(a))
+    assert compiled.count == 0
+    assert len(second) == len(first) == int(sol.num_steps)

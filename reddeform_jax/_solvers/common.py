@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import abc
+import contextlib
 import functools
 import math
 import numbers
+import threading
 from collections.abc import Callable
 
 import equinox as eqx
@@ -104,6 +106,35 @@ class AbstractSolver(eqx.Module):
     @abc.abstractmethod
     def minimise(self, problem, init: RigidTransforms, options: SolverOptions) -> RawResult:
         """Minimise `problem`'s objective from `init` (normalised coordinates)."""
+
+
+class ProgressChannel:
+    """A compiled loop's progress reports, forwarded to whichever callable listens now.
+
+    A compiled program keeps its host callback for good, so a callable baked into it
+    would compile the solve again for every new callable (a fresh ``lambda`` per call).
+    A `PreparedSolve` owns one channel and bakes it in instead; each eager call lends it
+    the user's callable for its duration (`listening`). One call listens at a time."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._listener: Callable | None = None
+
+    def __call__(self, step: int, energy: float, handle_error: float) -> None:
+        listener = self._listener
+        if listener is not None:
+            listener(step, energy, handle_error)
+
+    @contextlib.contextmanager
+    def listening(self, fn: Callable):
+        """Forward reports to ``fn`` inside the block (the caller waits there for its
+        result, so that every report has arrived)."""
+        with self._lock:
+            self._listener = fn
+            try:
+                yield
+            finally:
+                self._listener = None
 
 
 def _call(fn, step, energy, handle_error):

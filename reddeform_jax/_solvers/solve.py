@@ -37,9 +37,10 @@ from .._linear.cg import normal_preconditioner, pcg, rotation_mv
 from .._linear.jacobian import curvature
 from .._linear.linear_solvers import AbstractLinearSolver, as_linear_solver
 from .._model.model import ReducedModel, _StaticArray
-from .._terms.handles import MAX_HANDLE_BLOCK, CliquePairs, Handles, fitted_start, handle_groups
+from .._terms.cliques import MAX_HANDLE_BLOCK, CliquePairs, handle_groups
+from .._terms.handles import Handles, fitted_start
 from .._weights.families import bind, support_size
-from .common import AbstractSolver, RawResult, SolverOptions
+from .common import AbstractSolver, ProgressChannel, RawResult, SolverOptions
 from .jaxopt_lm import JaxoptLM
 from .linearize_project import LinearizeProject
 from .optimistix_gn import GaussNewton, LevenbergMarquardt
@@ -307,11 +308,11 @@ def solve(
     - `progress`: optional ``progress(step, energy, max_handle_error)`` called on the host
       at every accepted iteration (world units), through `jax.debug.callback`; `solve`
       returns once every call is made. Also under an enclosing `jax.jit` (and once per
-      batch element under `jax.vmap`). The callable is part of the compiled program:
-      the same callable reuses the compilation; a new one (a fresh ``lambda`` per call)
-      compiles the solve again, about as long as its first call takes, and JAX keeps
-      that program while the callable lives. A program with a callback is never written
-      to JAX's persistent compilation cache. `JaxoptLM` reports nothing (jaxopt's loop
+      batch element under `jax.vmap`). Called directly, one compilation serves every
+      callable (the prepared solve's `ProgressChannel` is compiled in, and forwards to
+      the callable of the call); under an enclosing trace the callable itself is part of
+      that program, so a new one compiles it again. A program with a callback is never
+      written to JAX's persistent compilation cache. `JaxoptLM` reports nothing (jaxopt's loop
       has no hook).
     - The keyword form of the options, kept as aliases: `max_steps`, `rtol`, `xtol`,
       `damping`, `exact_hessian` set the solver's options of those names (a solver given
@@ -367,8 +368,8 @@ class PreparedSolve(eqx.Module):
     pytree: pass it through `jax.jit` and `jax.vmap` like any other argument.
 
     `solve(targets, init=None, progress=None)` is `reddeform_jax.solve` with this model,
-    these sources and these settings (`progress` as there: the same callable reuses one
-    compilation, a new callable compiles again). Gradients w.r.t. the targets are exact;
+    these sources and these settings (`progress` as there: called directly, one
+    compilation serves every callable). Gradients w.r.t. the targets are exact;
     w.r.t. the model, sources or constraint weight they are too when `prepare` is called
     inside the differentiated function (`reddeform_jax.solve` does exactly that).
     """
@@ -380,6 +381,8 @@ class PreparedSolve(eqx.Module):
     # Rows of the sources that repeat an earlier row, and those rows `(2, R)`: their
     # targets must agree (`_repeated_sources`).
     repeated: _StaticArray | None = eqx.field(static=True, default=None)
+    # What the compiled loop reports progress to in eager calls (`ProgressChannel`).
+    channel: ProgressChannel | None = eqx.field(static=True, default=None)
 
     def solve(
         self,
@@ -401,10 +404,17 @@ class PreparedSolve(eqx.Module):
             return _solve_jit(params, self.support, init, self.spec, self.problem)
         if not callable(progress):
             raise TypeError(f"progress must be callable, got {type(progress).__name__}")
-        spec = dataclasses.replace(self.spec, progress=progress)
-        sol = _solve_jit(params, self.support, init, spec, self.problem)
-        # Every call of `progress` has been made once the result is ready.
-        return sol if is_traced(sol.energy) else jax.block_until_ready(sol)
+        if not is_concrete(params, init) or self.channel is None:
+            # Under an enclosing trace the reports come when that program runs, after this
+            # call: the callable itself goes into the program.
+            spec = dataclasses.replace(self.spec, progress=progress)
+            return _solve_jit(params, self.support, init, spec, self.problem)
+        spec = dataclasses.replace(self.spec, progress=self.channel)
+        with self.channel.listening(progress):
+            # Every report has been made once the result is ready.
+            return jax.block_until_ready(
+                _solve_jit(params, self.support, init, spec, self.problem)
+            )
 
 
 def prepare(
@@ -514,7 +524,7 @@ def _prepare(model, sources, energy, solver: AbstractSolver, constraint_weight, 
             "widen sigma"
         )
     repeated = None if sources_value is None else _repeated_sources(sources_value)
-    return PreparedSolve(params, support, spec, problem, repeated)
+    return PreparedSolve(params, support, spec, problem, repeated, ProgressChannel())
 
 
 def traced_cliques(indices: Int[Array, "L K"], num_nodes: int) -> CliquePairs:
