@@ -36,8 +36,8 @@ def test_traced_cliques_are_the_concrete_ones_padded(cut, monkeypatch):
     into rows of `MAX_HANDLE_BLOCK`), each node once."""
     pts, model, src, _ = _bar()
     if cut:  # tiny pieces: more concrete rows than the static layout has
-        monkeypatch.setattr("reddeform_jax._terms.handles.MAX_HANDLE_BLOCK", 2)
-        monkeypatch.setattr("reddeform_jax._terms.handles.MAX_HANDLE_GROUP", 1)
+        monkeypatch.setattr("reddeform_jax._terms.cliques.MAX_HANDLE_BLOCK", 2)
+        monkeypatch.setattr("reddeform_jax._terms.cliques.MAX_HANDLE_GROUP", 1)
     indices = np.asarray(model.support_indices(src))[:, : model.k_support]
     ref = CliquePairs.from_indices(indices)
     got = jax.jit(lambda i: _solve.traced_cliques(i, model.num_nodes))(jnp.asarray(indices))
