@@ -1,0 +1,607 @@
+"""`fit`: a reduced model registered to a scan by non-rigid ICP (design.md §8).
+
+A fit alternates, for at most ``max_iterations`` rounds:
+
+1. deform the source points by the current transforms, ``x_i = D(u_i)``, and turn their
+   normals with the blended rotations;
+2. re-associate: each ``x_i`` pairs with its nearest target point ``t_c(i)``
+   (`reddeform_jax._geometry.correspondence.closest_points`), kept when within
+   ``max_distance`` and when the normals agree within ``max_angle`` degrees;
+3. weigh the kept pairs by a robust kernel of their residuals (IRLS: ``w = rho'(r) / r``,
+   held fixed for the round), the scale annealed geometrically from wide to final;
+4. a few Gauss-Newton steps (the structured solver with PCG, `optimistix_gn`) on
+
+       E(T) = E_energy(T) / alpha + lambda sum_i w_i |P_i (D(u_i) - t_c(i))|^2
+              + lambda_l sum_l |D(u_l) - y_l|^2,
+
+   ``P_i = n_c(i)^T`` for point-to-plane, ``I`` for point-to-point, ``(n_i + n_c(i))^T /
+   |.|`` for the symmetric objective (``n_i`` the deformed source normal, held fixed for
+   the round); ``y_l`` the landmarks' targets.
+
+It stops when under ``correspondence_tol`` of the pairs changed and the nodes moved by
+under ``xtol`` of the node diagonal in a round, once the robust scale is at its final
+value. One last solve at the last correspondences and weights, to convergence, gives the
+result; its gradient is implicit (`_fit_argmin`): the correspondences and robust weights
+are held at their final values and the transforms are the minimiser of that weighted
+least-squares problem, so ``theta_bar = -(d grad_y E / d theta)^T H^{-1} y_bar`` with the
+exact Hessian, as in `reddeform_jax._solvers.solve`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from .._geometry.correspondence import closest_points
+from .._geometry.rigid import RigidTransforms
+from .._geometry.validate import check_choice, is_traced
+from .._io.scan import as_scan, estimate_normals
+from .._linear.cg import LinearSolverConfig, normal_preconditioner, pcg, rotation_mv
+from .._linear.jacobian import curvature
+from .._model.deform import blend
+from .._model.model import ReducedModel
+from .._terms.pairs import PairTerm
+from .._terms.points import PointTerm
+from .._terms.robust import KERNELS, robust_kernel
+from .._weights.families import Binding, bind, support_size
+from .common import SolverOptions
+from .optimistix_gn import gauss_newton
+from .problem import Problem, chart, sum_squares
+
+DATA_TERMS = ("point_to_plane", "point_to_point", "symmetric")
+
+#: `FitResult.result` codes.
+CONVERGED, MAX_ITERATIONS, NO_CORRESPONDENCES, NOT_FINITE = 0, 1, 2, 3
+RESULT_NAMES = ("converged", "max_iterations", "no_correspondences", "not_finite")
+
+# Robust scales: the final scale by default is this many times the MAD of the first
+# round's residuals at their final estimate; the schedule starts `_ANNEAL` times wider.
+_ANNEAL = 8.0
+_SCALE_FLOOR = 2e-3  # of the source diagonal: no kernel scale below it
+
+
+class FitResult(eqx.Module):
+    """What `fit` returns.
+
+    **Fields:**
+    - `transforms`: the fitted `RigidTransforms` `(n,)` (differentiable, see `fit`).
+    - `points`: `(N, 3)` the fitted source points ``D(u_i)``.
+    - `result`: int code, `RESULT_NAMES[result]`: 0 converged (correspondences and
+      transforms settled and the last solve met its tolerance), 1 out of rounds, 2 no
+      valid correspondence in the last round, 3 a non-finite result.
+    - `converged`: ``result == 0``.
+    - `num_iterations`: rounds taken.
+    - `valid`: `(N,)` bool, the source points that had a partner in the last round;
+      `partners` `(N,)` int, their target points; `weights` `(N,)` their robust weights.
+    - `report`: per round (arrays `(max_iterations,)`, NaN past `num_iterations`):
+      ``"valid"`` (fraction of source points with a partner), ``"distance"`` (mean
+      distance to the partner, world units), ``"residual"`` (RMS data residual),
+      ``"changed"`` (fraction of pairs that changed), ``"moved"`` (max node translation
+      in the round, of the node diagonal), ``"scale"`` (robust scale), ``"energy"``
+      (the objective after the round), ``"steps"`` (Gauss-Newton steps).
+    """
+
+    transforms: RigidTransforms
+    points: Float[Array, "N 3"]
+    result: Int[Array, ""]
+    num_iterations: Int[Array, ""]
+    valid: Bool[Array, " N"]
+    partners: Int[Array, " N"]
+    weights: Float[Array, " N"]
+    report: dict
+
+    @property
+    def converged(self) -> Bool[Array, ""]:
+        return self.result == CONVERGED
+
+
+class _Params(eqx.Module):
+    """What the fit depends on differentiably."""
+
+    model: ReducedModel
+    sources: Float[Array, "N 3"]
+    targets: Float[Array, "M 3"]
+    normals: Float[Array, "M 3"]
+    landmark_targets: Float[Array, "K 3"] | None
+    energy_weight: Float[Array, ""]
+    landmark_weight: Float[Array, ""]
+
+
+class _Support(eqx.Module):
+    """Fixed per fit, not differentiated: the sources' support indices, the landmarks'
+    rows, the source normals at rest, the gates and robust scales (world units)."""
+
+    indices: Int[Array, "N k"]
+    landmarks: Int[Array, " K"] | None
+    source_normals: Float[Array, "N 3"]
+    max_distance: Float[Array, ""]
+    scale_start: Float[Array, ""]
+    scale_final: Float[Array, ""]
+
+
+class _Spec(eqx.Module):
+    """Static description of a fit."""
+
+    data: str = eqx.field(static=True)
+    energy: str = eqx.field(static=True)
+    robust: object = eqx.field(static=True)  # a kernel name or None
+    adaptive_scale: bool = eqx.field(static=True)
+    max_iterations: int = eqx.field(static=True)
+    anneal_rounds: int = eqx.field(static=True)
+    max_angle: object = eqx.field(static=True)
+    oriented: bool = eqx.field(static=True)
+    correspondence_tol: float = eqx.field(static=True)
+    round_options: SolverOptions
+    final_options: SolverOptions
+    progress: object = eqx.field(static=True, default=None)  # host callable or None
+
+
+class _Pairs(eqx.Module):
+    """One round's data pairs, held fixed while it is solved: partners `(N,)`, weights
+    `(N,)` (0 for pairs that failed a gate) and, for the symmetric objective, the
+    deformed source normals `(N, 3)`."""
+
+    partners: Int[Array, " N"]
+    weights: Float[Array, " N"]
+    source_normals: Float[Array, "N 3"]
+
+
+def _bindings(params: _Params, support: _Support):
+    m = params.model
+    return bind(m.weight, m.nodes, m.sigma, params.sources, m.k_support, support.indices)
+
+
+def _sub_binding(binding: Binding, rows) -> Binding:
+    return Binding(binding.indices[rows], binding.weights[rows], binding.raw_sum[rows])
+
+
+def _projector(spec: _Spec, target_normals, source_normals):
+    """``P_i`` `(N, 1, 3)` of the data term, or None (point-to-point)."""
+    if spec.data == "point_to_point":
+        return None
+    n = target_normals
+    if spec.data == "symmetric":
+        n = n + source_normals
+        n = n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    return n[:, None, :]
+
+
+def _problem(params: _Params, support: _Support, pairs: _Pairs, spec: _Spec,
+             energy_scale=1.0) -> Problem:  # fmt: skip
+    """The weighted least-squares problem of one round (world units in, normalised)."""
+    from .._energy.energy import energy_moments
+
+    m = params.model
+    moments = energy_moments(m, kind=spec.energy)
+    binding = _bindings(params, support)
+    n_src = params.sources.shape[0]
+    num_pairs = moments.mass.shape[0]
+    # Data weight: the energy's pair count spread over the sources, so neither side's
+    # share depends on the counts; alpha (the energy weight) scales the balance.
+    lam = (num_pairs / n_src) / (params.energy_weight * energy_scale)
+    targets = params.targets[pairs.partners]
+    normals = params.normals[pairs.partners]
+    projector = _projector(spec, normals, jax.lax.stop_gradient(pairs.source_normals))
+    data = PointTerm(params.sources, targets, binding, lam, None, pairs.weights, projector)
+    terms = [PairTerm(moments), data]
+    if support.landmarks is not None:
+        rows = support.landmarks
+        lb = _sub_binding(binding, rows)
+        k = rows.shape[0]
+        lam_l = params.landmark_weight * num_pairs / k / (params.energy_weight * energy_scale)
+        terms.append(PointTerm(params.sources[rows], params.landmark_targets, lb, lam_l))
+    clusters = spec.round_options.linear.num_clusters(m.num_nodes)
+    return Problem.of_terms(m.nodes, tuple(terms), clusters, m.sigma)
+
+
+def _turned_normals(params: _Params, support: _Support, binding, t: RigidTransforms):
+    """The rest source normals turned by the blended rotations, unit `(N, 3)`."""
+    r = t.rotation_matrix
+    idx, phi = binding.indices, binding.weights
+    turned = jnp.einsum("nk,nkab,nb->na", phi, r[idx], support.source_normals)
+    return turned / jnp.maximum(jnp.linalg.norm(turned, axis=-1, keepdims=True), 1e-12)
+
+
+def _residuals(spec: _Spec, moved, targets, target_normals, source_normals):
+    """The data residual per pair (world units): signed plane distance, or distance."""
+    d = moved - targets
+    if spec.data == "point_to_point":
+        return jnp.sqrt(jnp.sum(d * d, axis=-1))
+    p = _projector(spec, target_normals, source_normals)[:, 0, :]
+    return jnp.sum(p * d, axis=-1)
+
+
+def _scale_at(spec: _Spec, support: _Support, k, r, valid, diagonal):
+    """The robust scale of round ``k``: geometric from ``scale_start`` to ``scale_final``
+    over `anneal_rounds`; adaptive (no scale given): the final scale is 2.5 MAD of the
+    round's residuals, floored at `_SCALE_FLOOR` of the diagonal."""
+    from .._terms.robust import mad_scale
+
+    final = support.scale_final
+    start = support.scale_start
+    if spec.adaptive_scale:
+        final = jnp.maximum(2.5 * mad_scale(r, valid), _SCALE_FLOOR * diagonal)
+        start = jnp.maximum(final * _ANNEAL, final)
+    steps = max(spec.anneal_rounds, 1)
+    t = jnp.clip(k / max(steps - 1, 1), 0.0, 1.0) if steps > 1 else 1.0
+    return jnp.exp((1.0 - t) * jnp.log(start) + t * jnp.log(final))
+
+
+def _associate(params, support, spec, binding, t, k, diagonal):
+    """Correspondences and robust weights at pose ``t`` (world): `(_Pairs, scale, info)`."""
+    moved = blend(params.model.nodes, t, params.sources, binding)
+    sn = _turned_normals(params, support, binding, t)
+    corr = closest_points(
+        moved, params.targets, source_normals=sn, target_normals=params.normals,
+        max_distance=support.max_distance, max_angle=spec.max_angle, oriented=spec.oriented,
+    )  # fmt: skip
+    tn = params.normals[corr.indices]
+    r = _residuals(spec, moved, params.targets[corr.indices], tn, sn)
+    valid = corr.valid & jnp.isfinite(r)
+    scale = _scale_at(spec, support, k, r, valid, diagonal)
+    if spec.robust is None:
+        w = jnp.ones_like(r)
+    else:
+        w = robust_kernel(spec.robust, 1.0).weight(r / scale)
+    w = jnp.where(valid, w, 0.0)
+    return _Pairs(corr.indices, w, sn), scale, (corr, r, valid)
+
+
+def _report_row(k, pairs, scale, info, moved_by, energy, steps):
+    corr, r, valid = info
+    fv = jnp.maximum(jnp.sum(valid), 1)
+    return {
+        "valid": jnp.mean(valid),
+        "distance": jnp.sum(jnp.where(valid, corr.distances, 0.0)) / fv,
+        "residual": jnp.sqrt(jnp.sum(jnp.where(valid, r * r, 0.0)) / fv),
+        "scale": scale,
+        "moved": moved_by,
+        "energy": energy,
+        "steps": steps.astype(r.dtype),
+    }
+
+
+def _dispatch(fn, k, row):
+    fn(int(k), {name: float(v) for name, v in row.items()})
+
+
+class _Carry(eqx.Module):
+    k: Int[Array, ""]
+    t: RigidTransforms
+    partners: Int[Array, " N"]
+    done: Bool[Array, ""]
+    report: dict
+
+
+def _loop(params: _Params, support: _Support, spec: _Spec, init: RigidTransforms):
+    """The rounds (no gradient): returns the last `_Carry`."""
+    params = jax.lax.stop_gradient(params)
+    binding = _bindings(params, support)
+    nodes = params.model.nodes
+    diagonal = jnp.linalg.norm(jnp.max(params.sources, 0) - jnp.min(params.sources, 0))
+    node_diag = jnp.linalg.norm(jnp.max(nodes, 0) - jnp.min(nodes, 0))
+    names = ("valid", "distance", "residual", "changed", "scale", "moved", "energy", "steps")
+    dtype = nodes.dtype
+    report = {name: jnp.full((spec.max_iterations,), jnp.nan, dtype) for name in names}
+    n = params.sources.shape[0]
+    start = _Carry(jnp.asarray(0), init, jnp.full((n,), -1, jnp.int32), jnp.asarray(False),
+                   report)  # fmt: skip
+
+    def body(c: _Carry) -> _Carry:
+        pairs, scale, info = _associate(params, support, spec, binding, c.t, c.k, diagonal)
+        changed = jnp.mean(pairs.partners != c.partners)
+        # Annealing the energy weight: stiff first, the given weight from `anneal_rounds`.
+        frac = jnp.clip(c.k / max(spec.anneal_rounds - 1, 1), 0.0, 1.0)
+        stiff = jnp.where(spec.anneal_rounds > 1, 4.0 ** (1.0 - frac), 1.0)
+        problem = _problem(params, support, pairs, spec, stiff)
+        raw = gauss_newton(problem, problem.to_local(c.t), spec.round_options)
+        t = problem.to_world(raw.transforms)
+        moved_by = jnp.max(jnp.linalg.norm(t.translation - c.t.translation, axis=-1)) / node_diag
+        energy = sum_squares(problem.residuals(raw.transforms)) * problem.scale**2
+        row = _report_row(c.k, pairs, scale, info, moved_by, energy, raw.num_steps)
+        row["changed"] = changed
+        if spec.progress is not None:
+            jax.debug.callback(lambda k, r: _dispatch(spec.progress, k, r), c.k, row,
+                               ordered=True)  # fmt: skip
+        report = {name: c.report[name].at[c.k].set(row[name]) for name in names}
+        annealed = c.k + 1 >= spec.anneal_rounds
+        settled = (changed <= spec.correspondence_tol) & (moved_by <= spec.round_options.xtol)
+        finite = jnp.all(jnp.isfinite(t.translation)) & jnp.all(jnp.isfinite(t.quat_wxyz))
+        t = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), t, c.t)
+        done = (annealed & settled & (c.k > 0)) | ~finite
+        return _Carry(c.k + 1, t, pairs.partners, done, report)
+
+    cond = lambda c: (c.k < spec.max_iterations) & ~c.done
+    return jax.lax.while_loop(cond, body, start), binding, diagonal
+
+
+class _Builder(eqx.Module):
+    """The final round's problem as a function of the parameters (for `_fit_argmin`)."""
+
+    support: _Support
+    pairs: _Pairs
+    spec: _Spec
+
+    def __call__(self, params: _Params) -> Problem:
+        return _problem(params, self.support, self.pairs, self.spec)
+
+
+@eqx.filter_custom_vjp
+def _fit_argmin(params: _Params, builder: _Builder, init: RigidTransforms):
+    """The minimiser (world units) of ``builder(params)`` from `init`, with its implicit
+    gradient w.r.t. `params` (the pairs and weights in `builder` held fixed)."""
+    problem = builder(params)
+    raw = gauss_newton(problem, problem.to_local(init), builder.spec.final_options)
+    return problem.to_world(raw.transforms), raw.converged, raw.num_steps
+
+
+@_fit_argmin.def_fwd
+def _fit_argmin_fwd(perturbed, params, builder, init):
+    del perturbed
+    out = _fit_argmin.fn(params, builder, init)
+    return out, out[0]
+
+
+@_fit_argmin.def_bwd
+def _fit_argmin_bwd(solution, grad_out, perturbed, params, builder, init):
+    del init
+    ct = grad_out[0]
+    zeros_like = lambda a, g: jnp.zeros_like(a) if g is None else g
+    ct = RigidTransforms(zeros_like(solution.quat_wxyz, ct.quat_wxyz),
+                         zeros_like(solution.translation, ct.translation))  # fmt: skip
+    fixed = builder(jax.lax.stop_gradient(params))
+    base = fixed.to_local(solution)
+    y0 = jnp.zeros(base.translation.shape[:-1] + (6,), base.translation.dtype)
+    _, pull = jax.vjp(lambda y: fixed.to_world(chart(base, y)), y0)
+    (y_bar,) = pull(ct)
+
+    def grad_y(p: _Params):
+        problem = builder(p)
+        return jax.grad(lambda y: sum_squares(problem.residuals(chart(base, y))))(y0)
+
+    # The exact Hessian 2 (J^T J + blockdiag(0, S)), as in `solve`'s implicit gradient.
+    jac = fixed.jacobian(base)
+    s = curvature(jac, fixed.residuals(base))
+    hvp = lambda z: 2.0 * (jac.normal_mv(z) + rotation_mv(s, z))
+    gauss = normal_preconditioner(jac)
+    z = pcg(hvp, y_bar, lambda r: 0.5 * gauss(r), rtol=1e-12, max_steps=20 * y0.size).value
+    _, pull_theta = jax.vjp(grad_y, params)
+    (theta_bar,) = pull_theta(-z)
+    return jax.tree_util.tree_map(lambda g, p: g if p else None, theta_bar, perturbed)
+
+
+@eqx.filter_jit
+def _fit_jit(params: _Params, support: _Support, spec: _Spec, init: RigidTransforms):
+    last, binding, diagonal = _loop(params, support, spec, init)
+    t0 = jax.lax.stop_gradient(last.t)
+    k = jnp.asarray(spec.max_iterations)  # the final scale
+    stopped = jax.lax.stop_gradient(params)
+    pairs, _, (corr, _, valid) = _associate(stopped, support, spec, binding, t0, k, diagonal)
+    pairs = jax.lax.stop_gradient(pairs)
+    t, solved, _ = _fit_argmin(params, _Builder(support, pairs, spec), t0)
+    model = params.model
+    binding = _bindings(params, support)
+    points = blend(model.nodes, t, params.sources, binding)
+    finite = jnp.all(jnp.isfinite(points)) & jnp.all(jnp.isfinite(t.quat_wxyz))
+    result = jnp.where(
+        ~finite, NOT_FINITE,
+        jnp.where(~jnp.any(valid), NO_CORRESPONDENCES,
+                  jnp.where(last.done & solved, CONVERGED, MAX_ITERATIONS)),
+    )  # fmt: skip
+    return FitResult(t, points, result.astype(jnp.int32), last.k, valid, pairs.partners,
+                     pairs.weights, last.report)  # fmt: skip
+
+
+def fit(
+    model: ReducedModel,
+    source_points: Float[Array, "N 3"],
+    target_points: Float[Array, "M 3"],
+    *,
+    target_normals: Float[Array, "M 3"] | None = None,
+    source_normals: Float[Array, "N 3"] | None = None,
+    data: str = "point_to_plane",
+    robust: str | None = None,
+    robust_scale: float | None = None,
+    landmarks=None,
+    energy: str = "generalized",
+    energy_weight: float = 1.0,
+    landmark_weight: float = 1.0,
+    max_iterations: int = 30,
+    max_distance: float | None = None,
+    max_angle: float | None = 60.0,
+    oriented: bool = True,
+    anneal_rounds: int = 5,
+    correspondence_tol: float = 1e-3,
+    steps_per_round: int = 4,
+    init: RigidTransforms | None = None,
+    linear_solver: str = "auto",
+    xtol: float = 1e-4,
+    progress: Callable | None = None,
+) -> FitResult:
+    """Fit the model's deformation of `source_points` to a scan `target_points`.
+
+    **Arguments:**
+    - `model`: the `ReducedModel` the source points are bound to.
+    - `source_points`: `(N, 3)` points at rest (typically the mesh's vertices).
+    - `target_points`: `(M, 3)` the scan (a mesh's vertices or a point cloud).
+    - `target_normals`: `(M, 3)` the scan's normals; estimated by local PCA when None
+      (a host step, so then `target_points` must be concrete). `source_normals`: `(N, 3)`
+      likewise for the sources (turned with the deformation, used by the angle gate and
+      the symmetric objective).
+    - `data`: ``"point_to_plane"`` (default: slides along the surface, converges in few
+      rounds), ``"point_to_point"`` or ``"symmetric"`` (the plane of both normals).
+    - `robust`: None (least squares) or a kernel name (``"huber"``, ``"welsch"``,
+      ``"tukey"``, ``"geman_mcclure"``), run as IRLS; `robust_scale` its final scale in
+      world units (default: adaptive, 2.5 MAD of each round's residuals, at least 0.2% of
+      the sources' diagonal). The scale is annealed from 8 times wider over
+      `anneal_rounds`.
+    - `landmarks`: None or ``(indices, targets)``: `(K,)` rows of `source_points` and
+      their `(K, 3)` target positions; `landmark_weight` their share relative to the data.
+    - `energy`: the deformation energy's kind (see `reddeform_jax.energy`); `energy_weight`
+      its weight ``alpha`` against the data (larger: stiffer). Over `anneal_rounds` the
+      energy weight falls from 4 alpha to alpha.
+    - `max_iterations`: rounds at most (re-association + `steps_per_round` Gauss-Newton
+      steps each); `correspondence_tol`, `xtol`: stop once under this fraction of the
+      pairs changed in a round and the nodes moved under `xtol` of their diagonal.
+    - `max_distance`: pairs farther apart are dropped (world units; default 10% of the
+      sources' diagonal); `max_angle`: pairs whose normals differ by more (degrees) are
+      dropped (None: no normal gate); `oriented=False` ignores the normals' signs.
+    - `init`: transforms to start from (identity by default).
+    - `linear_solver`: as for `reddeform_jax.solve`.
+    - `progress`: optional ``progress(round, row)`` called on the host after every
+      round with that round's `FitResult.report` entries (a new callable recompiles).
+
+    **Returns:** a `FitResult`. Not converging is a result code, never an error.
+
+    **Gradients** (reverse mode) w.r.t. `target_points`, `target_normals`, the landmarks'
+    targets, `source_points` and the model's `nodes` and `sigma`: by implicit
+    differentiation of the last solve, whose correspondences and robust weights are held
+    at their final values (the indices are piecewise constant; the weights are treated as
+    given, as IRLS does in each round). Works under `jax.jit` (a traced scan needs
+    `target_normals`, and the rounds are a `lax.while_loop` up to `max_iterations`).
+    Bad input (empty or non-finite points, normals of the wrong shape, landmarks out of
+    range or of the wrong shape, unknown options) raises `ValueError`.
+    """
+    check_choice(data, "data", DATA_TERMS)
+    if robust is not None and robust not in KERNELS:
+        raise ValueError(f"robust must be None or one of {tuple(KERNELS)}, got {robust!r}")
+    if not isinstance(model, ReducedModel):
+        raise TypeError(f"model must be a ReducedModel, got {type(model).__name__}")
+    dtype = model.nodes.dtype
+    for name, value in (("max_iterations", max_iterations), ("anneal_rounds", anneal_rounds),
+                        ("steps_per_round", steps_per_round)):  # fmt: skip
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    sources = _points(source_points, "source_points", dtype)
+    targets = _points(target_points, "target_points", dtype)
+    target_normals = _normals(target_normals, targets, "target_normals", dtype)
+    source_normals = _normals(source_normals, sources, "source_normals", dtype)
+    for name, value in (("energy_weight", energy_weight), ("landmark_weight", landmark_weight)):
+        _positive(value, name)
+    if max_distance is not None:
+        _positive(max_distance, "max_distance")
+    if robust_scale is not None:
+        _positive(robust_scale, "robust_scale")
+
+    diagonal = _diagonal(sources)
+    lm_rows = lm_targets = None
+    if landmarks is not None:
+        lm_rows, lm_targets = _landmarks(landmarks, sources.shape[0], dtype)
+
+    if max_distance is None:
+        max_distance = 0.1 * diagonal
+    scale_final = robust_scale if robust_scale is not None else 1.0
+    linear = LinearSolverConfig(linear_solver)
+    floor = 100 * float(jnp.finfo(dtype).eps)
+    round_options = SolverOptions(max_steps=steps_per_round, rtol=max(1e-6, floor),
+                                  xtol=max(xtol, floor), linear=linear)  # fmt: skip
+    final_options = SolverOptions(max_steps=50, rtol=max(1e-10, floor), xtol=max(1e-8, floor),
+                                  linear=linear)  # fmt: skip
+    spec = _Spec(data, energy, robust, robust_scale is None, max_iterations,
+                 anneal_rounds, max_angle, oriented, correspondence_tol, round_options,
+                 final_options, progress)  # fmt: skip
+    indices = _support_indices(model, sources)
+    support = _Support(
+        indices, lm_rows, source_normals,
+        jnp.asarray(max_distance, dtype),
+        jnp.asarray(scale_final * _ANNEAL, dtype), jnp.asarray(scale_final, dtype),
+    )  # fmt: skip
+    params = _Params(model, sources, targets, target_normals, lm_targets,
+                     jnp.asarray(energy_weight, dtype), jnp.asarray(landmark_weight, dtype))  # fmt: skip
+    if init is None:
+        init = RigidTransforms.identity(model.num_nodes, dtype)
+    elif not isinstance(init, RigidTransforms) or init.quat_wxyz.shape != (model.num_nodes, 4):
+        raise ValueError(f"init must be RigidTransforms of the model's {model.num_nodes} nodes")
+    return _fit_jit(params, support, spec, init)
+
+
+def _points(points, name, dtype):
+    """Points `(N, 3)`, N >= 1, finite when concrete. Traced points pass as they are."""
+    if is_traced(points):
+        if points.ndim != 2 or points.shape[-1] != 3 or points.shape[0] == 0:
+            raise ValueError(f"{name} must have shape (N, 3) with N >= 1, got {points.shape}")
+        return points.astype(dtype)
+    a = np.asarray(points)
+    if a.ndim != 2 or a.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape (N, 3), got {a.shape}")
+    if a.shape[0] == 0:
+        raise ValueError(f"{name} is empty")
+    if not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} has NaN or infinite coordinates")
+    return jnp.asarray(points, dtype)
+
+
+def _normals(normals, points, name, dtype):
+    """Unit normals `(N, 3)` of `points`, estimated by PCA (host) when None."""
+    if normals is None:
+        if is_traced(points):
+            raise ValueError(f"{name} must be given when the points are traced "
+                             "(estimating normals is a host step)")  # fmt: skip
+        return jnp.asarray(estimate_normals(np.asarray(points, np.float64)), dtype)
+    if is_traced(normals):
+        if normals.shape != points.shape:
+            raise ValueError(f"{name} must have shape {tuple(points.shape)}, got {normals.shape}")
+        return normals.astype(dtype)
+    if is_traced(points):
+        a = np.asarray(normals)
+        if a.shape != points.shape:
+            raise ValueError(f"{name} must have shape {tuple(points.shape)}, got {a.shape}")
+        return jnp.asarray(a, dtype)
+    a = np.asarray(normals)
+    if a.shape != tuple(points.shape):
+        raise ValueError(f"{name} must have shape {tuple(points.shape)}, got {a.shape}")
+    scan = as_scan(np.asarray(points, np.float64), a, name=name)  # finite, nonzero, unit
+    del scan
+    norm = np.linalg.norm(a, axis=-1, keepdims=True)
+    return jnp.asarray(normals, dtype) / jnp.asarray(norm, dtype)
+
+
+def _positive(value, name):
+    if is_traced(value):
+        return
+    v = np.asarray(value)
+    if v.ndim != 0 or not np.isfinite(v) or not v > 0:
+        raise ValueError(f"{name} must be a positive number, got {value!r}")
+
+
+def _diagonal(points):
+    if is_traced(points):
+        return jax.lax.stop_gradient(jnp.linalg.norm(jnp.max(points, 0) - jnp.min(points, 0)))
+    p = np.asarray(points)
+    d = float(np.linalg.norm(p.max(0) - p.min(0)))
+    if not d > 0:
+        raise ValueError("source_points all coincide: nothing to fit")
+    return d
+
+
+def _landmarks(landmarks, num: int, dtype):
+    """``(indices (K,), targets (K, 3))`` checked: rows in range, shapes, finite."""
+    try:
+        rows, goals = landmarks
+    except (TypeError, ValueError):
+        raise ValueError("landmarks must be a pair (indices (K,), target positions (K, 3))") from None
+    r = np.asarray(rows)
+    if r.ndim != 1 or r.shape[0] == 0 or not np.issubdtype(r.dtype, np.integer):
+        raise ValueError(f"landmark indices must be a non-empty 1-d integer array, got {r!r}")
+    if np.any(r < 0) or np.any(r >= num):
+        bad = int(r[(r < 0) | (r >= num)][0])
+        raise ValueError(f"landmark index {bad} is out of range for {num} source points")
+    goals = _points(goals, "landmark targets", dtype)
+    if goals.shape[0] != r.shape[0]:
+        raise ValueError(f"{r.shape[0]} landmark indices but {goals.shape[0]} target positions")
+    return jnp.asarray(r, jnp.int32), goals
+
+
+def _support_indices(model: ReducedModel, sources):
+    """The sources' nearest nodes (host, when concrete), fixed for the whole fit."""
+    k = support_size(model.weight, model.k_support, model.num_nodes)
+    del k
+    if is_traced(sources) or is_traced(model.nodes):
+        return jax.lax.stop_gradient(model.support_indices(jax.lax.stop_gradient(sources)))
+    with jax.ensure_compile_time_eval():
+        return model.support_indices(sources)
