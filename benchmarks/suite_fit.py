@@ -201,13 +201,37 @@ def nricp_amberg(scene: FitScene) -> np.ndarray:
     return fit(source, trimesh.PointCloud(scene.target_points), **_trimesh_kwargs(scene))
 
 
+#: Nodes of `rd_fit`'s model.
+FIT_NODES = 150
+
+
+def rd_fit(scene: FitScene) -> np.ndarray:
+    """`reddeform_jax.fit` with its defaults but a robust kernel (Welsch, adaptive scale):
+    a model of `FIT_NODES` nodes built on the rest vertices (inside the timing), the
+    rest mesh's vertex normals as source normals, the scan's normals, the landmarks."""
+    import reddeform_jax as rd
+    from reddeform_jax._io.scan import face_normals_at_vertices
+
+    model = rd.ReducedModel.from_points(scene.vertices, num_nodes=FIT_NODES, seed=0)
+    landmarks = None
+    if scene.landmarks is not None:
+        landmarks = (scene.landmarks, scene.landmark_targets)
+    result = rd.fit(
+        model, scene.vertices, scene.target_points, target_normals=scene.target_normals,
+        source_normals=face_normals_at_vertices(scene.vertices, scene.faces),
+        robust="welsch", landmarks=landmarks,
+    )  # fmt: skip
+    return np.asarray(result.points)
+
+
 #: name -> callable(scene) -> fitted vertices; the rows of the suite, in order.
 METHODS: dict[str, Callable[[FitScene], np.ndarray]] = {
     SUMNER: nricp_sumner,
     "trimesh nricp_amberg": nricp_amberg,
+    "rd.fit": rd_fit,
 }
 #: Methods that are references, not candidates for the targets.
-BASELINES = frozenset(METHODS)
+BASELINES = frozenset({SUMNER, "trimesh nricp_amberg"})
 
 
 # ---------------------------------------------------------------------------------------

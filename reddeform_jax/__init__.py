@@ -15,6 +15,7 @@ from ._model.model import (
     PrecisionWarning as PrecisionWarning,
     ReducedModel as ReducedModel,
 )
+from ._solvers.fit import FitResult as FitResult, fit as fit
 from ._solvers.solve import (
     SOLVERS as SOLVERS,
     PreparedSolve as PreparedSolve,

@@ -48,7 +48,7 @@ from .._model.model import ReducedModel
 from .._terms.pairs import PairTerm
 from .._terms.points import PointTerm
 from .._terms.robust import KERNELS, robust_kernel
-from .._weights.families import Binding, bind, support_size
+from .._weights.families import Binding, bind
 from .common import SolverOptions
 from .optimistix_gn import gauss_newton
 from .problem import Problem, chart, sum_squares
@@ -301,7 +301,8 @@ def _loop(params: _Params, support: _Support, spec: _Spec, init: RigidTransforms
         problem = _problem(params, support, pairs, spec, stiff)
         raw = gauss_newton(problem, problem.to_local(c.t), spec.round_options)
         t = problem.to_world(raw.transforms)
-        moved_by = jnp.max(jnp.linalg.norm(t.translation - c.t.translation, axis=-1)) / node_diag
+        step = jnp.sum((t.translation - c.t.translation) ** 2, axis=-1)
+        moved_by = jnp.sqrt(jnp.mean(step)) / node_diag
         energy = sum_squares(problem.residuals(raw.transforms)) * problem.scale**2
         row = _report_row(c.k, pairs, scale, info, moved_by, energy, raw.num_steps)
         row["changed"] = changed
@@ -310,7 +311,7 @@ def _loop(params: _Params, support: _Support, spec: _Spec, init: RigidTransforms
                                ordered=True)  # fmt: skip
         report = {name: c.report[name].at[c.k].set(row[name]) for name in names}
         annealed = c.k + 1 >= spec.anneal_rounds
-        settled = (changed <= spec.correspondence_tol) & (moved_by <= spec.round_options.xtol)
+        settled = (changed <= spec.correspondence_tol) | (moved_by <= spec.round_options.xtol)
         finite = jnp.all(jnp.isfinite(t.translation)) & jnp.all(jnp.isfinite(t.quat_wxyz))
         t = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), t, c.t)
         done = (annealed & settled & (c.k > 0)) | ~finite
@@ -409,18 +410,18 @@ def fit(
     robust_scale: float | None = None,
     landmarks=None,
     energy: str = "generalized",
-    energy_weight: float = 1.0,
+    energy_weight: float = 0.01,
     landmark_weight: float = 1.0,
-    max_iterations: int = 30,
+    max_iterations: int = 20,
     max_distance: float | None = None,
     max_angle: float | None = 60.0,
     oriented: bool = True,
     anneal_rounds: int = 5,
-    correspondence_tol: float = 1e-3,
-    steps_per_round: int = 4,
+    correspondence_tol: float = 0.01,
+    steps_per_round: int = 3,
     init: RigidTransforms | None = None,
     linear_solver: str = "auto",
-    xtol: float = 1e-4,
+    xtol: float = 1e-3,
     progress: Callable | None = None,
 ) -> FitResult:
     """Fit the model's deformation of `source_points` to a scan `target_points`.
@@ -500,7 +501,7 @@ def fit(
     floor = 100 * float(jnp.finfo(dtype).eps)
     round_options = SolverOptions(max_steps=steps_per_round, rtol=max(1e-6, floor),
                                   xtol=max(xtol, floor), linear=linear)  # fmt: skip
-    final_options = SolverOptions(max_steps=50, rtol=max(1e-10, floor), xtol=max(1e-8, floor),
+    final_options = SolverOptions(max_steps=20, rtol=max(1e-10, floor), xtol=max(1e-7, floor),
                                   linear=linear)  # fmt: skip
     spec = _Spec(data, energy, robust, robust_scale is None, max_iterations,
                  anneal_rounds, max_angle, oriented, correspondence_tol, round_options,
@@ -511,8 +512,8 @@ def fit(
         jnp.asarray(max_distance, dtype),
         jnp.asarray(scale_final * _ANNEAL, dtype), jnp.asarray(scale_final, dtype),
     )  # fmt: skip
-    params = _Params(model, sources, targets, target_normals, lm_targets,
-                     jnp.asarray(energy_weight, dtype), jnp.asarray(landmark_weight, dtype))  # fmt: skip
+    weights = jnp.asarray(energy_weight, dtype), jnp.asarray(landmark_weight, dtype)
+    params = _Params(model, sources, targets, target_normals, lm_targets, *weights)
     if init is None:
         init = RigidTransforms.identity(model.num_nodes, dtype)
     elif not isinstance(init, RigidTransforms) or init.quat_wxyz.shape != (model.num_nodes, 4):
@@ -555,8 +556,7 @@ def _normals(normals, points, name, dtype):
     a = np.asarray(normals)
     if a.shape != tuple(points.shape):
         raise ValueError(f"{name} must have shape {tuple(points.shape)}, got {a.shape}")
-    scan = as_scan(np.asarray(points, np.float64), a, name=name)  # finite, nonzero, unit
-    del scan
+    as_scan(np.asarray(points, np.float64), a, name=name)  # raises: non-finite, zero rows
     norm = np.linalg.norm(a, axis=-1, keepdims=True)
     return jnp.asarray(normals, dtype) / jnp.asarray(norm, dtype)
 
@@ -584,7 +584,9 @@ def _landmarks(landmarks, num: int, dtype):
     try:
         rows, goals = landmarks
     except (TypeError, ValueError):
-        raise ValueError("landmarks must be a pair (indices (K,), target positions (K, 3))") from None
+        raise ValueError(
+            "landmarks must be a pair (indices (K,), target positions (K, 3))"
+        ) from None
     r = np.asarray(rows)
     if r.ndim != 1 or r.shape[0] == 0 or not np.issubdtype(r.dtype, np.integer):
         raise ValueError(f"landmark indices must be a non-empty 1-d integer array, got {r!r}")
@@ -599,8 +601,6 @@ def _landmarks(landmarks, num: int, dtype):
 
 def _support_indices(model: ReducedModel, sources):
     """The sources' nearest nodes (host, when concrete), fixed for the whole fit."""
-    k = support_size(model.weight, model.k_support, model.num_nodes)
-    del k
     if is_traced(sources) or is_traced(model.nodes):
         return jax.lax.stop_gradient(model.support_indices(jax.lax.stop_gradient(sources)))
     with jax.ensure_compile_time_eval():

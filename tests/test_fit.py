@@ -1,0 +1,141 @@
+"""`rd.fit`: a bar bent by a solve, sampled as a scan, fitted back; bad input; gradients
+of the fit against central finite differences of the whole fit; the fit under jit."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+import reddeform_jax as rd
+from reddeform_jax._solvers.fit import CONVERGED, RESULT_NAMES
+
+
+@pytest.fixture(scope="module")
+def bar():
+    """A 4 x 1 x 1 bar on 24 nodes, its vertices bent by a solve (the truth: the model can
+    reach it exactly), and a scan of the bent surface with its face normals."""
+    mesh = trimesh.creation.box(extents=[4.0, 1.0, 1.0]).subdivide().subdivide().subdivide()
+    pts = np.asarray(mesh.vertices)
+    model = rd.ReducedModel.from_points(pts, num_nodes=24, seed=0)
+    x = pts[:, 0]
+    h = np.flatnonzero((x < -1.9) | (x > 1.9))
+    goal = pts[h].copy()
+    goal[x[h] > 1.9, 1] += 0.5
+    truth = np.asarray(rd.deform(model, rd.solve(model, pts[h], goal).transforms, pts))
+    bent = trimesh.Trimesh(truth, mesh.faces, process=False)
+    scan, face = trimesh.sample.sample_surface(bent, 2000, seed=0)
+    normals = np.asarray(bent.face_normals[face])
+    return model, pts, truth, np.asarray(scan), normals
+
+
+def _error(result, truth):
+    return float(np.mean(np.linalg.norm(np.asarray(result.points) - truth, axis=1)))
+
+
+def test_fit_recovers_a_bend(bar):
+    model, pts, truth, scan, normals = bar
+    result = rd.fit(model, pts, scan, target_normals=normals)
+    assert RESULT_NAMES[int(result.result)] == "converged"
+    assert bool(result.converged)
+    assert result.points.shape == pts.shape
+    assert _error(result, truth) < 0.1 * float(np.mean(np.linalg.norm(pts - truth, axis=1)))
+    k = int(result.num_iterations)
+    report = {name: np.asarray(v) for name, v in result.report.items()}
+    assert np.all(np.isfinite(report["distance"][:k])) and np.all(np.isnan(report["distance"][k:]))
+    assert report["distance"][k - 1] < report["distance"][0]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("data", ["point_to_point", "symmetric"])
+def test_other_data_terms_recover_the_bend(bar, data):
+    model, pts, truth, scan, normals = bar
+    result = rd.fit(model, pts, scan, target_normals=normals, data=data)
+    assert _error(result, truth) < 0.1 * float(np.mean(np.linalg.norm(pts - truth, axis=1)))
+
+
+@pytest.mark.slow
+def test_robust_kernel_and_landmarks_against_outliers(bar):
+    """10% outliers near the bar: least squares is pulled off, Welsch is not; landmarks
+    take a fit that starts far (the bar shifted by half its width)."""
+    model, pts, truth, scan, normals = bar
+    rng = np.random.default_rng(0)
+    out = truth.mean(0) + rng.uniform(-1.0, 1.0, (150, 3)) * [2.0, 0.8, 0.8]
+    nrm = rng.normal(size=out.shape)
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    tp, tn = np.concatenate([scan, out]), np.concatenate([normals, nrm])
+    plain = rd.fit(model, pts, tp, target_normals=tn, max_angle=None)
+    robust = rd.fit(model, pts, tp, target_normals=tn, max_angle=None, robust="welsch")
+    assert _error(robust, truth) < _error(plain, truth)
+    rows = np.arange(0, len(pts), 25)
+    shifted = rd.fit(model, pts + [0.0, 0.0, 0.6], scan, target_normals=normals,
+                     landmarks=(rows, truth[rows]))  # fmt: skip
+    assert _error(shifted, truth) < 0.05
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"target_points": np.zeros((0, 3))}, "empty"),
+        ({"target_points": np.full((4, 3), np.nan)}, "NaN"),
+        ({"source_points": np.zeros((5, 2))}, "shape"),
+        ({"target_normals": np.ones((3, 3))}, "target_normals"),
+        ({"landmarks": (np.array([0, 10**6]), np.zeros((2, 3)))}, "out of range"),
+        ({"landmarks": (np.array([0, 1]), np.zeros((3, 3)))}, "landmark"),
+        ({"data": "plane"}, "data"),
+        ({"robust": "cauchy"}, "robust"),
+        ({"energy_weight": -1.0}, "energy_weight"),
+        ({"max_iterations": 0}, "max_iterations"),
+    ],
+)
+def test_bad_input_raises_value_error(bar, kwargs, message):
+    model, pts, _, scan, normals = bar
+    args = {"source_points": pts, "target_points": scan, "target_normals": normals}
+    if "target_points" in kwargs and "target_normals" not in kwargs:
+        args["target_normals"] = None
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=message):
+        rd.fit(model, args.pop("source_points"), args.pop("target_points"), **args)
+
+
+@pytest.mark.slow
+def test_gradients_match_central_differences(bar):
+    """d/d(targets, normals, landmark targets, node widths) of a linear functional of the
+    fitted points: the implicit gradient against central differences of the whole fit
+    (the correspondences do not change under these small perturbations)."""
+    model, pts, _, scan, normals = bar
+    rows = np.array([0, 7, 40, 200])
+    rng = np.random.default_rng(1)
+    weights = jnp.asarray(rng.normal(size=pts.shape))
+    lm_goal = jnp.asarray(pts[rows] + [0.0, 0.1, 0.0])
+    kw = {"max_angle": None, "max_distance": 10.0}
+
+    def loss(tp, tn, lm, sigma):
+        m = eqx_replace(model, sigma)
+        r = rd.fit(m, pts, tp, target_normals=tn, landmarks=(rows, lm), **kw)
+        return jnp.sum(weights * r.points)
+
+    args = (jnp.asarray(scan), jnp.asarray(normals), lm_goal, model.sigma)
+    grads = jax.grad(loss, argnums=(0, 1, 2, 3))(*args)
+    eps = 1e-6
+    for i, g in enumerate(grads):
+        d = jnp.asarray(rng.normal(size=args[i].shape))
+        up = [a + eps * d if j == i else a for j, a in enumerate(args)]
+        dn = [a - eps * d if j == i else a for j, a in enumerate(args)]
+        fd = (float(loss(*up)) - float(loss(*dn))) / (2 * eps)
+        np.testing.assert_allclose(float(jnp.sum(g * d)), fd, rtol=1e-4, atol=1e-7)
+
+
+def eqx_replace(model, sigma):
+    import equinox as eqx
+
+    return eqx.tree_at(lambda m: m.sigma, model, sigma)
+
+
+@pytest.mark.slow
+def test_fit_under_jit_matches_eager(bar):
+    model, pts, _, scan, normals = bar
+    eager = rd.fit(model, pts, scan, target_normals=normals)
+    jitted = jax.jit(lambda tp, tn: rd.fit(model, pts, tp, target_normals=tn))(scan, normals)
+    np.testing.assert_allclose(np.asarray(jitted.points), np.asarray(eager.points), atol=1e-8)
+    assert int(jitted.result) == CONVERGED
