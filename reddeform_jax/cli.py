@@ -1,4 +1,5 @@
-"""The ``reddeform`` command line: ``reddeform demo`` and ``reddeform deform``.
+"""The ``reddeform`` command line: ``reddeform demo``, ``reddeform deform`` and
+``reddeform fit`` (its body in `reddeform_jax._app.fit_command`).
 
 Exit status: 0 done; 2 bad input (one line on stderr, no traceback); 3 the solve did not
 converge; 130 interrupted (Ctrl-C or SIGINT; one line on stderr). On any non-zero exit no
@@ -98,6 +99,9 @@ def _parser() -> argparse.ArgumentParser:
                         "surface (default; euclidean for --weight cells) or in space")
     d.add_argument("--png", default=None, metavar="PICTURE.png",
                    help="also draw before/after side by side")
+    from ._app.fit_command import add_parser as add_fit_parser
+
+    add_fit_parser(sub, kw)
     return p
 
 
@@ -124,6 +128,10 @@ def _main(argv) -> int:
             cache = _configure_jax(no_cache=args.no_cache)
             if args.command == "demo":
                 return demo(args.out, quiet=args.quiet, cache=cache)
+            if args.command == "fit":
+                from ._app.fit_command import fit_command
+
+                return fit_command(args, cache=cache, cli=sys.modules[__name__])
             return deform_command(args, cache=cache)
         except (BadInput, ValueError, TypeError, OSError) as e:
             print(f"reddeform: error: {_one_line(e)}", file=sys.stderr)

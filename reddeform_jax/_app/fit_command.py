@@ -1,0 +1,107 @@
+"""``reddeform fit SOURCE TARGET --out OUT``: register a mesh to a scan with `rd.fit`.
+
+SOURCE is a mesh (its vertices are fitted, its faces kept); TARGET a mesh or a point
+cloud (PLY, OBJ, XYZ, or any mesh trimesh reads), its normals from the file, its faces or
+local PCA (`reddeform_jax._io.scan.load_scan`). ``--landmarks`` takes a handle file
+(the format of ``reddeform deform --handles``): its vertices are landmarks of SOURCE and
+its targets their positions on the scan. Exit codes, progress lines and atomic writes are
+the command line's (`reddeform_jax.cli`), whose helpers are passed in as ``cli`` (this
+module does not import it: the command line imports this one).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from .._solvers.fit import DATA_TERMS, RESULT_NAMES
+from .._terms.robust import KERNELS
+
+
+def add_parser(sub, kw: dict) -> None:
+    """The ``fit`` subcommand's arguments on the subparsers ``sub``."""
+    f = sub.add_parser("fit", help="fit a mesh to a scan (non-rigid ICP of the model)", **kw)
+    f.add_argument("source", metavar="SOURCE", help="the mesh to fit (OBJ, OFF, PLY, STL, ...)")
+    f.add_argument("target", metavar="TARGET", help="the scan: a mesh or a point cloud "
+                   "(PLY, OBJ, XYZ)")  # fmt: skip
+    f.add_argument("--out", required=True, metavar="OUT.obj", help="fitted mesh to write")
+    f.add_argument("--landmarks", default=None, metavar="L.json",
+                   help="landmarks: a handle file of SOURCE vertices and their targets")
+    f.add_argument("--nodes", type=int, default=None, metavar="N",
+                   help="number of nodes (default: 200, or every distinct vertex if fewer)")
+    f.add_argument("--data", default="point_to_plane", choices=DATA_TERMS)
+    f.add_argument("--robust", default="welsch", choices=(*KERNELS, "none"),
+                   help="robust kernel of the data term (default: welsch, adaptive scale)")
+    f.add_argument("--energy-weight", type=float, default=0.01, metavar="ALPHA",
+                   help="weight of the deformation energy against the data (default 0.01)")
+    f.add_argument("--max-iterations", type=int, default=20, metavar="R",
+                   help="rounds of re-association at most (default 20)")
+    f.add_argument("--png", default=None, metavar="PICTURE.png",
+                   help="also draw the rest and fitted meshes side by side")
+
+
+def fit_command(args, *, cache, cli) -> int:
+    """Run ``reddeform fit``; `cli` is `reddeform_jax.cli` (its helpers and exit codes)."""
+    import numpy as np
+
+    import reddeform_jax as rd
+
+    from .._io.handle_file import load_handles
+    from .._io.mesh import MESH_SAVE_FORMATS, load_mesh
+    from .._io.scan import face_normals_at_vertices, load_scan
+
+    start = time.perf_counter()
+    out = cli._check_output(args.out, MESH_SAVE_FORMATS, "--out")
+    png = cli._check_output(args.png, ("png",), "--png") if args.png else None
+    inputs = {"the source mesh": args.source, "the target scan": args.target}
+    if args.landmarks:
+        inputs["the landmark file"] = args.landmarks
+    cli._check_distinct({"--out": out, "--png": png}, inputs)
+    mesh = load_mesh(args.source)
+    rest = np.asarray(mesh.vertices, dtype=np.float64)
+    scan = load_scan(args.target)
+    landmarks = None
+    if args.landmarks:
+        landmarks = load_handles(args.landmarks, rest)
+    cli._say(args.quiet, f"source: {len(rest)} vertices, {len(mesh.faces)} faces; target: "
+             f"{len(scan)} points (normals from {scan.normals_from})"
+             + (f"; landmarks: {len(landmarks[0])}" if landmarks else ""))  # fmt: skip
+    num_nodes = args.nodes or min(200, len(np.unique(rest, axis=0)))
+    model = cli._build_model(args.quiet, cache, rest, num_nodes=num_nodes, faces=mesh.faces)
+    robust = None if args.robust == "none" else args.robust
+    with cli._phase(args.quiet, cache, f"fit: {args.data}, robust {args.robust}") as report:
+        result = rd.fit(
+            model, rest, scan.points, target_normals=scan.normals,
+            source_normals=face_normals_at_vertices(rest, mesh.faces), data=args.data,
+            robust=robust, landmarks=landmarks, energy_weight=args.energy_weight,
+            max_iterations=args.max_iterations,
+        )  # fmt: skip
+        code = int(result.result)
+        rounds = int(result.num_iterations)
+        after = np.asarray(result.points)
+        report.append(f"{RESULT_NAMES[code]} after {rounds} rounds")
+    if not args.quiet:
+        rows = {name: np.asarray(v)[:rounds] for name, v in result.report.items()}
+        for k in range(rounds):
+            print(f"  round {k + 1}: {100 * rows['valid'][k]:.0f}% paired, mean distance "
+                  f"{rows['distance'][k]:.3g}, {100 * rows['changed'][k]:.1f}% re-paired")
+    if code not in (0, 1) or not np.all(np.isfinite(after)):
+        print(f"reddeform: error: the fit failed ({RESULT_NAMES[code]}); "
+              "nothing written", file=cli.sys.stderr)  # fmt: skip
+        return cli.EXIT_NOT_CONVERGED
+    diag = float(np.linalg.norm(np.ptp(rest, axis=0)))
+    distance = float(np.asarray(result.report["distance"])[rounds - 1])
+    paired = 100 * float(np.mean(result.valid))
+    summary = (f"{model.num_nodes} nodes, {rounds} rounds, {paired:.0f}% of the vertices "
+               f"paired, mean distance {distance:.3g} ({distance / diag:.2g} of the "
+               "diagonal)")  # fmt: skip
+    files = [(out, cli._mesh_bytes(after, mesh.faces, out))]
+    if png is not None:
+        with cli._phase(args.quiet, cache, "picture"):
+            files.append((png, cli._png(mesh.faces, rest, after,
+                                        title=f"reddeform fit {Path(args.source).name}",
+                                        summary=summary)))  # fmt: skip
+    written = cli.commit_outputs(files)
+    cli._say(args.quiet, summary, f"time: {time.perf_counter() - start:.1f} s",
+             *(f"wrote {p}" for p in written))
+    return cli.EXIT_OK
