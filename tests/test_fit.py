@@ -51,13 +51,14 @@ def test_fit_recovers_a_bend(bar):
 def test_other_data_terms_recover_the_bend(bar, data):
     model, pts, truth, scan, normals = bar
     result = rd.fit(model, pts, scan, target_normals=normals, data=data)
-    assert _error(result, truth) < 0.1 * float(np.mean(np.linalg.norm(pts - truth, axis=1)))
+    # Point-to-point pulls the vertices onto the samples' jitter (no sliding): looser.
+    assert _error(result, truth) < 0.2 * float(np.mean(np.linalg.norm(pts - truth, axis=1)))
 
 
 @pytest.mark.slow
 def test_robust_kernel_and_landmarks_against_outliers(bar):
     """10% outliers near the bar: least squares is pulled off, Welsch is not; landmarks
-    take a fit that starts far (the bar shifted by half its width)."""
+    take a fit whose scan is far off (the bar moved by more than half its width)."""
     model, pts, truth, scan, normals = bar
     rng = np.random.default_rng(0)
     out = truth.mean(0) + rng.uniform(-1.0, 1.0, (150, 3)) * [2.0, 0.8, 0.8]
@@ -68,9 +69,10 @@ def test_robust_kernel_and_landmarks_against_outliers(bar):
     robust = rd.fit(model, pts, tp, target_normals=tn, max_angle=None, robust="welsch")
     assert _error(robust, truth) < _error(plain, truth)
     rows = np.arange(0, len(pts), 25)
-    shifted = rd.fit(model, pts + [0.0, 0.0, 0.6], scan, target_normals=normals,
-                     landmarks=(rows, truth[rows]))  # fmt: skip
-    assert _error(shifted, truth) < 0.05
+    shift = np.array([0.0, 0.0, 0.6])
+    far = rd.fit(model, pts, scan + shift, target_normals=normals,
+                 landmarks=(rows, truth[rows] + shift))  # fmt: skip
+    assert _error(far, truth + shift) < 0.05
 
 
 @pytest.mark.parametrize(

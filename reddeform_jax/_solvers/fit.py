@@ -59,9 +59,6 @@ DATA_TERMS = ("point_to_plane", "point_to_point", "symmetric")
 CONVERGED, MAX_ITERATIONS, NO_CORRESPONDENCES, NOT_FINITE = 0, 1, 2, 3
 RESULT_NAMES = ("converged", "max_iterations", "no_correspondences", "not_finite")
 
-# Robust scales: the final scale by default is this many times the MAD of the first
-# round's residuals at their final estimate; the schedule starts `_ANNEAL` times wider.
-_ANNEAL = 8.0
 _SCALE_FLOOR = 2e-3  # of the source diagonal: no kernel scale below it
 
 
@@ -217,16 +214,19 @@ def _residuals(spec: _Spec, moved, targets, target_normals, source_normals):
 
 
 def _scale_at(spec: _Spec, support: _Support, k, r, valid, diagonal):
-    """The robust scale of round ``k``: geometric from ``scale_start`` to ``scale_final``
-    over `anneal_rounds`; adaptive (no scale given): the final scale is 2.5 MAD of the
-    round's residuals, floored at `_SCALE_FLOOR` of the diagonal."""
+    """The robust scale of round ``k``: geometric from ``scale_start`` (the distance gate,
+    at least the final scale) to the final scale over `anneal_rounds`; the final scale is
+    `robust_scale`, or adaptive (none given): 2.5 MAD of the round's residuals, floored at
+    `_SCALE_FLOOR` of the diagonal."""
     from .._terms.robust import mad_scale
 
     final = support.scale_final
     start = support.scale_start
     if spec.adaptive_scale:
         final = jnp.maximum(2.5 * mad_scale(r, valid), _SCALE_FLOOR * diagonal)
-        start = jnp.maximum(final * _ANNEAL, final)
+    # The widest scale that means anything is the distance gate's: a median can be small
+    # while a part of the shape is still far off (most of it already fitted).
+    start = jnp.maximum(start, final)
     steps = max(spec.anneal_rounds, 1)
     t = jnp.clip(k / max(steps - 1, 1), 0.0, 1.0) if steps > 1 else 1.0
     return jnp.exp((1.0 - t) * jnp.log(start) + t * jnp.log(final))
@@ -439,8 +439,8 @@ def fit(
     - `robust`: None (least squares) or a kernel name (``"huber"``, ``"welsch"``,
       ``"tukey"``, ``"geman_mcclure"``), run as IRLS; `robust_scale` its final scale in
       world units (default: adaptive, 2.5 MAD of each round's residuals, at least 0.2% of
-      the sources' diagonal). The scale is annealed from 8 times wider over
-      `anneal_rounds`.
+      the sources' diagonal). The scale is annealed geometrically from `max_distance`
+      over `anneal_rounds`.
     - `landmarks`: None or ``(indices, targets)``: `(K,)` rows of `source_points` and
       their `(K, 3)` target positions; `landmark_weight` their share relative to the data.
     - `energy`: the deformation energy's kind (see `reddeform_jax.energy`); `energy_weight`
@@ -510,7 +510,7 @@ def fit(
     support = _Support(
         indices, lm_rows, source_normals,
         jnp.asarray(max_distance, dtype),
-        jnp.asarray(scale_final * _ANNEAL, dtype), jnp.asarray(scale_final, dtype),
+        jnp.asarray(max_distance, dtype), jnp.asarray(scale_final, dtype),
     )  # fmt: skip
     weights = jnp.asarray(energy_weight, dtype), jnp.asarray(landmark_weight, dtype)
     params = _Params(model, sources, targets, target_normals, lm_targets, *weights)
@@ -538,27 +538,21 @@ def _points(points, name, dtype):
 
 
 def _normals(normals, points, name, dtype):
-    """Unit normals `(N, 3)` of `points`, estimated by PCA (host) when None."""
+    """Unit normals `(N, 3)` of `points`, estimated by PCA (host) when None. Given normals
+    are divided by their length here, differentiably (a traced or concrete array alike)."""
     if normals is None:
         if is_traced(points):
             raise ValueError(f"{name} must be given when the points are traced "
                              "(estimating normals is a host step)")  # fmt: skip
         return jnp.asarray(estimate_normals(np.asarray(points, np.float64)), dtype)
-    if is_traced(normals):
-        if normals.shape != points.shape:
-            raise ValueError(f"{name} must have shape {tuple(points.shape)}, got {normals.shape}")
-        return normals.astype(dtype)
-    if is_traced(points):
-        a = np.asarray(normals)
-        if a.shape != points.shape:
-            raise ValueError(f"{name} must have shape {tuple(points.shape)}, got {a.shape}")
-        return jnp.asarray(a, dtype)
-    a = np.asarray(normals)
-    if a.shape != tuple(points.shape):
-        raise ValueError(f"{name} must have shape {tuple(points.shape)}, got {a.shape}")
-    as_scan(np.asarray(points, np.float64), a, name=name)  # raises: non-finite, zero rows
-    norm = np.linalg.norm(a, axis=-1, keepdims=True)
-    return jnp.asarray(normals, dtype) / jnp.asarray(norm, dtype)
+    shape = tuple(normals.shape) if is_traced(normals) else np.shape(normals)
+    if shape != tuple(points.shape):
+        raise ValueError(f"{name} must have shape {tuple(points.shape)}, got {shape}")
+    if not is_traced(normals) and not is_traced(points):
+        as_scan(np.asarray(points, np.float64), np.asarray(normals), name=name)  # raises:
+        # non-finite normals, zero rows
+    n = jnp.asarray(normals).astype(dtype)
+    return n / jnp.linalg.norm(n, axis=-1, keepdims=True)
 
 
 def _positive(value, name):
