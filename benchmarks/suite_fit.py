@@ -257,7 +257,9 @@ def _timed_interleaved(ctx, scene, methods: dict, repeats: int, budget_s: float)
         first, out = call(name)
         stats[name] = {"first": first, "out": out}
     one_round = sum(st["first"] for st in stats.values())
-    rounds = int(min(repeats, budget_s // max(one_round, 1e-9)))
+    # At least one timed round when any is asked for: a first call that compiles (rd.fit's
+    # take a minute on a loaded machine) must not leave a method with no warm time.
+    rounds = int(min(repeats, max(1 if repeats else 0, budget_s // max(one_round, 1e-9))))
     for _ in range(rounds):
         for name in methods:
             ctx.advance(f"{scene.name}: {name} (timed round)")
