@@ -141,3 +141,43 @@ def test_fit_under_jit_matches_eager(bar):
     jitted = jax.jit(lambda tp, tn: rd.fit(model, pts, tp, target_normals=tn))(scan, normals)
     np.testing.assert_allclose(np.asarray(jitted.points), np.asarray(eager.points), atol=1e-8)
     assert int(jitted.result) == CONVERGED
+
+
+def _bar_files(tmp_path, bar):
+    model, pts, truth, scan, normals = bar
+    import trimesh as tm
+
+    mesh = tm.creation.box(extents=[4.0, 1.0, 1.0]).subdivide().subdivide().subdivide()
+    source = tmp_path / "bar.obj"
+    mesh.export(source)
+    target = tmp_path / "scan.xyz"
+    np.savetxt(target, np.hstack([scan, normals]))
+    return source, target
+
+
+def test_cli_fit_bad_input_exits_2_and_writes_nothing(tmp_path, bar, capsys):
+    from reddeform_jax import cli
+
+    source, target = _bar_files(tmp_path, bar)
+    out = tmp_path / "fitted.obj"
+    assert cli.main(["fit", str(source), str(tmp_path / "none.xyz"), "--out", str(out)]) == 2
+    marks = tmp_path / "marks.json"
+    marks.write_text('{"handles": [{"vertices": [100000], "targets": [[0, 0, 0]]}]}')
+    assert cli.main(["fit", str(source), str(target), "--out", str(out),
+                     "--landmarks", str(marks)]) == 2  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("reddeform: error:") for line in err)
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_cli_fit_writes_the_fitted_mesh_and_picture(tmp_path, bar, capsys):
+    from reddeform_jax import cli
+
+    source, target = _bar_files(tmp_path, bar)
+    out, png = tmp_path / "fitted.obj", tmp_path / "fit.png"
+    code = cli.main(["fit", str(source), str(target), "--out", str(out), "--png", str(png),
+                     "--nodes", "24", "--no-cache"])  # fmt: skip
+    assert code == 0
+    assert out.stat().st_size > 0 and png.read_bytes()[:4] == b"\x89PNG"
+    assert "round 1:" in capsys.readouterr().out
