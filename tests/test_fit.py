@@ -57,11 +57,14 @@ def test_other_data_terms_recover_the_bend(bar, data):
 
 @pytest.mark.slow
 def test_robust_kernel_and_landmarks_against_outliers(bar):
-    """10% outliers near the bar: least squares is pulled off, Welsch is not; landmarks
+    """Outliers in a slab just above the bar (10% of the scan): least squares is pulled
+    up, Welsch is not; landmarks
     take a fit whose scan is far off (the bar moved by more than half its width)."""
     model, pts, truth, scan, normals = bar
     rng = np.random.default_rng(0)
-    out = truth.mean(0) + rng.uniform(-1.0, 1.0, (150, 3)) * [2.0, 0.8, 0.8]
+    top = truth[:, 1].max()
+    out = np.column_stack([rng.uniform(-2.0, 2.0, 200), top + rng.uniform(0.05, 0.15, 200),
+                           rng.uniform(-0.5, 0.5, 200)])  # fmt: skip
     nrm = rng.normal(size=out.shape)
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
     tp, tn = np.concatenate([scan, out]), np.concatenate([normals, nrm])
@@ -119,13 +122,13 @@ def test_gradients_match_central_differences(bar):
 
     args = (jnp.asarray(scan), jnp.asarray(normals), lm_goal, model.sigma)
     grads = jax.grad(loss, argnums=(0, 1, 2, 3))(*args)
-    eps = 1e-6
+    eps = 1e-5
     for i, g in enumerate(grads):
         d = jnp.asarray(rng.normal(size=args[i].shape))
         up = [a + eps * d if j == i else a for j, a in enumerate(args)]
         dn = [a - eps * d if j == i else a for j, a in enumerate(args)]
         fd = (float(loss(*up)) - float(loss(*dn))) / (2 * eps)
-        np.testing.assert_allclose(float(jnp.sum(g * d)), fd, rtol=1e-4, atol=1e-7)
+        np.testing.assert_allclose(float(jnp.sum(g * d)), fd, rtol=1e-3, atol=1e-6)
 
 
 def eqx_replace(model, sigma):

@@ -59,7 +59,7 @@ DATA_TERMS = ("point_to_plane", "point_to_point", "symmetric")
 CONVERGED, MAX_ITERATIONS, NO_CORRESPONDENCES, NOT_FINITE = 0, 1, 2, 3
 RESULT_NAMES = ("converged", "max_iterations", "no_correspondences", "not_finite")
 
-_SCALE_FLOOR = 2e-3  # of the source diagonal: no kernel scale below it
+_SCALE_FLOOR = 1e-2  # of the source diagonal: no adaptive kernel scale below it
 
 
 class FitResult(eqx.Module):
@@ -438,7 +438,7 @@ def fit(
       rounds), ``"point_to_point"`` or ``"symmetric"`` (the plane of both normals).
     - `robust`: None (least squares) or a kernel name (``"huber"``, ``"welsch"``,
       ``"tukey"``, ``"geman_mcclure"``), run as IRLS; `robust_scale` its final scale in
-      world units (default: adaptive, 2.5 MAD of each round's residuals, at least 0.2% of
+      world units (default: adaptive, 2.5 MAD of each round's residuals, at least 1% of
       the sources' diagonal). The scale is annealed geometrically from `max_distance`
       over `anneal_rounds`.
     - `landmarks`: None or ``(indices, targets)``: `(K,)` rows of `source_points` and
@@ -501,7 +501,9 @@ def fit(
     floor = 100 * float(jnp.finfo(dtype).eps)
     round_options = SolverOptions(max_steps=steps_per_round, rtol=max(1e-6, floor),
                                   xtol=max(xtol, floor), linear=linear)  # fmt: skip
-    final_options = SolverOptions(max_steps=20, rtol=max(1e-10, floor), xtol=max(1e-7, floor),
+    # The last solve is the one differentiated: its minimiser must be met closely (the
+    # dense path of small models takes Gauss-Newton steps, which converge linearly).
+    final_options = SolverOptions(max_steps=50, rtol=max(1e-12, floor), xtol=max(1e-10, floor),
                                   linear=linear)  # fmt: skip
     spec = _Spec(data, energy, robust, robust_scale is None, max_iterations,
                  anneal_rounds, max_angle, oriented, correspondence_tol, round_options,
