@@ -1,4 +1,4 @@
-"""`fit`: a reduced model registered to a scan by non-rigid ICP (design.md §8).
+"""`fit`: a reduced model registered to a scan by non-rigid ICP (design.md §9).
 
 A fit alternates, for at most ``max_iterations`` rounds:
 
