@@ -69,7 +69,8 @@ def test_robust_kernel_and_landmarks_against_outliers(bar):
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
     tp, tn = np.concatenate([scan, out]), np.concatenate([normals, nrm])
     plain = rd.fit(model, pts, tp, target_normals=tn, max_angle=None)
-    robust = rd.fit(model, pts, tp, target_normals=tn, max_angle=None, robust="welsch")
+    robust = rd.fit(model, pts, tp, target_normals=tn, max_angle=None, robust="welsch",
+                    robust_scale=0.05)  # the scan is noise-free: no MAD to adapt to
     assert _error(robust, truth) < _error(plain, truth)
     rows = np.arange(0, len(pts), 25)
     shift = np.array([0.0, 0.0, 0.6])

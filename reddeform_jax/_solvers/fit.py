@@ -59,7 +59,7 @@ DATA_TERMS = ("point_to_plane", "point_to_point", "symmetric")
 CONVERGED, MAX_ITERATIONS, NO_CORRESPONDENCES, NOT_FINITE = 0, 1, 2, 3
 RESULT_NAMES = ("converged", "max_iterations", "no_correspondences", "not_finite")
 
-_SCALE_FLOOR = 1e-2  # of the source diagonal: no adaptive kernel scale below it
+_SCALE_FLOOR = 2e-3  # of the source diagonal: no adaptive kernel scale below it
 
 
 class FitResult(eqx.Module):
@@ -438,7 +438,7 @@ def fit(
       rounds), ``"point_to_point"`` or ``"symmetric"`` (the plane of both normals).
     - `robust`: None (least squares) or a kernel name (``"huber"``, ``"welsch"``,
       ``"tukey"``, ``"geman_mcclure"``), run as IRLS; `robust_scale` its final scale in
-      world units (default: adaptive, 2.5 MAD of each round's residuals, at least 1% of
+      world units (default: adaptive, 2.5 MAD of each round's residuals, at least 0.2% of
       the sources' diagonal). The scale is annealed geometrically from `max_distance`
       over `anneal_rounds`.
     - `landmarks`: None or ``(indices, targets)``: `(K,)` rows of `source_points` and
