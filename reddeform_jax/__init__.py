@@ -22,6 +22,7 @@ from ._model.model import (
     ReducedModel as ReducedModel,
 )
 from ._solvers.common import AbstractSolver as AbstractSolver
+from ._solvers.fit import FitResult as FitResult, fit as fit
 from ._solvers.jaxopt_lm import JaxoptLM as JaxoptLM
 from ._solvers.linearize_project import LinearizeProject as LinearizeProject
 from ._solvers.optimistix_gn import (

@@ -1,0 +1,187 @@
+"""`rd.fit`: a bar bent by a solve, sampled as a scan, fitted back; bad input; gradients
+of the fit against central finite differences of the whole fit; the fit under jit."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+
+import reddeform_jax as rd
+from reddeform_jax._solvers.fit import CONVERGED, RESULT_NAMES
+
+
+@pytest.fixture(scope="module")
+def bar():
+    """A 4 x 1 x 1 bar on 24 nodes, its vertices bent by a solve (the truth: the model can
+    reach it exactly), and a scan of the bent surface with its face normals."""
+    mesh = trimesh.creation.box(extents=[4.0, 1.0, 1.0]).subdivide().subdivide().subdivide()
+    pts = np.asarray(mesh.vertices)
+    model = rd.ReducedModel.from_points(pts, num_nodes=24, seed=0)
+    x = pts[:, 0]
+    h = np.flatnonzero((x < -1.9) | (x > 1.9))
+    goal = pts[h].copy()
+    goal[x[h] > 1.9, 1] += 0.5
+    truth = np.asarray(rd.deform(model, rd.solve(model, pts[h], goal).transforms, pts))
+    bent = trimesh.Trimesh(truth, mesh.faces, process=False)
+    scan, face = trimesh.sample.sample_surface(bent, 2000, seed=0)
+    normals = np.asarray(bent.face_normals[face])
+    return model, pts, truth, np.asarray(scan), normals
+
+
+def _error(result, truth):
+    return float(np.mean(np.linalg.norm(np.asarray(result.points) - truth, axis=1)))
+
+
+def test_fit_recovers_a_bend(bar):
+    model, pts, truth, scan, normals = bar
+    result = rd.fit(model, pts, scan, target_normals=normals)
+    assert RESULT_NAMES[int(result.result)] == "converged"
+    assert bool(result.converged)
+    assert result.points.shape == pts.shape
+    assert _error(result, truth) < 0.1 * float(np.mean(np.linalg.norm(pts - truth, axis=1)))
+    k = int(result.num_iterations)
+    report = {name: np.asarray(v) for name, v in result.report.items()}
+    assert np.all(np.isfinite(report["distance"][:k])) and np.all(np.isnan(report["distance"][k:]))
+    assert report["distance"][k - 1] < report["distance"][0]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("data", ["point_to_point", "symmetric"])
+def test_other_data_terms_recover_the_bend(bar, data):
+    model, pts, truth, scan, normals = bar
+    result = rd.fit(model, pts, scan, target_normals=normals, data=data)
+    # Point-to-point pulls the vertices onto the samples' jitter (no sliding): looser.
+    assert _error(result, truth) < 0.2 * float(np.mean(np.linalg.norm(pts - truth, axis=1)))
+
+
+@pytest.mark.slow
+def test_robust_kernel_and_landmarks_against_outliers(bar):
+    """Outliers in a slab just above the bar (10% of the scan): least squares is pulled
+    up, Welsch is not; landmarks
+    take a fit whose scan is far off (the bar moved by more than half its width)."""
+    model, pts, truth, scan, normals = bar
+    rng = np.random.default_rng(0)
+    top = truth[:, 1].max()
+    out = np.column_stack([rng.uniform(-2.0, 2.0, 200), top + rng.uniform(0.05, 0.15, 200),
+                           rng.uniform(-0.5, 0.5, 200)])  # fmt: skip
+    nrm = rng.normal(size=out.shape)
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    tp, tn = np.concatenate([scan, out]), np.concatenate([normals, nrm])
+    plain = rd.fit(model, pts, tp, target_normals=tn, max_angle=None)
+    robust = rd.fit(model, pts, tp, target_normals=tn, max_angle=None, robust="welsch",
+                    robust_scale=0.05)  # the scan is noise-free: no MAD to adapt to
+    assert _error(robust, truth) < _error(plain, truth)
+    rows = np.arange(0, len(pts), 25)
+    shift = np.array([0.0, 0.0, 0.6])
+    far = rd.fit(model, pts, scan + shift, target_normals=normals,
+                 landmarks=(rows, truth[rows] + shift))  # fmt: skip
+    assert _error(far, truth + shift) < 0.05
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"target_points": np.zeros((0, 3))}, "empty"),
+        ({"target_points": np.full((4, 3), np.nan)}, "NaN"),
+        ({"source_points": np.zeros((5, 2))}, "shape"),
+        ({"target_normals": np.ones((3, 3))}, "target_normals"),
+        ({"landmarks": (np.array([0, 10**6]), np.zeros((2, 3)))}, "out of range"),
+        ({"landmarks": (np.array([0, 1]), np.zeros((3, 3)))}, "landmark"),
+        ({"data": "plane"}, "data"),
+        ({"robust": "cauchy"}, "robust"),
+        ({"energy_weight": -1.0}, "energy_weight"),
+        ({"max_iterations": 0}, "max_iterations"),
+    ],
+)
+def test_bad_input_raises_value_error(bar, kwargs, message):
+    model, pts, _, scan, normals = bar
+    args = {"source_points": pts, "target_points": scan, "target_normals": normals}
+    if "target_points" in kwargs and "target_normals" not in kwargs:
+        args["target_normals"] = None
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=message):
+        rd.fit(model, args.pop("source_points"), args.pop("target_points"), **args)
+
+
+@pytest.mark.slow
+def test_gradients_match_central_differences(bar):
+    """d/d(targets, normals, landmark targets, node widths) of a linear functional of the
+    fitted points: the implicit gradient against central differences of the whole fit
+    (the correspondences do not change under these small perturbations)."""
+    model, pts, _, scan, normals = bar
+    rows = np.array([0, 7, 40, 200])
+    rng = np.random.default_rng(1)
+    weights = jnp.asarray(rng.normal(size=pts.shape))
+    lm_goal = jnp.asarray(pts[rows] + [0.0, 0.1, 0.0])
+    kw = {"max_angle": None, "max_distance": 10.0}
+
+    def loss(tp, tn, lm, sigma):
+        m = eqx_replace(model, sigma)
+        r = rd.fit(m, pts, tp, target_normals=tn, landmarks=(rows, lm), **kw)
+        return jnp.sum(weights * r.points)
+
+    args = (jnp.asarray(scan), jnp.asarray(normals), lm_goal, model.sigma)
+    grads = jax.grad(loss, argnums=(0, 1, 2, 3))(*args)
+    eps = 1e-5
+    for i, g in enumerate(grads):
+        d = jnp.asarray(rng.normal(size=args[i].shape))
+        up = [a + eps * d if j == i else a for j, a in enumerate(args)]
+        dn = [a - eps * d if j == i else a for j, a in enumerate(args)]
+        fd = (float(loss(*up)) - float(loss(*dn))) / (2 * eps)
+        np.testing.assert_allclose(float(jnp.sum(g * d)), fd, rtol=1e-3, atol=1e-6)
+
+
+def eqx_replace(model, sigma):
+    import equinox as eqx
+
+    return eqx.tree_at(lambda m: m.sigma, model, sigma)
+
+
+@pytest.mark.slow
+def test_fit_under_jit_matches_eager(bar):
+    model, pts, _, scan, normals = bar
+    eager = rd.fit(model, pts, scan, target_normals=normals)
+    jitted = jax.jit(lambda tp, tn: rd.fit(model, pts, tp, target_normals=tn))(scan, normals)
+    np.testing.assert_allclose(np.asarray(jitted.points), np.asarray(eager.points), atol=1e-8)
+    assert int(jitted.result) == CONVERGED
+
+
+def _bar_files(tmp_path, bar):
+    model, pts, truth, scan, normals = bar
+    import trimesh as tm
+
+    mesh = tm.creation.box(extents=[4.0, 1.0, 1.0]).subdivide().subdivide().subdivide()
+    source = tmp_path / "bar.obj"
+    mesh.export(source)
+    target = tmp_path / "scan.xyz"
+    np.savetxt(target, np.hstack([scan, normals]))
+    return source, target
+
+
+def test_cli_fit_bad_input_exits_2_and_writes_nothing(tmp_path, bar, capsys):
+    from reddeform_jax import cli
+
+    source, target = _bar_files(tmp_path, bar)
+    out = tmp_path / "fitted.obj"
+    assert cli.main(["fit", str(source), str(tmp_path / "none.xyz"), "--out", str(out)]) == 2
+    marks = tmp_path / "marks.json"
+    marks.write_text('{"handles": [{"vertices": [100000], "targets": [[0, 0, 0]]}]}')
+    assert cli.main(["fit", str(source), str(target), "--out", str(out),
+                     "--landmarks", str(marks)]) == 2  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(line.startswith("reddeform: error:") for line in err)
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_cli_fit_writes_the_fitted_mesh_and_picture(tmp_path, bar, capsys):
+    from reddeform_jax import cli
+
+    source, target = _bar_files(tmp_path, bar)
+    out, png = tmp_path / "fitted.obj", tmp_path / "fit.png"
+    code = cli.main(["fit", str(source), str(target), "--out", str(out), "--png", str(png),
+                     "--nodes", "24", "--no-cache"])  # fmt: skip
+    assert code == 0
+    assert out.stat().st_size > 0 and png.read_bytes()[:4] == b"\x89PNG"
+    assert "round 1:" in capsys.readouterr().out
