@@ -177,7 +177,7 @@ def _fixed_search_bind(m, x, f: Fixture):
     weights (and their gradients) are recomputed, the search is not."""
     from reddeform_jax._weights.families import bind
 
-    return bind(m.weight, m.nodes, m.sigma, x, m.k_support, f.binding.indices)
+    return bind(m.family, m.nodes, m.sigma, x, m.k_support, f.binding.indices)
 
 
 def _deform_grad_points_model(f: Fixture) -> Case:

@@ -14,6 +14,7 @@ from ._model.model import (
     DisconnectedGraphWarning as DisconnectedGraphWarning,
     PrecisionWarning as PrecisionWarning,
     ReducedModel as ReducedModel,
+    SupportBudgetWarning as SupportBudgetWarning,
 )
 from ._solvers.solve import (
     SOLVERS as SOLVERS,
@@ -23,8 +24,12 @@ from ._solvers.solve import (
     prepare as prepare,
     solve as solve,
 )
+from ._weights.binding import Binding as Binding
+from ._weights.cells import Cells as Cells
 from ._weights.density import PairMoments as PairMoments, pair_residuals as pair_residuals
-from ._weights.families import WEIGHT_FAMILIES as WEIGHT_FAMILIES, Binding as Binding
+from ._weights.embedded import Embedded as Embedded
+from ._weights.family import AbstractWeightFamily as AbstractWeightFamily
+from ._weights.gaussian import Gaussian as Gaussian
 from ._weights.quadrature import (
     AbstractQuadrature as AbstractQuadrature,
     BoxRule as BoxRule,
@@ -32,5 +37,7 @@ from ._weights.quadrature import (
     MonteCarlo as MonteCarlo,
     PointSet as PointSet,
 )
+from ._weights.registry import WEIGHT_FAMILIES as WEIGHT_FAMILIES
+from ._weights.wendland import Wendland as Wendland
 
 __version__ = "0.1.0"

@@ -37,4 +37,6 @@ from ._terms.handles import (
     constraint_residuals as constraint_residuals,
     fitted_start as fitted_start,
 )
+from ._weights.binding import needed_support as needed_support
 from ._weights.families import bind as bind, support_size as support_size
+from ._weights.family import safe_norm as safe_norm, smooth_cutoff as smooth_cutoff

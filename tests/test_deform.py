@@ -30,7 +30,8 @@ def _random_transforms(n, seed, scale=0.3):
 @pytest.fixture(scope="module")
 def setup():
     pts = _cloud()
-    return rd.ReducedModel.from_points(pts, num_nodes=20, k_support=6), jnp.asarray(pts)
+    # K derived (the default Gaussian's supports are balls): a budget of 6 would cut them.
+    return rd.ReducedModel.from_points(pts, num_nodes=20), jnp.asarray(pts)
 
 
 @pytest.mark.parametrize("weight", rd.WEIGHT_FAMILIES)
@@ -100,7 +101,7 @@ def test_grad_matches_central_differences(setup):
     b = model.bind(pts)
 
     def loss(translation, nodes):
-        m = rd.ReducedModel(nodes, model.sigma, model._pairs, model.weight, model.k_support,
+        m = rd.ReducedModel(nodes, model.sigma, model._pairs, model.family, model.k_support,
                             model.k_neighbors, model.num_components)
         moved = rd.RigidTransforms(T.quat_wxyz, translation)
         return jnp.sum((rd.deform(m, moved, pts, binding=m.bind(pts)) - goal) ** 2)

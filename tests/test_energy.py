@@ -18,7 +18,14 @@ PTS = np.random.default_rng(0).uniform(-1, 1, size=(300, 3)) * [2.0, 1.0, 0.8]
 
 @functools.cache
 def _model(weight="gaussian", n=10, **kw):
+    """The Gaussian here is the untapered one, whose energies the closed forms are, bound to
+    its K nearest nodes (the tapered default against quadrature: test_families). Wendland's
+    K is derived (a budget would cut its ball supports)."""
     kw = {"k_neighbors": 3, **kw}
+    if weight == "gaussian":
+        weight = rd.Gaussian(cutoff=None)
+    elif weight == "wendland":
+        kw.pop("k_support", None)
     return rd.ReducedModel.from_points(PTS, num_nodes=n, weight=weight, **kw)
 
 

@@ -109,7 +109,9 @@ def test_solve_binds_handles_through_the_model():
 def test_euclidean_equals_from_points(weight):
     mesh = trimesh.creation.icosphere(subdivisions=2)
     v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    kw = dict(num_nodes=30, weight=weight, seed=2, k_support=6, k_neighbors=5)
+    kw = dict(num_nodes=30, weight=weight, seed=2, k_neighbors=5)
+    if weight in ("embedded", "cells"):  # ball supports derive K: a budget of 6 cuts them
+        kw["k_support"] = 6
     a = rd.ReducedModel.from_mesh(v, f, distance="euclidean", **kw)
     b = rd.ReducedModel.from_points(v, **kw)
     np.testing.assert_array_equal(np.asarray(a.nodes), np.asarray(b.nodes))
@@ -302,7 +304,7 @@ def test_unused_vertices_are_reported_and_bound():
     extra = np.concatenate([v, [[0.6, 0.025, 0.1]]])  # in the gap, in no face
     with pytest.warns(rd.DisconnectedGraphWarning, match="1 of 875 distinct vertices"):
         m = rd.ReducedModel.from_mesh(extra, f, num_nodes=30)
-    assert m.bind(extra).indices.shape == (len(extra), 8)
+    assert m.bind(extra).indices.shape == (len(extra), m.k_support)
 
 
 @pytest.mark.parametrize(
@@ -370,8 +372,9 @@ def test_vertices_bind_to_their_surface_nearest_nodes_with_euclidean_weights(wei
     np.testing.assert_allclose(got, np.sort(full, axis=1)[:, :k], atol=1e-12)
     # Weights: the family on the Euclidean offset, normalised over that support.
     r = np.linalg.norm(v[:, None] - g[idx], axis=-1)
-    if weight == "gaussian":
-        w = np.exp(-(r**2) / (2 * sigma[idx] ** 2))
+    if weight == "gaussian":  # the default taper: cut-off 1.25 sigma, over the whole support
+        u = np.minimum(r**2 / (1.25 * sigma[idx]) ** 2, 1)
+        w = np.exp(-(r**2) / (2 * sigma[idx] ** 2)) * (1 - u**3 * (10 - 15 * u + 6 * u**2))
     elif weight == "wendland":
         q = np.minimum(r / sigma[idx], 1)
         w = (1 - q) ** 4 * (4 * q + 1)

@@ -102,7 +102,7 @@ def test_non_finite_points_are_refused(bad):
 
 def test_num_nodes_counts_distinct_points():
     pts = np.repeat(_cloud(5), 4, axis=0)  # 20 points, 5 distinct
-    rd.ReducedModel.from_points(pts, num_nodes=5, k_support=2, k_neighbors=2)
+    rd.ReducedModel.from_points(pts, num_nodes=5, k_neighbors=2)
     with pytest.raises(ValueError, match=r"exceeds the number of distinct points \(5\)"):
         rd.ReducedModel.from_points(pts, num_nodes=6)
 

@@ -71,7 +71,10 @@ def _lowered_sizes(text: str) -> set:
 @pytest.fixture(scope="module")
 def cloud():
     pts = _random(N_POINTS, 0)
-    model = rd.ReducedModel.from_points(pts, num_nodes=N_NODES, k_support=K)
+    # The untapered Gaussian binds exactly its K nearest nodes: these tests are about the
+    # search, and K fixes the shapes they check.
+    model = rd.ReducedModel.from_points(pts, num_nodes=N_NODES, k_support=K,
+                                        weight=rd.Gaussian(cutoff=None))
     return model, pts
 
 
@@ -245,7 +248,7 @@ def test_value_and_grad_under_jit_equals_eager_and_a_fixed_binding(cloud):
         return jnp.sum(jnp.sin(3.0 * rd.deform(m, T, x)))
 
     def fixed(T, x, m):  # the same loss with the search taken out
-        b = _weights.bind(m.weight, m.nodes, m.sigma, x, m.k_support, idx)
+        b = _weights.bind(m.family, m.nodes, m.sigma, x, m.k_support, idx)
         return jnp.sum(jnp.sin(3.0 * rd.deform(m, T, x, binding=b)))
 
     vg = jax.value_and_grad(loss, argnums=(0, 1, 2))

@@ -15,7 +15,14 @@ from reddeform_jax._weights.families import bind
 
 
 def _model(weight, n=10, seed=0, k_support=8):
+    """The Gaussian is the untapered one, for which the closed forms and GaussHermite are
+    exact (the tapered default against quadrature: test_families); Wendland's K is derived
+    (a budget would cut its ball supports)."""
     pts = np.random.default_rng(seed).uniform(-1, 1, size=(200, 3)) * [2.0, 1.0, 1.0]
+    if weight == "gaussian":
+        weight = rd.Gaussian(cutoff=None)
+    if weight == "wendland":
+        k_support = None
     return rd.ReducedModel.from_points(
         pts, num_nodes=n, weight=weight, k_neighbors=4, k_support=k_support
     )
@@ -107,7 +114,7 @@ def test_point_set_matches_direct_sum():
     x = rng.uniform(-1, 1, size=(300, 3)) * [2.0, 1.0, 1.0]
     vol = rng.uniform(0.5, 1.5, size=300)
     rule = rd.PointSet(x, vol)
-    b = bind("gaussian", model.nodes, model.sigma, jnp.asarray(x), model.k_support)
+    b = bind(model.family, model.nodes, model.sigma, jnp.asarray(x), model.k_support)
     idx, w = np.asarray(b.indices), np.asarray(b.weights * b.raw_sum[:, None])
     j, k = model.pairs[:, 0], model.pairs[:, 1]
     got = rule.product_density(model, j, k)

@@ -13,7 +13,8 @@ def _cloud(n=300, seed=0):
 @pytest.mark.parametrize("weight", rd.WEIGHT_FAMILIES)
 def test_partition_of_unity(weight):
     pts = _cloud()
-    model = rd.ReducedModel.from_points(pts, num_nodes=20, weight=weight, k_support=6)
+    # K is the family's own (derived for ball supports): a budget of 6 would cut these.
+    model = rd.ReducedModel.from_points(pts, num_nodes=20, weight=weight)
     b = model.bind(pts)
     k = b.indices.shape[1]
     assert b.indices.shape == b.weights.shape == (len(pts), k)
@@ -25,7 +26,7 @@ def test_partition_of_unity(weight):
 
 def test_binding_is_nearest_first():
     pts = _cloud()
-    model = rd.ReducedModel.from_points(pts, num_nodes=20, k_support=4)
+    model = rd.ReducedModel.from_points(pts, num_nodes=20)
     b = model.bind(pts)
     nodes = np.asarray(model.nodes)
     d = np.linalg.norm(pts[:, None, :] - nodes[np.asarray(b.indices)], axis=-1)
@@ -35,8 +36,11 @@ def test_binding_is_nearest_first():
 
 
 def test_gaussian_weights_match_the_formula():
+    """The untapered Gaussian bound to every node is the formula (the tapered default is
+    checked against its own formula in test_families)."""
     pts = _cloud(50)
-    model = rd.ReducedModel.from_points(pts, num_nodes=10, k_support=10)
+    model = rd.ReducedModel.from_points(pts, num_nodes=10, k_support=10,
+                                        weight=rd.Gaussian(cutoff=None))
     b = model.bind(pts)
     nodes, sigma = np.asarray(model.nodes), np.asarray(model.sigma)
     w = np.exp(-np.sum((pts[:, None] - nodes[None]) ** 2, -1) / (2 * sigma[None] ** 2))

@@ -37,9 +37,13 @@ Defaults: `sumner` -> `"uniform"` (Sumner et al. use ``alpha_jk = 1``); `botsch`
 graph with K = `model.k_neighbors`; face adjacency for cells); pass any `(P, 2)` int array
 of node pairs instead (e.g. `overlap_neighbors`). It is structure: a concrete numpy array.
 
-**Methods.** `"analytic"` uses closed forms (Gaussian products, Gaussian/Wendland single
-weights, boxes, point deltas); `"quadrature"` uses a rule from `reddeform_jax._weights.quadrature`
-(`quadrature=None` picks the default, exact for quadratics wherever one exists).
+**Methods.** `"analytic"` uses the family's closed forms (`AbstractWeightFamily.node_density`,
+`product_density`, `normalized_overlap`: Gaussian products, Gaussian/Wendland single weights,
+boxes) and point deltas; `"quadrature"` uses a rule from `reddeform_jax._weights.quadrature`
+(`quadrature=None` picks the family's default, exact for quadratics wherever one exists).
+Which kinds a family supports follows from what it has (`supports`): a family without closed
+forms is integrated by quadrature, one not integrable over R^3 by a `PointSet` only. The
+closed forms of `Gaussian` are of the untapered Gaussian (design.md §2).
 """
 
 from __future__ import annotations
@@ -52,7 +56,7 @@ import scipy.spatial
 from jaxtyping import Array, Float
 
 from .._geometry.rigid import RigidTransforms
-from .._weights.box import box_density, box_intersection, common_cells, cube_density, face_weight
+from .._weights.box import common_cells, face_weight
 from .._weights.density import (
     Density,
     PairMoments,
@@ -61,13 +65,8 @@ from .._weights.density import (
     moments_from_samples,
     pair_residuals,
 )
-from .._weights.gaussian import (
-    gaussian_node_density,
-    gaussian_normalized_overlap,
-    gaussian_product_density,
-)
-from .._weights.quadrature import AbstractQuadrature, default_quadrature
-from .._weights.wendland import wendland_node_density
+from .._weights.quadrature import AbstractQuadrature
+from .._weights.registry import FAMILIES, resolve_family
 
 KINDS = ("sumner", "botsch", "generalized", "generalized_neighbor")
 METHODS = ("analytic", "quadrature")
@@ -85,36 +84,45 @@ def _choices(xs) -> str:
     return ", ".join(map(repr, xs))
 
 
-def valid_pair_weights(kind: str, weight: str, method: str) -> tuple[str, ...]:
-    """The pair weights that have a meaning (and, analytically, a closed form) here."""
+def valid_pair_weights(kind: str, weight, method: str) -> tuple[str, ...]:
+    """The pair weights that have a meaning (and, analytically, a closed form) here;
+    ``weight`` is a family or its alias."""
+    family = resolve_family(weight)
     if kind == "botsch":
         return ("botsch", "uniform")
-    if weight == "cells":
+    if family.cells:
         # Face-adjacent cells have zero overlap: tau and the normalised overlap are undefined.
         return ("uniform", "botsch")
-    if method == "analytic" and weight != "gaussian":
+    if method == "analytic" and not (
+        family.has_closed_product_density and family.has_closed_overlap
+    ):
         return ("uniform",)
     return ("inverse_overlap", "overlap", "uniform")
 
 
+def supports(family, kind: str, method: str) -> bool:
+    """Whether ``kind`` is defined for ``family`` by ``method``: what the family's closed
+    forms and integrability allow."""
+    if kind == "botsch":
+        return family.cells
+    if kind == "sumner":
+        return True
+    if kind == "generalized":
+        if family.cells:
+            return False  # disjoint cells: every product vanishes
+        return family.has_closed_product_density if method == "analytic" else True
+    # generalized_neighbor
+    return family.has_closed_node_density if method == "analytic" else True
+
+
 def valid_weights(kind: str, method: str) -> tuple[str, ...]:
-    """The weight families for which ``kind`` is defined by ``method``."""
-    table = {
-        ("sumner", "analytic"): ("gaussian", "wendland", "embedded", "cells"),
-        ("sumner", "quadrature"): ("gaussian", "wendland", "embedded", "cells"),
-        ("botsch", "analytic"): ("cells",),
-        ("botsch", "quadrature"): ("cells",),
-        ("generalized", "analytic"): ("gaussian",),
-        ("generalized", "quadrature"): ("gaussian", "wendland", "embedded"),
-        ("generalized_neighbor", "analytic"): ("gaussian", "wendland", "cells"),
-        ("generalized_neighbor", "quadrature"): ("gaussian", "wendland", "embedded", "cells"),
-    }
-    return table[(kind, method)]
+    """The built-in weight families (by alias) for which ``kind`` is defined by ``method``."""
+    return tuple(name for name, cls in FAMILIES.items() if supports(cls(), kind, method))
 
 
 def support_table() -> str:
     """Markdown table: which weight family supports which energy by which method."""
-    fams = ("gaussian", "wendland", "embedded", "cells")
+    fams = tuple(FAMILIES)
     lines = [
         "| energy | method | " + " | ".join(fams) + " |",
         "| --- | --- | " + " | ".join("---" for _ in fams) + " |",
@@ -129,11 +137,11 @@ def support_table() -> str:
                 pw = valid_pair_weights(kind, f, method)
                 text = "all pair weights" if len(pw) >= 3 else ", ".join(pw)
                 if method == "quadrature":
-                    rule = default_quadrature(f)
+                    rule = FAMILIES[f]().default_quadrature()
                     name = "PointSet only" if rule is None else type(rule).__name__
                     if kind == "sumner":
                         text = f"point deltas exact, overlaps by {name}; {text}"
-                    elif rule is not None and rule.exact_for(f):
+                    elif rule is not None and rule.exact_for(FAMILIES[f]()):
                         text = f"exact ({name}); {text}"
                     else:
                         text = f"{name}; {text}"
@@ -151,23 +159,23 @@ def _check(model, kind, method, pair_weight, quadrature, botsch_form):
         raise ValueError(
             f"botsch_form must be one of {_choices(BOTSCH_FORMS)}; got {botsch_form!r}"
         )
-    weights = valid_weights(kind, method)
-    if model.weight not in weights:
-        other = [m for m in METHODS if model.weight in valid_weights(kind, m)]
+    family = model.family
+    if not supports(family, kind, method):
+        other = [m for m in METHODS if supports(family, kind, m)]
         hint = f"; method={other[0]!r} supports it" if other else ""
         raise ValueError(
             f"kind={kind!r} with method={method!r} is not defined for weight="
-            f"{model.weight!r}: valid weights are {_choices(weights)}{hint}"
+            f"{family.name!r}: valid weights are {_choices(valid_weights(kind, method))}{hint}"
         )
     if pair_weight is None:
         pair_weight = DEFAULT_PAIR_WEIGHT[kind]
-        if pair_weight not in valid_pair_weights(kind, model.weight, method):
+        if pair_weight not in valid_pair_weights(kind, family, method):
             pair_weight = "uniform"  # documented: where the kind's default has no meaning
     if pair_weight not in PAIR_WEIGHTS:
         raise ValueError(
             f"pair_weight must be one of {_choices(PAIR_WEIGHTS)}; got {pair_weight!r}"
         )
-    pws = valid_pair_weights(kind, model.weight, method)
+    pws = valid_pair_weights(kind, family, method)
     if pair_weight not in pws:
         raise ValueError(
             f"pair_weight={pair_weight!r} has no meaning for kind={kind!r}, weight="
@@ -175,7 +183,7 @@ def _check(model, kind, method, pair_weight, quadrature, botsch_form):
         )
     rule = None
     if method == "quadrature":
-        rule = default_quadrature(model.weight) if quadrature is None else quadrature
+        rule = family.default_quadrature() if quadrature is None else quadrature
         if rule is None:
             raise ValueError(
                 f"weight={model.weight!r} has no default quadrature rule: pass "
@@ -183,7 +191,7 @@ def _check(model, kind, method, pair_weight, quadrature, botsch_form):
             )
         if not isinstance(rule, AbstractQuadrature):
             raise TypeError(f"quadrature must be a quadrature rule, got {type(rule).__name__}")
-        rule.check_family(model.weight)
+        rule.check_family(family)
     elif quadrature is not None:
         raise ValueError("quadrature= is only used with method='quadrature'")
     return pair_weight, rule
@@ -205,26 +213,16 @@ def _neighbor_pairs(model, neighbors) -> np.ndarray:
 
 
 class _Analytic:
-    """Closed-form densities, with the same interface as a quadrature rule."""
+    """The family's closed-form densities, with the same interface as a quadrature rule."""
 
     @staticmethod
     def node_density(model) -> Density:
-        if model.weight == "gaussian":
-            return gaussian_node_density(model.nodes, model.sigma)
-        if model.weight == "wendland":
-            return wendland_node_density(model.nodes, model.sigma)
-        if model.weight == "cells":
-            return cube_density(model.nodes, model.sigma)
-        raise AssertionError(model.weight)  # excluded by _check
+        return model.family.node_density(model.nodes, model.sigma)
 
     @staticmethod
     def product_density(model, j, k) -> Density:
         g, s = model.nodes, model.sigma
-        if model.weight == "gaussian":
-            return gaussian_product_density(g[j], g[k], s[j], s[k])
-        if model.weight == "cells":
-            return box_density(*box_intersection(g[j], s[j], g[k], s[k]))
-        raise AssertionError(model.weight)
+        return model.family.product_density(g[j], g[k], s[j], s[k])
 
 
 def _pair_coefficient(model, source, pair_weight, j, k) -> Float[Array, " P"]:
@@ -235,7 +233,7 @@ def _pair_coefficient(model, source, pair_weight, j, k) -> Float[Array, " P"]:
     if pair_weight == "botsch":
         return face_weight(g[j], g[k], s[j], s[k])
     if isinstance(source, _Analytic) and pair_weight == "overlap":
-        return gaussian_normalized_overlap(g[j], g[k], s[j], s[k])
+        return model.family.normalized_overlap(g[j], g[k], s[j], s[k])
     overlap = source.product_density(model, j, k).mass
     if pair_weight == "inverse_overlap":
         return 1.0 / overlap
@@ -402,8 +400,11 @@ def overlap_neighbors(model, min_overlap: float) -> np.ndarray:
     """Pairs ``(j, k)``, ``j < k``, of Gaussian nodes whose normalised overlap
     ``<w_j, w_k> / (|w_j| |w_k|)`` exceeds ``min_overlap`` in ``(0, 1)``: a neighbour set for
     eq. 6/7 built from the weights themselves (computed with numpy, outside jit)."""
-    if model.weight != "gaussian":
-        raise ValueError("overlap_neighbors needs weight='gaussian'")
+    if not model.family.has_closed_overlap:
+        raise ValueError(
+            f"overlap_neighbors needs weights with a closed-form overlap (weight='gaussian'), "
+            f"not {model.weight!r}"
+        )
     if not 0 < min_overlap < 1:
         raise ValueError(f"min_overlap must be in (0, 1), got {min_overlap!r}")
     g = np.asarray(model.nodes, np.float64)
@@ -414,6 +415,6 @@ def overlap_neighbors(model, min_overlap: float) -> np.ndarray:
     if len(cand) == 0:
         return cand
     ov = np.asarray(
-        gaussian_normalized_overlap(g[cand[:, 0]], g[cand[:, 1]], s[cand[:, 0]], s[cand[:, 1]])
+        model.family.normalized_overlap(g[cand[:, 0]], g[cand[:, 1]], s[cand[:, 0]], s[cand[:, 1]])
     )
     return cand[ov > min_overlap]

@@ -14,7 +14,9 @@ from jaxtyping import Array, Float
 from .._geometry import geodesic as _geodesic, graph as _graph, sampling as _sampling
 from .._geometry.neighbours import nearest_nodes
 from .._geometry.validate import check_choice, check_points, check_positive_int, is_traced
-from .._weights.families import WEIGHT_FAMILIES, Binding, bind, support_size
+from .._weights.binding import Binding, bind, has_ball_support, needed_support, support_size
+from .._weights.family import AbstractWeightFamily
+from .._weights.registry import resolve_family
 
 SAMPLINGS = ("farthest_point", "voxel")
 
@@ -22,6 +24,15 @@ SAMPLINGS = ("farthest_point", "voxel")
 class DisconnectedGraphWarning(UserWarning):
     """The energy graph has several components: the energy cannot couple them, so each
     component can move rigidly on its own (extra null space) unless handles pin it."""
+
+
+class SupportBudgetWarning(UserWarning):
+    """Some points are reached by more nodes than the model binds (`k_support`): their
+    weights are cut to the K nearest nodes, so the blend may jump there."""
+
+
+# K when the family's supports are not balls (the nearest-node families) and none is given.
+DEFAULT_K_SUPPORT = 8
 
 
 class PrecisionWarning(UserWarning):
@@ -74,8 +85,9 @@ class _Surface:
     """What a geodesic model binds through: the surface's distinct vertices `(V, 3)` and
     each one's nodes `(V, k)`, nearest along the surface first (static, hashed once).
 
-    ``k`` is `reddeform_jax._weights.families.support_size`: one more than K for `embedded`, whose ``d_max`` is
-    the distance to the last of them.
+    ``k`` is `reddeform_jax._weights.binding.support_size`: one more than K for `embedded`,
+    whose ``d_max`` is the distance to the last of them, and for families with ball
+    supports, whose binding checks the last one.
     """
 
     __slots__ = ("vertices", "support", "_hash")
@@ -105,8 +117,11 @@ class ReducedModel(eqx.Module):
     - `sigma`: `(n,)` widths (differentiable): Gaussian standard deviation, Wendland support
       radius, the node spacing for `embedded` (whose weights use Sumner's ``d_max``), or the
       half edge of a cubic cell for `cells`.
-    - `weight`: the weight family, one of `WEIGHT_FAMILIES` (static).
-    - `k_support`: K, the number of nodes a point binds to (static).
+    - `family`: the weight family, an `AbstractWeightFamily` (static, hashable; an alias
+      of `WEIGHT_FAMILIES` given here is resolved to its family). `weight` is its name.
+    - `k_support`: K, the number of nodes a point binds to (static): for families with
+      ball supports, derived when the model is built so that every node reaching one of
+      its points is bound.
     - `k_neighbors`: neighbours per node used to build the energy graph (static).
     - `num_components`: connected components of the energy graph (static; 1 is healthy).
     - `distance`: `"euclidean"` or `"geodesic"` (a model from `from_mesh` that follows the
@@ -119,7 +134,7 @@ class ReducedModel(eqx.Module):
     nodes: Float[Array, "n 3"]
     sigma: Float[Array, " n"]
     _pairs: _StaticArray = eqx.field(static=True)
-    weight: str = eqx.field(static=True)
+    family: AbstractWeightFamily = eqx.field(static=True, converter=resolve_family)
     k_support: int = eqx.field(static=True)
     k_neighbors: int = eqx.field(static=True)
     num_components: int = eqx.field(static=True)
@@ -129,6 +144,11 @@ class ReducedModel(eqx.Module):
     def pairs(self) -> np.ndarray:
         """`(P, 2)` int: the unique pairs ``j < k`` of the energy graph."""
         return self._pairs.array
+
+    @property
+    def weight(self) -> str:
+        """The weight family's name (``"gaussian"``, ...); the family itself is `family`."""
+        return self.family.name
 
     @property
     def distance(self) -> str:
@@ -150,8 +170,8 @@ class ReducedModel(eqx.Module):
         cls,
         points,
         num_nodes: int = 200,
-        weight: str = "gaussian",
-        k_support: int = 8,
+        weight: str | AbstractWeightFamily = "gaussian",
+        k_support: int | None = None,
         k_neighbors: int = 8,
         seed: int = 0,
         *,
@@ -164,8 +184,16 @@ class ReducedModel(eqx.Module):
         **Arguments:**
         - `points`: `(N, 3)` float, typically mesh vertices. Nodes are chosen among them.
         - `num_nodes`: n, at most the number of distinct points.
-        - `weight`: `"gaussian" | "wendland" | "embedded" | "cells"`.
-        - `k_support`: nodes each point binds to (sparse weights).
+        - `weight`: a weight family (`rd.Gaussian()`, `rd.Wendland()`, `rd.Embedded()`,
+          `rd.Cells()` or any `AbstractWeightFamily`) or the alias of a built-in one,
+          `"gaussian" | "wendland" | "embedded" | "cells"`.
+        - `k_support`: K, the nodes each point binds to (sparse weights). `None`
+          (default): for families with ball supports (the tapered Gaussian, Wendland) the
+          largest number any of ``points`` needs, found by a KD-tree ball query, so that
+          the blend is exactly the normalised sum over all nodes; for the others 8. A
+          number is a budget: for ball supports, where it cannot hold every node reaching
+          some of ``points``, those points' weights are cut to their K nearest nodes (the
+          blend jumps there) and `SupportBudgetWarning` says how many and the K needed.
         - `k_neighbors`: each node is joined to this many nearest nodes; the graph is the
           symmetric union (``cells`` use face adjacency of the grid instead, the pairs that
           Botsch et al.'s ``w_jk`` does not make zero).
@@ -176,15 +204,16 @@ class ReducedModel(eqx.Module):
         - `width_scale`: multiplies the default widths.
         - `sigma`: explicit widths, a positive scalar or `(n,)`, overriding the rule.
 
-        **Width rule.** With ``s_j`` the mean distance from ``g_j`` to its three nearest
-        other nodes: Gaussian ``sigma_j = s_j``; Wendland radius ``2.5 s_j``; embedded
-        ``s_j`` (reported only); cells: half the cell edge. All times `width_scale`.
+        **Width rule** (`AbstractWeightFamily.default_width`). With ``s_j`` the mean
+        distance from ``g_j`` to its three nearest other nodes: Gaussian ``sigma_j = s_j``;
+        Wendland radius ``2.5 s_j``; embedded ``s_j`` (reported only); cells: half the
+        cell edge. All times `width_scale`.
 
         Raises `ValueError` for bad shapes, NaN/inf, ``num_nodes`` outside
         ``1 .. #distinct points``, non-positive widths, or points left outside every node's
         support; warns with `DisconnectedGraphWarning` when the graph is disconnected.
         """
-        check_choice(weight, "weight", WEIGHT_FAMILIES)
+        family = resolve_family(weight)
         check_choice(sampling, "sampling", SAMPLINGS)
         checked = check_points(points, "points")
         pts = np.asarray(checked, dtype=np.float64)
@@ -192,14 +221,15 @@ class ReducedModel(eqx.Module):
         check_positive_int(
             num_nodes, "num_nodes", upper=distinct, what="the number of distinct points"
         )
-        check_positive_int(k_support, "k_support")
+        if k_support is not None:
+            check_positive_int(k_support, "k_support")
         check_positive_int(k_neighbors, "k_neighbors")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         if not (np.isfinite(width_scale) and width_scale > 0):
             raise ValueError(f"width_scale must be a positive number, got {width_scale!r}")
 
-        if weight == "cells":
+        if family.cells:
             cells, nodes, edge = _sampling.voxel_cells(pts, num_nodes)
             pairs = _graph.face_adjacent_pairs(cells)
             widths = np.full(len(nodes), 0.5 * edge * width_scale)
@@ -211,10 +241,10 @@ class ReducedModel(eqx.Module):
                 nodes = unique[_sampling.farthest_point_sampling(unique, num_nodes, seed)]
             pairs = _graph.knn_pairs(nodes, k_neighbors)
             spacing = _node_spacing(nodes, pts)
-            widths = spacing * (2.5 if weight == "wendland" else 1.0) * width_scale
+            widths = family.default_width(spacing) * width_scale
 
         return cls._assemble(
-            checked, pts, nodes, widths, pairs, weight, k_support, k_neighbors, sigma
+            checked, pts, nodes, widths, pairs, family, k_support, k_neighbors, sigma
         )
 
     @classmethod
@@ -223,11 +253,11 @@ class ReducedModel(eqx.Module):
         vertices,
         faces,
         num_nodes: int = 200,
-        weight: str = "gaussian",
+        weight: str | AbstractWeightFamily = "gaussian",
         seed: int = 0,
         *,
         distance: str = "geodesic",
-        k_support: int = 8,
+        k_support: int | None = None,
         k_neighbors: int = 8,
         width_scale: float = 1.0,
         sigma=None,
@@ -293,12 +323,14 @@ class ReducedModel(eqx.Module):
                 checked, num_nodes, weight, k_support, k_neighbors, seed,
                 width_scale=width_scale, sigma=sigma,
             )
-        check_choice(weight, "weight", WEIGHT_FAMILIES)
-        if weight == "cells":
+        family = resolve_family(weight)
+        if family.cells:
             raise ValueError(
-                "weight='cells' (a voxel grid) has no geodesic form; use distance='euclidean'"
+                f"weight={family.name!r} (a voxel grid) has no geodesic form; use "
+                "distance='euclidean'"
             )
-        check_positive_int(k_support, "k_support")
+        if k_support is not None:
+            check_positive_int(k_support, "k_support")
         check_positive_int(k_neighbors, "k_neighbors")
         check_positive_int(k_graph, "k_graph")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -334,12 +366,16 @@ class ReducedModel(eqx.Module):
         chosen, _ = _geodesic.farthest_point_sampling(graph, num_nodes, seed)
         nodes = surface_pts[chosen]
         n = len(nodes)
-        ks = support_size(weight, k_support, n)
         kg = min(k_neighbors, n - 1) + 1  # a node finds itself first
-        k = max(ks, kg, min(4, n))
         cover = float(np.max(_geodesic.voronoi(graph, chosen)[0]))
-        radius = cover * max(2.0, np.sqrt(k)) if np.isfinite(cover) else np.inf
-        near, dist = _geodesic.nearest_sources(graph, chosen, k, radius)
+
+        def nearest_along(k):
+            radius = cover * max(2.0, np.sqrt(k)) if np.isfinite(cover) else np.inf
+            return _geodesic.nearest_sources(graph, chosen, k, radius)
+
+        given = DEFAULT_K_SUPPORT if k_support is None else k_support
+        k = max(support_size(family, given, n), kg, min(4, n))
+        near, dist = nearest_along(k)
 
         # Energy graph: each node's kg - 1 nearest others along the surface.
         own = near[chosen]
@@ -355,8 +391,19 @@ class ReducedModel(eqx.Module):
             d3 = dist[chosen, 1:min(4, n)]
             has = np.isfinite(d3).all(axis=1)
             spacing[has] = d3[has].mean(axis=1)
-        widths = spacing * (2.5 if weight == "wendland" else 1.0) * width_scale
+        widths = _explicit_widths(family.default_width(spacing) * width_scale, sigma, n)
 
+        # K: derived as in `from_points` (the Euclidean need, an upper bound of what the
+        # surface binding needs, since a node no nearer in space is no nearer along the
+        # surface); a given budget is taken as it is, since the surface leaves out, on
+        # purpose, nodes that reach a vertex in space only. The table holds no node beyond
+        # K for the budget check: nodes beyond the surface's K are not bound by design.
+        if k_support is None:
+            k_support = _derive_k_support(family, nodes, widths, pts, None)
+        k_support = min(k_support, n)
+        ks = min(k_support + family.extra_lookup, n)
+        if ks > near.shape[1]:
+            near, dist = nearest_along(ks)
         support = near[:, :ks]
         short = np.flatnonzero((support < 0).any(axis=1))
         if len(short):  # a component with fewer than ks nodes: fill from the nearest others
@@ -382,33 +429,19 @@ class ReducedModel(eqx.Module):
                 stacklevel=2,
             )
         return cls._assemble(
-            checked, pts, nodes, widths, pairs, weight, k_support, k_neighbors, sigma,
-            _Surface(surface_pts, support), note,
+            checked, pts, nodes, widths, pairs, family, k_support, k_neighbors, None,
+            _Surface(surface_pts, support), note, derive=False,
         )
 
     @classmethod
     def _assemble(
-        cls, checked, pts, nodes, widths, pairs, weight, k_support, k_neighbors, sigma,
-        surface=None, note="",
+        cls, checked, pts, nodes, widths, pairs, family, k_support, k_neighbors, sigma,
+        surface=None, note="", derive=True,
     ) -> ReducedModel:
-        """The model from its parts: explicit ``sigma``, checks, the binding of ``pts``."""
-        if sigma is not None:
-            try:
-                given = np.asarray(sigma, dtype=np.float64)
-            except (TypeError, ValueError):
-                raise TypeError(
-                    f"sigma must be a number or an array of numbers, got {sigma!r}"
-                ) from None
-            if given.shape not in ((), (len(nodes),)):
-                raise ValueError(
-                    f"sigma must be a scalar or have shape ({len(nodes)},), got {given.shape}"
-                )
-            widths = np.broadcast_to(given, (len(nodes),)).copy()
-        if not np.all(np.isfinite(widths)) or np.any(widths <= 0):
-            raise ValueError(
-                f"widths (sigma) must be positive and finite; min is {widths.min():.3g}"
-            )
-
+        """The model from its parts: explicit ``sigma``, checks, K, the binding of ``pts``."""
+        widths = _explicit_widths(widths, sigma, len(nodes))
+        if derive:
+            k_support = _derive_k_support(family, nodes, widths, pts, k_support)
         dtype = checked.dtype
         _check_resolution(pts, dtype, stacklevel=4)
         components = _graph.connected_components(len(nodes), pairs)
@@ -416,13 +449,15 @@ class ReducedModel(eqx.Module):
             jnp.asarray(nodes, dtype=dtype),
             jnp.asarray(widths, dtype=dtype),
             _StaticArray(pairs),
-            weight,
+            family,
             int(k_support),
             int(k_neighbors),
             components,
             surface,
         )
-        model.bind(pts)  # refuses points outside every support
+        with warnings.catch_warnings():  # a cut budget was reported above, once
+            warnings.simplefilter("ignore", SupportBudgetWarning)
+            model.bind(pts)  # refuses points outside every support
         if components > 1:
             warnings.warn(
                 f"the energy graph has {components} connected components{note}; raise "
@@ -435,12 +470,15 @@ class ReducedModel(eqx.Module):
     def bind(self, points) -> Binding:
         """Sparse weights of ``points`` `(N, 3)`: see `Binding`.
 
-        Outside a trace, points that no node supports raise `ValueError`; inside one
-        they raise at run time (`equinox.error_if`), never a silent NaN.
+        Outside a trace, points that no node supports raise `ValueError`, and points
+        that more than `k_support` nodes reach (`Binding.dropped` positive: possible for
+        points other than those the model was built on) warn with `SupportBudgetWarning`;
+        inside one, the first raise at run time (`equinox.error_if`), never a silent NaN,
+        and the second is the value `Binding.dropped`.
         """
         points = check_points(points, "points")
         b = bind(
-            self.weight, self.nodes, self.sigma, points, self.k_support,
+            self.family, self.nodes, self.sigma, points, self.k_support,
             None if self._surface is None else self.support_indices(points),
         )
         if not (is_traced(b.raw_sum)):
@@ -450,27 +488,83 @@ class ReducedModel(eqx.Module):
                     f"{len(outside)} of {points.shape[0]} points lie outside every node's "
                     f"support (first: index {outside[0]}); add nodes or widen sigma"
                 )
+            cut = np.flatnonzero(np.asarray(b.dropped) > 0)
+            if len(cut):
+                need = int(needed_support(self.family, self.nodes, self.sigma,
+                                          np.asarray(points)[cut]).max())
+                warnings.warn(
+                    f"{len(cut)} of {points.shape[0]} points are reached by more than "
+                    f"k_support={self.k_support} nodes (up to {need}; first: index "
+                    f"{cut[0]}): their weights are cut to the nearest {self.k_support}, "
+                    f"where the blend may jump; build the model with k_support >= {need}",
+                    SupportBudgetWarning,
+                    stacklevel=2,
+                )
             return b
         ok = jnp.all(b.raw_sum > 0)
         return eqx.error_if(b, ~ok, "some points lie outside every node's support")
 
     def support_indices(self, points) -> Array:
         """The nodes `(N, k)` int32 that ``points`` `(N, 3)` bind to, nearest first, with
-        ``k = _weights.support_size(...)``: the ``indices`` argument of `reddeform_jax._weights.families.bind`.
+        ``k = support_size(...)``: the ``indices`` argument of
+        `reddeform_jax._weights.binding.bind`.
 
         Euclidean models: the k nearest nodes in space. Geodesic ones (`from_mesh`): the
         node set of each point's nearest surface vertex. Concrete for concrete points
         (also inside a trace); traced points take `nearest_nodes`' traced search.
         """
         if self._surface is None:
-            k = support_size(self.weight, self.k_support, self.num_nodes)
+            k = support_size(self.family, self.k_support, self.num_nodes)
             return nearest_nodes(self.nodes, points, k)
+        # The surface's table holds K nodes (and embedded's d_max node): no budget check.
         table = self._surface.support.array
         vertex = nearest_nodes(self._surface.vertices.array, points, 1)[:, 0]
         if is_traced(vertex):
             return jnp.asarray(table)[vertex]
         with jax.ensure_compile_time_eval():
             return jnp.asarray(table[np.asarray(vertex)])
+
+
+def _explicit_widths(widths: np.ndarray, sigma, n: int) -> np.ndarray:
+    """``sigma`` (a number or `(n,)`) where given, else ``widths``; checked positive."""
+    if sigma is not None:
+        try:
+            given = np.asarray(sigma, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise TypeError(
+                f"sigma must be a number or an array of numbers, got {sigma!r}"
+            ) from None
+        if given.shape not in ((), (n,)):
+            raise ValueError(f"sigma must be a scalar or have shape ({n},), got {given.shape}")
+        widths = np.broadcast_to(given, (n,)).copy()
+    widths = np.asarray(widths, dtype=np.float64)
+    if not np.all(np.isfinite(widths)) or np.any(widths <= 0):
+        raise ValueError(f"widths (sigma) must be positive and finite; min is {widths.min():.3g}")
+    return widths
+
+
+def _derive_k_support(family, nodes, widths, points, k_support) -> int:
+    """K for a model: for ball supports, the most nodes any of ``points`` needs (exact,
+    `needed_support`), checked against a given budget; else the budget or the default."""
+    n = len(nodes)
+    if not has_ball_support(family):
+        return min(DEFAULT_K_SUPPORT if k_support is None else k_support, n)
+    need = needed_support(family, nodes, widths, points)
+    most = int(need.max(initial=0))
+    if k_support is None:
+        return max(most, 1)
+    if k_support < most:
+        first = int(np.argmax(need > k_support))
+        warnings.warn(
+            f"k_support={k_support} is too small for these {family.name} weights: "
+            f"{int(np.sum(need > k_support))} of {len(need)} points are reached by more "
+            f"nodes (up to {most}; first: index {first}); their weights are cut to the "
+            f"nearest {k_support}, where the blend jumps: pass k_support=None (derived) or "
+            f"at least {most}",
+            SupportBudgetWarning,
+            stacklevel=4,
+        )
+    return min(k_support, n)
 
 
 def _node_spacing(nodes: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -36,7 +36,7 @@ from .._linear.cg import LinearSolverConfig, normal_preconditioner, pcg, rotatio
 from .._linear.jacobian import curvature
 from .._model.model import ReducedModel, _StaticArray
 from .._terms.handles import CliquePairs, Handles, fitted_start
-from .._weights.families import bind, support_size
+from .._weights.binding import bind, support_size
 from . import common as _common
 from .common import RawResult, SolverOptions
 from .problem import Problem, chart, sum_squares
@@ -113,7 +113,7 @@ def _problem(params: _Params, support, spec: _Spec) -> Problem:
         quadrature=params.quadrature,
     )
     indices, cliques = support
-    binding = bind(m.weight, m.nodes, m.sigma, params.sources, m.k_support, indices)
+    binding = bind(m.family, m.nodes, m.sigma, params.sources, m.k_support, indices)
     handles = Handles(params.sources, params.targets, binding, params.weight, cliques)
     num_clusters = spec.options.linear.num_clusters(m.num_nodes)
     return Problem.build(m.nodes, moments, handles, num_clusters, m.sigma, spec.pinned)
@@ -392,7 +392,7 @@ def _prepare(model, sources, energy, solver, constraint_weight, method, pair_wei
             f"constraint_weight must be positive and finite, got {constraint_weight!r}"
         )
 
-    k = support_size(model.weight, model.k_support, model.num_nodes)
+    k = support_size(model.family, model.k_support, model.num_nodes)
     # The indices are piecewise constant: under eager autodiff they come from the values
     # being differentiated, and the clique structure with them. A `from_mesh` model binds
     # along the surface (`ReducedModel.support_indices`).

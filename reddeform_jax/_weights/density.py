@@ -15,6 +15,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
@@ -88,21 +89,34 @@ def isotropic_density(mass, mean, std) -> Density:
     return Density(mass, mean, (std**2)[:, None, None] * eye, std[:, None, None] * eye)
 
 
-def safe_cholesky(cov: Float[Array, "T 3 3"]) -> Float[Array, "T 3 3"]:
+def safe_cholesky(cov: Float[Array, "T 3 3"], noise=0.0) -> Float[Array, "T 3 3"]:
     """A factor ``L`` of ``cov`` that stays finite (values and gradients) when ``cov`` is
     singular (planar or single-point samples) or zero (point masses).
 
-    Factors ``cov + eps tr(cov)/3 I`` with ``eps = 1e-13`` (float64) or ``1e-6`` (float32):
-    the energy's rotational part changes by that relative amount at most. Where
-    ``tr(cov) = 0`` the factor is exactly zero; the `where` substitutes the identity before
-    factoring so that the unused branch has no NaN gradient either.
+    Factors ``cov + (eps tr(cov)/3 + noise) I`` with ``eps = 1e-13`` (float64) or ``1e-6``
+    (float32): the energy's rotational part changes by that relative amount at most.
+    ``noise`` `(T,)` or scalar is the size of the round-off of a covariance computed from
+    samples (`sample_noise`): a covariance no larger than it is a point mass rounded (one
+    sample carrying all the weight gives ``1e-33`` with eigenvalues of either sign, which
+    factor to NaN), and gets the factor 0, as one of trace 0 does. The `where`
+    substitutes the identity before factoring so that the unused branch has no NaN
+    gradient either.
     """
     eps = 1e-13 if cov.dtype == jnp.float64 else 1e-6
     eye = jnp.eye(3, dtype=cov.dtype)
     scale = jnp.trace(cov, axis1=-2, axis2=-1) / 3.0
-    ok = scale > 0
-    safe = jnp.where(ok[:, None, None], cov + (eps * scale)[:, None, None] * eye, eye)
+    noise = jnp.broadcast_to(jnp.asarray(noise, cov.dtype), scale.shape)
+    ok = scale > noise
+    shift = eps * scale + noise
+    safe = jnp.where(ok[:, None, None], cov + shift[:, None, None] * eye, eye)
     return jnp.where(ok[:, None, None], jnp.linalg.cholesky(safe), 0.0)
+
+
+def sample_noise(points: Float[Array, "T S 3"]) -> Float[Array, " T"]:
+    """Round-off size of a covariance of ``points`` per term: ``(100 ulp(|x|))^2``, with
+    ``|x|`` the largest coordinate (a centred square of numbers known to an ulp)."""
+    ulp = jnp.finfo(points.dtype).eps * jnp.max(jnp.abs(points), axis=(-2, -1))
+    return jax.lax.stop_gradient((100.0 * ulp) ** 2)
 
 
 def _safe_divide(num, den):
@@ -121,7 +135,7 @@ def moments_from_samples(points: Float[Array, "T S 3"], weights: Float[Array, "T
     mean = _safe_divide(jnp.einsum("ts,tsa->ta", weights, points), mass[:, None])
     d = points - mean[:, None, :]
     cov = _safe_divide(jnp.einsum("ts,tsa,tsb->tab", weights, d, d), mass[:, None, None])
-    return Density(mass, mean, cov, safe_cholesky(cov))
+    return Density(mass, mean, cov, safe_cholesky(cov, sample_noise(points)))
 
 
 def combine_densities(parts: Density, mask: Bool[Array, "T B"]) -> Density:
@@ -134,7 +148,7 @@ def combine_densities(parts: Density, mask: Bool[Array, "T B"]) -> Density:
     d = parts.mean - mean[:, None, :]
     second = parts.cov + d[..., :, None] * d[..., None, :]
     cov = _safe_divide(jnp.einsum("tb,tbxy->txy", m, second), mass[:, None, None])
-    return Density(mass, mean, cov, safe_cholesky(cov))
+    return Density(mass, mean, cov, safe_cholesky(cov, sample_noise(parts.mean)))
 
 
 def make_pair_moments(j, k, mass, density: Density) -> PairMoments:

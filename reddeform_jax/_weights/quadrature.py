@@ -16,10 +16,12 @@ Rules:
 | `MonteCarlo(num_samples, seed, spread)` | seeded importance sampling | never: ~ N^-1/2 |
 | `PointSet(points, weights)` | the user's points, e.g. inside a mesh | the "shape-aware" energy |
 
-The Gaussian proposal of a node uses a per-family scale ``r_j`` (the weight's own standard
-deviation: ``sigma`` for `gaussian`, ``h/sqrt(15)`` for `wendland`, ``h/sqrt(3)`` for `cells`,
-``0.31 (K+1)^{1/3} sigma`` for `embedded`), and that of a product the Gaussian-product formula of
-`reddeform_jax._weights.gaussian` applied to these scales.
+The Gaussian proposal of a node uses its family's scale ``r_j``
+(`AbstractWeightFamily.proposal_scale`: the weight's own standard deviation, ``sigma`` for
+`gaussian`, ``h/sqrt(15)`` for `wendland`, ``h/sqrt(3)`` for `cells`, ``0.31 (K+1)^{1/3}
+sigma`` for `embedded`), and that of a product the Gaussian-product formula of
+`reddeform_jax._weights.gaussian` applied to these scales. Rules ask the family, never its
+name, which integrands they integrate exactly.
 
 Cost: O(terms x points per term). `embedded` weights (Sumner's ``d_max(x)``, the distance to
 the (K+1)-th nearest node) are not integrable over R^3 (on the outer nodes they decay only like
@@ -36,45 +38,30 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .._geometry.neighbours import nearest_nodes
+from .binding import bind
 from .density import Density, _safe_divide, moments_from_samples, safe_cholesky
-from .families import _safe_norm, bind, cell_indicator, embedded, gaussian, nearest_nodes, wendland
 
 
 def family_weight(model, x: Float[Array, "T S 3"], idx) -> Float[Array, "T S"]:
     """Un-normalised ``w_idx[t](x[t, s])`` of the model's weight family (not truncated to K
     nearest nodes, except as `embedded`'s definition itself requires)."""
-    offset = x - model.nodes[idx][:, None, :]
-    width = model.sigma[idx][:, None]
-    if model.weight == "gaussian":
-        return gaussian(offset, width)
-    if model.weight == "wendland":
-        return wendland(offset, width)
-    if model.weight == "cells":
-        return cell_indicator(offset, width)
-    if model.weight == "embedded":
-        # w_j = (1 - |x - g_j| / d_max(x))^2, zero beyond d_max: nodes outside the K nearest
-        # of x are at least d_max away, so no explicit membership test is needed.
+    fam = model.family
+    if fam.extra_lookup:
+        # Sumner's d_max at each sample: nodes outside the K nearest of x are at least
+        # d_max away, so no explicit membership test is needed.
         n = model.num_nodes
         k = min(model.k_support, n)
         flat = x.reshape(-1, 3)
-        near = nearest_nodes(model.nodes, flat, min(k + 1, n))
-        far = model.nodes[near[:, -1]] - flat
-        d_max = _safe_norm(far).reshape(x.shape[:2]) * (1.0 if k < n else 1.5)
-        return embedded(offset, d_max)
-    raise ValueError(f"unknown weight family {model.weight!r}")
+        near = nearest_nodes(model.nodes, flat, min(k + fam.extra_lookup, n))
+        far = near[:, -1]
+        d_max = fam.reach(flat, model.nodes[far], model.sigma[far], k == n)
+        return fam.weight(x - model.nodes[idx][:, None, :], d_max.reshape(x.shape[:2]))
+    return fam.weight(x - model.nodes[idx][:, None, :], model.sigma[idx][:, None])
 
 
 def _proposal_scale(model) -> Float[Array, " n"]:
-    # embedded: d_max ~ sigma (K+1)^{1/3} (node spacing times the radius holding K+1 nodes)
-    # and the kernel (1 - r/d)^2 has standard deviation sqrt(2/21) d ~ 0.31 d per axis.
-    k = min(model.k_support, model.num_nodes)
-    factor = {
-        "gaussian": 1.0,
-        "wendland": 15.0**-0.5,
-        "cells": 3.0**-0.5,
-        "embedded": 0.31 * (k + 1) ** (1.0 / 3.0),
-    }
-    return model.sigma * factor[model.weight]
+    return model.family.proposal_scale(model.sigma, min(model.k_support, model.num_nodes))
 
 
 def _product_proposal(model, j, k):
@@ -96,12 +83,13 @@ class AbstractQuadrature(eqx.Module):
     def product_density(self, model, j: np.ndarray, k: np.ndarray) -> Density:
         """Moments of ``w_j w_k`` for each term ``(j[t], k[t])``."""
 
-    def check_family(self, weight: str) -> None:
+    def check_family(self, family) -> None:
         """Raise `ValueError` if the rule cannot integrate this weight family."""
 
-    def exact_for(self, weight: str) -> bool:
-        """Whether the rule integrates the quadratic integrand exactly for this family."""
-        return False
+    def exact_for(self, family) -> bool:
+        """Whether the rule integrates the quadratic integrand exactly for this family (the
+        family answers, `AbstractWeightFamily.quadrature_exact`)."""
+        return family.quadrature_exact(self)
 
 
 class _GaussianProposalRule(AbstractQuadrature):
@@ -136,13 +124,13 @@ class _GaussianProposalRule(AbstractQuadrature):
     def _spread(self) -> float:
         return 1.0
 
-    def check_family(self, weight):
-        if weight == "cells":
+    def check_family(self, family):
+        if family.cells:
             raise ValueError(
-                f"{type(self).__name__} does not integrate 'cells' weights (indicator "
+                f"{type(self).__name__} does not integrate {family.name!r} weights (indicator "
                 "functions); use BoxRule, MonteCarlo or PointSet"
             )
-        _check_embedded(self, weight)
+        _check_integrable(self, family)
 
 
 class GaussHermite(_GaussianProposalRule):
@@ -166,9 +154,6 @@ class GaussHermite(_GaussianProposalRule):
         grid = np.stack(np.meshgrid(z1, z1, z1, indexing="ij"), -1).reshape(-1, 3)
         a = np.einsum("i,j,k->ijk", w1, w1, w1).reshape(-1)
         return jnp.asarray(grid[None], dtype), jnp.asarray(a, dtype)
-
-    def exact_for(self, weight):
-        return weight == "gaussian" and self.order >= 2
 
 
 class MonteCarlo(_GaussianProposalRule):
@@ -196,16 +181,16 @@ class MonteCarlo(_GaussianProposalRule):
         z = jax.random.normal(key, (num_terms, self.num_samples, 3), dtype)
         return z, jnp.full((self.num_samples,), 1.0 / self.num_samples, dtype)
 
-    def check_family(self, weight):
-        _check_embedded(self, weight)
+    def check_family(self, family):
+        _check_integrable(self, family)
 
 
-def _check_embedded(rule, weight):
-    if weight == "embedded":
+def _check_integrable(rule, family):
+    if not family.integrable:
         raise ValueError(
-            f"{type(rule).__name__} integrates over all of R^3, where 'embedded' weights are "
-            "not integrable (beyond the outermost nodes d_max grows with |x| and w_j decays "
-            "only like |x|^-2); use PointSet with samples of the shape"
+            f"{type(rule).__name__} integrates over all of R^3, where {family.name!r} weights "
+            "are not integrable (for 'embedded': beyond the outermost nodes d_max grows with "
+            "|x| and w_j decays only like |x|^-2); use PointSet with samples of the shape"
         )
 
 
@@ -241,15 +226,12 @@ class BoxRule(AbstractQuadrature):
         rho = family_weight(model, x, j) * family_weight(model, x, k)
         return moments_from_samples(x, base * rho)
 
-    def check_family(self, weight):
-        if weight != "cells":
+    def check_family(self, family):
+        if not family.cells:
             raise ValueError(
-                f"BoxRule integrates 'cells' weights only, not {weight!r}; use GaussHermite "
-                "(gaussian), MonteCarlo or PointSet"
+                f"BoxRule integrates 'cells' weights only, not {family.name!r}; use "
+                "GaussHermite (gaussian), MonteCarlo or PointSet"
             )
-
-    def exact_for(self, weight):
-        return weight == "cells" and self.order >= 2
 
 
 class PointSet(AbstractQuadrature):
@@ -283,7 +265,7 @@ class PointSet(AbstractQuadrature):
         self.weights = weights
 
     def _binding(self, model):
-        b = bind(model.weight, model.nodes, model.sigma, self.points, model.k_support)
+        b = bind(model.family, model.nodes, model.sigma, self.points, model.k_support)
         return b.indices, b.weights * b.raw_sum[:, None]
 
     def node_density(self, model):
@@ -318,18 +300,14 @@ def _segment_moments(val, x, seg, num) -> Density:
     d = x - mean[seg]
     second = jax.ops.segment_sum(val[:, None, None] * d[:, :, None] * d[:, None, :], seg, num)
     cov = _safe_divide(second, mass[:, None, None])
-    return Density(mass, mean, cov, safe_cholesky(cov))
+    ulp = jnp.finfo(x.dtype).eps * jnp.max(jnp.abs(x))
+    return Density(mass, mean, cov, safe_cholesky(cov, jax.lax.stop_gradient((100.0 * ulp) ** 2)))
 
 
-def default_quadrature(weight: str) -> AbstractQuadrature | None:
-    """The default rule per family: exact for the quadratic integrand where one exists
-    (`gaussian`: `GaussHermite(3)`, `cells`: `BoxRule(2)`), `MonteCarlo(512, seed=0)` for
-    `wendland`, and none for `embedded` (its weights are integrable only over a shape: pass
-    a `PointSet`)."""
-    if weight == "gaussian":
-        return GaussHermite(3)
-    if weight == "cells":
-        return BoxRule(2)
-    if weight == "wendland":
-        return MonteCarlo(512, 0)
-    return None
+def default_quadrature(family) -> AbstractQuadrature | None:
+    """The default rule of a family (`AbstractWeightFamily.default_quadrature`): exact for
+    the quadratic integrand where one exists (untapered `gaussian`: `GaussHermite(3)`,
+    `cells`: `BoxRule(2)`), `GaussHermite(3)` for the tapered Gaussian, `MonteCarlo(512,
+    seed=0)` for `wendland` and other integrable families, and none for `embedded` (its
+    weights are integrable only over a shape: pass a `PointSet`)."""
+    return family.default_quadrature()

@@ -1,0 +1,113 @@
+"""The binding of points to the nodes that support them (design.md §2).
+
+A point binds to K nodes, its K nearest (indices and normalised weights), computed once per
+point set, so that deforming N points costs O(N K). For a family whose weights vanish
+outside a ball about each node (`AbstractWeightFamily.support_radius`), K is chosen by the
+model so that the K nearest nodes hold every node that reaches the point (`needed_support`):
+then the normalised weights are exactly ``w_j / sum_k w_k`` over all nodes, as continuous as
+the family. A point that some node beyond its K nearest still reaches is reported
+(`Binding.dropped`) rather than silently cut.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import scipy.spatial
+from jaxtyping import Array, Float, Int
+
+from .._geometry.neighbours import nearest_nodes
+
+
+class Binding(eqx.Module):
+    """Points bound to their K supporting nodes, computed once per point set.
+
+    **Fields:**
+    - `indices`: `(N, K)` int, the nodes that support each point (nearest first).
+    - `weights`: `(N, K)` normalised weights ``phi_j(x) = w_j(x) / sum_k w_k(x)``; each row
+      sums to 1. Differentiable in the points and in the model's ``nodes`` and ``sigma``.
+    - `raw_sum`: `(N,)` the un-normalised ``sum_k w_k(x)`` (0 means "outside every support").
+    - `dropped`: `(N,)` the un-normalised weight of the (K+1)-th nearest node, which the
+      binding leaves out: 0 where the K nodes hold every node that reaches the point (for a
+      family with ball supports, as far as the (K+1)-th nearest node tells; always 0 for
+      families supported by their K nearest nodes). Positive means the budget K was too
+      small there and the weights are cut (the blend may jump).
+    """
+
+    indices: Int[Array, "N K"]
+    weights: Float[Array, "N K"]
+    raw_sum: Float[Array, " N"]
+    dropped: Float[Array, " N"]
+
+
+def has_ball_support(family) -> bool:
+    """Whether the family's weights vanish outside a ball about each node."""
+    return family.support_radius(np.ones(1)) is not None
+
+
+def support_size(family, k_support: int, num_nodes: int) -> int:
+    """How many nearest nodes `bind` looks up per point: K, and one more where the family
+    uses it (Sumner's ``d_max``, or the budget check of ball supports) and there is one."""
+    k = min(k_support, num_nodes)
+    extra = max(family.extra_lookup, 1 if has_ball_support(family) else 0)
+    return min(k + extra, num_nodes)
+
+
+def bind(family, nodes, sigma, points, k_support: int, indices=None) -> Binding:
+    """Bind ``points`` `(N, 3)` to their ``k_support`` nearest nodes with normalised weights.
+
+    ``family`` is an `AbstractWeightFamily`. Cost O(N K) to evaluate (plus the neighbour
+    search, skipped when ``indices`` `(N, k)` from `nearest_nodes` with
+    ``k = support_size(...)`` are given); the result is reused by every deformation of
+    the same points.
+    """
+    n = nodes.shape[0]
+    k = min(k_support, n)
+    if indices is None:
+        indices = nearest_nodes(nodes, points, support_size(family, k_support, n))
+    idx = indices[:, :k]
+    d_max = None
+    if family.extra_lookup:
+        far = indices[:, -1]
+        d_max = family.reach(points, nodes[far], sigma[far], k == n)
+    w = family.weight_at_points(nodes[idx], sigma[idx], points, d_max)
+    dropped = jnp.zeros(w.shape[:1], w.dtype)
+    if has_ball_support(family) and indices.shape[1] > k:
+        far = indices[:, k]
+        dropped = family.weight(points - nodes[far], sigma[far])
+    total = jnp.sum(w, axis=-1)
+    safe = jnp.where(total > 0, total, 1.0)
+    return Binding(idx, w / safe[:, None], total, dropped)
+
+
+def needed_support(family, nodes, sigma, points) -> np.ndarray:
+    """For each of ``points`` `(N, 3)`, the smallest K whose K nearest nodes hold every node
+    with a positive weight there: `(N,)` int, 0 for a point no node reaches. Exact (a
+    KD-tree ball query of the largest support radius, then the family's own weights);
+    host code, for concrete arrays of a family with ball supports."""
+    g = np.asarray(nodes, dtype=np.float64)
+    s = np.asarray(sigma, dtype=np.float64)
+    x = np.asarray(points, dtype=np.float64)
+    radius = float(np.max(np.asarray(family.support_radius(s))))
+    tree = scipy.spatial.cKDTree(g)
+    # The candidates of a point are every node within the largest radius, so every node
+    # nearer than a candidate is a candidate too: a candidate's rank among them, in
+    # distance order, is its rank among all nodes.
+    count = np.asarray(tree.query_ball_point(x, radius, return_length=True))
+    width = int(count.max(initial=0))
+    if width == 0:
+        return np.zeros(len(x), np.int64)
+    need = np.zeros(len(x), np.int64)
+    rows = np.arange(len(x))
+    for start in range(0, len(x), 8192):  # bounded memory: a block of points at a time
+        sl = slice(start, start + 8192)
+        d, j = tree.query(x[sl], k=min(width, len(g)))
+        d, j = d.reshape(len(d), -1), j.reshape(len(j), -1)
+        inside = np.isfinite(d)
+        j = np.where(inside, j, 0)
+        w = np.asarray(family.weight(jnp.asarray(x[sl, None, :] - g[j]), jnp.asarray(s[j])))
+        positive = inside & (w > 0)
+        last = np.where(positive, np.arange(1, j.shape[1] + 1)[None, :], 0).max(axis=1)
+        need[rows[sl]] = last
+    return need
