@@ -20,7 +20,7 @@ SCRIPT = textwrap.dedent(
     from reddeform_jax._app.demo import bar_scene
     s = bar_scene(num_nodes=20)
     pts = np.asarray(s.mesh.vertices, dtype=np.float32)
-    model = rd.ReducedModel.from_points(pts, num_nodes=20, k_support=6)
+    model = rd.ReducedModel.from_points(pts, num_nodes=20)  # K derived
     sol = rd.solve(model, pts[s.handle_indices], np.asarray(s.targets, np.float32))
     d = rd.deform(model, sol.transforms, pts)
     json.dump({"dtype": str(d.dtype), "converged": bool(sol.converged),
@@ -41,7 +41,7 @@ def test_float32_solve_matches_float64():
 
     s = bar_scene(num_nodes=20)
     pts = np.asarray(s.mesh.vertices, dtype=np.float64)
-    model = rd.ReducedModel.from_points(pts, num_nodes=20, k_support=6)
+    model = rd.ReducedModel.from_points(pts, num_nodes=20)  # K derived
     sol = rd.solve(model, pts[s.handle_indices], s.targets)
     ref = np.asarray(rd.deform(model, sol.transforms, pts))
     diag = np.linalg.norm(np.ptp(pts, axis=0))

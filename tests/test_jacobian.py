@@ -24,11 +24,14 @@ from reddeform_jax._weights.families import bind
 def setup():
     mesh = trimesh.creation.box(extents=[3.0, 1.0, 1.0]).subdivide().subdivide()
     pts = np.asarray(mesh.vertices)
-    model = rd.ReducedModel.from_points(pts, num_nodes=12, k_support=5, k_neighbors=5)
+    # The untapered Gaussian, bound to its 5 nearest nodes: a small K keeps these checks
+    # quick, and the tapered default's supports would need a derived, larger one.
+    model = rd.ReducedModel.from_points(pts, num_nodes=12, k_support=5, k_neighbors=5,
+                                        weight=rd.Gaussian(cutoff=None))
     rng = np.random.default_rng(0)
     sources = jnp.asarray(pts[rng.choice(len(pts), 25, replace=False)] + 0.01)
     targets = sources + jnp.asarray(rng.normal(size=sources.shape) * 0.1)
-    binding = bind(model.weight, model.nodes, model.sigma, sources, model.k_support)
+    binding = bind(model.family, model.nodes, model.sigma, sources, model.k_support)
     handles = Handles(
         sources, targets, binding, jnp.asarray(7.0), CliquePairs.from_indices(binding.indices)
     )

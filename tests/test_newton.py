@@ -19,11 +19,14 @@ from reddeform_jax._weights.families import bind
 def setup():
     mesh = trimesh.creation.box(extents=[3.0, 1.0, 1.0]).subdivide().subdivide()
     pts = np.asarray(mesh.vertices)
-    model = rd.ReducedModel.from_points(pts, num_nodes=14, k_support=5, k_neighbors=5)
+    # The untapered Gaussian, bound to its 5 nearest nodes: a small K keeps these checks
+    # quick, and the tapered default's supports would need a derived, larger one.
+    model = rd.ReducedModel.from_points(pts, num_nodes=14, k_support=5, k_neighbors=5,
+                                        weight=rd.Gaussian(cutoff=None))
     rng = np.random.default_rng(0)
     sources = jnp.asarray(pts[rng.choice(len(pts), 25, replace=False)] + 0.01)
     targets = sources + jnp.asarray(rng.normal(size=sources.shape) * 0.2)
-    binding = bind(model.weight, model.nodes, model.sigma, sources, model.k_support)
+    binding = bind(model.family, model.nodes, model.sigma, sources, model.k_support)
     handles = Handles(
         sources, targets, binding, jnp.asarray(7.0), CliquePairs.from_indices(binding.indices)
     )
@@ -206,7 +209,7 @@ def test_coarse_level_cuts_cg_iterations():
     model = rd.ReducedModel.from_points(pts, num_nodes=120, seed=0)
     moments = rd.energy_moments(model)
     ends = pts[np.abs(pts[:, 0]) > 3.9]
-    binding = bind(model.weight, model.nodes, model.sigma, jnp.asarray(ends), model.k_support)
+    binding = bind(model.family, model.nodes, model.sigma, jnp.asarray(ends), model.k_support)
     handles = Handles(jnp.asarray(ends), jnp.asarray(ends), binding, jnp.asarray(1.0))
     pose = rd.RigidTransforms.identity(model.num_nodes)
     plain = BlockJacobian.build(moments, handles, model.nodes, pose)

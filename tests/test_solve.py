@@ -311,7 +311,7 @@ def test_gradient_through_solve_pcg_path_matches_the_direct_one(smooth):
     from reddeform_jax._weights.families import bind
 
     def grad_y(tg, y):
-        b = bind(model.weight, model.nodes, model.sigma, sources, model.k_support)
+        b = bind(model.family, model.nodes, model.sigma, sources, model.k_support)
         handles = Handles(sources, tg, b, jnp.asarray(10.0))
         problem = Problem.build(model.nodes, rd.energy_moments(model), handles)
         base = problem.to_local(sol.transforms)
@@ -323,7 +323,7 @@ def test_gradient_through_solve_pcg_path_matches_the_direct_one(smooth):
     )
     cross = jax.jit(jax.jacfwd(lambda tg: grad_y(tg, y0).reshape(-1)))(targets)  # (6n, L, 3)
     scale = Problem.build(model.nodes, rd.energy_moments(model), Handles(
-        sources, targets, bind(model.weight, model.nodes, model.sigma, sources,
+        sources, targets, bind(model.family, model.nodes, model.sigma, sources,
                                model.k_support), jnp.asarray(10.0))).scale  # fmt: skip
 
     def deformed(y):

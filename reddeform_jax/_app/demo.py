@@ -93,6 +93,6 @@ def bar_scene(
     right = np.flatnonzero(v[:, 0] >= x0 + (1 - end_fraction) * length)
     handles = np.concatenate([left, right])
     targets, _ = bend_twist(v[handles], length, x0, bend, twist)
-    model = ReducedModel.from_points(v, num_nodes=num_nodes, k_support=6, k_neighbors=8)
+    model = ReducedModel.from_points(v, num_nodes=num_nodes, k_neighbors=8)
     return BarScene(mesh, model, handles, targets, float(bend), float(twist))
 
