@@ -143,7 +143,7 @@ def test_farthest_point_clusters(setup):
     assert Clusters.size_for(5, 256) == 1
 
 
-def test_coarse_level_is_the_galerkin_projection(setup, exact_blocks):
+def test_coarse_level_is_the_galerkin_projection(setup):
     """`CoarseLevel.jacobian` gives ``P^T J^T J P`` for the rigid-cluster prolongation
     ``P`` (materialised here by autodiff of `prolong`), `restrict` is ``P^T`` and
     `gram` is ``P^T P``; a global rigid motion of a cluster lies in the coarse space."""
@@ -167,7 +167,7 @@ def test_coarse_level_is_the_galerkin_projection(setup, exact_blocks):
     # The correction solves the coarse system exactly, with its floor on the global rigid
     # motions: (P^T A P + F) x_c = P^T r for x = P x_c.
     damping = 0.3
-    apply = level.correction(jac, damping)
+    apply = level.correction(jac, damping, precision="working")  # to round-off
     a = normal + damping * np.eye(6 * n)
     x = np.asarray(apply(r)).reshape(-1)
     xc = np.linalg.lstsq(p, x, rcond=None)[0]
@@ -276,7 +276,7 @@ def test_handle_groups_keep_connected_sets_whole(monkeypatch):
     """`handle_groups` puts every node under handles in exactly one group, never splits
     a connected set of nodes (nodes that share handles) of up to `MAX_HANDLE_BLOCK`, cuts
     larger ones, and packs small sets together."""
-    import reddeform_jax._terms.handles as constraints
+    import reddeform_jax._terms.cliques as constraints
 
     # Sets {0, 1, 2} (a chain), {5, 6} and {9} (a node under handles of its own).
     pairs = np.array([[0, 1], [1, 2], [0, 0], [5, 6], [9, 9]])
@@ -300,7 +300,7 @@ def test_handle_groups_keep_connected_sets_whole(monkeypatch):
 def test_grouped_handle_blocks(setup, monkeypatch):
     """With the nodes under handles cut into small groups (every node in exactly one,
     padding aside) the grouped preconditioner still lets PCG reach the exact solution."""
-    import reddeform_jax._terms.handles as constraints
+    import reddeform_jax._terms.cliques as constraints
     from reddeform_jax._linear.cg import normal_preconditioner
 
     model, moments, handles, pose, _ = setup

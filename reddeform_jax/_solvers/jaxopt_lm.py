@@ -8,15 +8,32 @@ flattened; its normal equations are solved matrix-free by its own CG (``J^T J v`
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from .._geometry.rigid import RigidTransforms
-from .common import RawResult, SolverOptions
+from .common import AbstractSolver, RawResult, SolverOptions
 from .problem import Problem, chart
+from .results import RESULTS
+
+
+class JaxoptLM(AbstractSolver):
+    """jaxopt's Levenberg–Marquardt on the flattened chart, with its own matrix-free CG
+    (no structured preconditioner) and Madsen–Nielsen's stopping rule; `rtol` is its
+    `tol` and `gtol`. It reports no progress (jaxopt's loop has no hook). Options: see
+    `AbstractSolver`."""
+
+    max_steps: int = eqx.field(static=True, default=100)
+    rtol: float = eqx.field(static=True, default=1e-10)
+    xtol: float = eqx.field(static=True, default=1e-9)
+
+    def minimise(self, problem, init, options) -> RawResult:
+        return jaxopt_lm(problem, init, options)
 
 
 def jaxopt_lm(problem: Problem, init: RigidTransforms, options: SolverOptions) -> RawResult:
+    """`JaxoptLM`'s run with the options of one run."""
     try:
         import jaxopt
     except ImportError as e:  # pragma: no cover - jaxopt is a declared dependency
@@ -40,5 +57,10 @@ def jaxopt_lm(problem: Problem, init: RigidTransforms, options: SolverOptions) -
     y0 = jnp.zeros(6 * n, init.translation.dtype)
     out = lm.run(y0)
     steps = out.state.iter_num
-    converged = steps < options.max_steps
-    return RawResult(chart(init, out.params.reshape(n, 6)), converged, steps)
+    # jaxopt's loop has no failure codes: a non-finite answer or residual is reported as
+    # such, running to `maxiter` as the step limit.
+    finite = jnp.all(jnp.isfinite(out.params)) & jnp.all(jnp.isfinite(out.state.residual))
+    result = RESULTS.where(steps < options.max_steps, RESULTS.successful,
+                           RESULTS.max_steps_reached)  # fmt: skip
+    result = RESULTS.where(finite, result, RESULTS.nonfinite)
+    return RawResult(chart(init, out.params.reshape(n, 6)), result, steps)

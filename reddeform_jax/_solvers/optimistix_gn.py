@@ -12,6 +12,7 @@ solver would receive only a matrix-free operator and no preconditioner (lineax #
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import equinox as eqx
@@ -25,8 +26,9 @@ from jaxtyping import Array, Bool, Float, Int
 from .._geometry.rigid import RigidTransforms
 from .._linear.cg import normal_preconditioner, rotated_preconditioner, solve_normal
 from .._linear.jacobian import BlockJacobian, curvature
-from .common import RawResult, SolverOptions, report_progress
+from .common import AbstractSolver, RawResult, SolverOptions, report_progress
 from .problem import Problem, chart, sum_squares, tangent_to_chart, without_free_motions
+from .results import from_optimistix
 
 # Radians between coupled nodes (1k nodes: 0.3 rebuilt three times for no fewer CG steps).
 REBUILD_ANGLE = 0.6
@@ -52,7 +54,7 @@ class _State(eqx.Module):
 
 class StructuredNewtonDescent(optx.AbstractDescent):
     """Newton step (``damped=False``: with the exact Hessian where it is positive
-    definite, when `SolverOptions.exact_hessian`; Gauss–Newton's ``J^T J`` otherwise) or
+    definite, when `GaussNewton.exact_hessian`; Gauss–Newton's ``J^T J`` otherwise) or
     damped Gauss–Newton step ``(J^T J + I / step_size)`` (``damped=True``, for a trust
     region) from the problem's block Jacobian."""
 
@@ -62,12 +64,12 @@ class StructuredNewtonDescent(optx.AbstractDescent):
     damped: bool = eqx.field(static=True)
 
     def _linearise(self, y, residual):
-        """The Jacobian, the gradient ``J^T r``, the handles' curvature sums (or None;
-        `Problem.gradient`) and the node rotations at ``y``."""
+        """The Jacobian, the gradient ``J^T r``, the terms' curvature sums (None where a
+        term computed none; `Problem.gradient`) and the node rotations at ``y``."""
         t = chart(self.base, y)
         jac = self.problem.jacobian(t)
-        grad, handle_turn = self.problem.gradient(jac, t, residual)
-        return jac, grad, handle_turn, t.rotation_matrix
+        grad, sums = self.problem.gradient(jac, t, residual)
+        return jac, grad, sums, t.rotation_matrix
 
     def init(self, y, f_info_struct):
         # optimistix queries the start before any step, so nothing is linearised here:
@@ -94,7 +96,8 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         if self.problem.rest_preconditioner is not None:
             eye = jnp.broadcast_to(jnp.eye(3, dtype=rotation.dtype), rotation.shape)
             return self.problem.rest_preconditioner, eye
-        return _zeros(eqx.filter_eval_shape(_preconditioner_of, jac)), rotation
+        precision = self.options.linear.inverse_precision
+        return _zeros(eqx.filter_eval_shape(_preconditioner_of, jac, precision)), rotation
 
     def _refresh(self, jac, rotation, state):
         """The preconditioner at node rotations `rotation`: the last one built, turned
@@ -105,14 +108,13 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         if state.precondition is None:
             return None, state.built_at, None
         turn = jnp.einsum("nab,ncb->nac", rotation, state.built_at)
-        pairs = [(jac.pair_j, jac.pair_k)]
-        if jac.gram is not None:
-            pairs.append((jac.gram.a, jac.gram.b))
+        pairs = [p for p in (t.coupled() for t in jac.terms) if p is not None]
         # cos of the angle of turn_a^T turn_b is (tr(turn_a^T turn_b) - 1) / 2.
         cos = [(jnp.sum(turn[a] * turn[b], axis=(-2, -1)) - 1.0) / 2.0 for a, b in pairs]
         stale = jnp.min(jnp.concatenate(cos)) < np.cos(REBUILD_ANGLE)
+        precision = self.options.linear.inverse_precision
         precondition = jax.lax.cond(
-            stale, lambda: _preconditioner_of(jac), lambda: state.precondition
+            stale, lambda: _preconditioner_of(jac, precision), lambda: state.precondition
         )
         built_at = jnp.where(stale, rotation, state.built_at)
         turn = jnp.where(stale, jnp.eye(3, dtype=turn.dtype), turn)
@@ -147,9 +149,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         handle residuals are small: the share is about 1 there, and the term `cg_rtol`."""
         base, cg_rtol = self.base, self.options.linear.cg_rtol
         rest = base.is_identity()
-        pairs, handles = residual
-        energy = jnp.sum(pairs**2)
-        total = energy + jnp.sum(handles**2)
+        energy, total = self.problem.energy_share(residual)
         share = jnp.sqrt(energy / jnp.maximum(total, jnp.finfo(total.dtype).tiny))
         warm = jnp.clip(cg_rtol * share, 1e-3 * cg_rtol, cg_rtol)
         return jnp.where(rest, cg_rtol, warm).astype(total.dtype)
@@ -170,22 +170,24 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         return jax.lax.cond(done, answer, lambda: self._newton(y, f_info, state, objective))
 
     def _newton(self, y, f_info, state, objective):
-        jac, grad, handle_turn, rotation = self._linearise(y, f_info.residual)
+        jac, grad, sums, rotation = self._linearise(y, f_info.residual)
         # An inexact Newton step is still a descent step, so CG running out is no failure.
         rtol = self._cg_rtol(state, grad, f_info.residual)
         precondition, built_at, turned = self._refresh(jac, rotation, state)
         # The first step's Hessian takes the curvature of the energy's residuals only. The
-        # handles' residuals there are mostly the jump of their targets, which this step
-        # removes: their curvature describes the start, not the minimiser the step aims
-        # at, and made it indefinite (a re-solve after a nudge fell back to Gauss–Newton
-        # every time, and its next step was 5x larger: one more solve per update).
+        # other terms' residuals there are mostly the jump of their targets (the handles'),
+        # which this step removes: their curvature describes the start, not the minimiser
+        # the step aims at, and made it indefinite (a re-solve after a nudge fell back to
+        # Gauss–Newton every time, and its next step was 5x larger: one more solve per
+        # update).
         first = state.step == 0
-        pairs, handles = f_info.residual
-        curved = (pairs, jnp.where(first, 0.0, handles))
-        if handle_turn is not None:
-            handle_turn = jnp.where(first, 0.0, handle_turn)
+        drop = lambda term, x: x if term.regularises else jnp.where(first, 0.0, x)
+        terms = self.problem.terms
+        curved = tuple(drop(term, r) for term, r in zip(terms, f_info.residual, strict=True))
+        sums = tuple(None if s is None else drop(term, s)
+                     for term, s in zip(terms, sums, strict=True))  # fmt: skip
         newton, exact, refused = self._direction(
-            jac, grad, curved, rtol, turned, ~state.refused, handle_turn
+            jac, grad, curved, rtol, turned, ~state.refused, sums
         )
         exact = exact & ~first
         newton = without_free_motions(
@@ -213,16 +215,16 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         kept = jac if self.damped else None
         return _State(
             y, rtol, kept, grad, newton, size, final, stationary, state.step + 1, objective,
-            stalled, precondition, built_at, refused, optx.RESULTS.successful,
+            stalled, precondition, built_at, refused, _step_result(objective, grad, newton),
         )  # fmt: skip
 
-    def _direction(self, jac, grad, residual, rtol, precondition, try_exact, handle_turn=None):
+    def _direction(self, jac, grad, residual, rtol, precondition, try_exact, sums=None):
         """The Newton direction with the exact Hessian when it is positive definite along
         the CG iterates and points downhill; the Gauss–Newton direction otherwise (far
         from a minimiser the residual curvature can make the Hessian indefinite), or
         at once when not `try_exact`. Also whether it is the exact Newton direction,
         solved to the requested tolerance, and whether the exact Hessian was tried and
-        refused. `handle_turn`: the handles' curvature sums (`Problem.gradient`), if known.
+        refused. `sums`: the terms' curvature sums (`Problem.gradient`), where known.
 
         A refused attempt is the dearest CG solve of its step (it runs until the negative
         curvature shows), so after one the next step does not try (10k nodes from the
@@ -244,7 +246,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         normal = jac.assembled()  # one assembly for the Newton solve and its fallback
 
         def newton():
-            sol = solve(curvature(jac, residual, handle_turn), normal)
+            sol = solve(curvature(jac, residual, sums), normal)
             downhill = jnp.sum(sol.value * grad) < 0
             usable = ~sol.indefinite & jnp.all(jnp.isfinite(sol.value)) & downhill
             return sol.value, usable, usable & sol.converged
@@ -263,14 +265,25 @@ class StructuredNewtonDescent(optx.AbstractDescent):
                 rtol=state.eta,
                 atol=self.options.step_atol,
             ).value
+            result = _step_result(state.objective, state.grad, increment, state.result)
         else:
-            increment = step_size * state.newton
-        return tangent_to_chart(state.y, increment), state.result
+            increment, result = step_size * state.newton, state.result
+        return tangent_to_chart(state.y, increment), result
 
 
-def _preconditioner_of(jac: BlockJacobian):
+def _step_result(objective, grad, step, result=optx.RESULTS.successful) -> optx.RESULTS:
+    """`result`, unless the objective or gradient at an accepted point is not finite (NaN
+    in traced inputs: optimistix's `nonfinite`), or the step solved from finite ones is not
+    (a failed linear solve: lineax's `breakdown`). Either ends the loop: optimistix stops at
+    the first unsuccessful result, at the last accepted (finite) point."""
+    finite = jnp.isfinite(objective) & jnp.all(jnp.isfinite(grad))
+    solved = optx.RESULTS.where(jnp.all(jnp.isfinite(step)), result, optx.RESULTS.breakdown)
+    return optx.RESULTS.where(finite, solved, optx.RESULTS.nonfinite)
+
+
+def _preconditioner_of(jac: BlockJacobian, precision: str):
     """The undamped steps' PCG preconditioner: of ``J^T J`` with its regularisation."""
-    return normal_preconditioner(jac, jac.regularisation())
+    return normal_preconditioner(jac, jac.regularisation(), precision)
 
 
 def _zeros(shapes):
@@ -297,8 +310,7 @@ def _run(problem: Problem, init: RigidTransforms, options: SolverOptions, damped
         throw=False,
         adjoint=optx.RecursiveCheckpointAdjoint(),
     )
-    converged = sol.result == optx.RESULTS.successful
-    return RawResult(chart(init, sol.value), converged, sol.stats["num_steps"])
+    return RawResult(chart(init, sol.value), from_optimistix(sol.result), sol.stats["num_steps"])
 
 
 class _UntilRoundoff(optx.AbstractSearch):
@@ -351,11 +363,52 @@ class _StructuredGaussNewton(optx.AbstractGaussNewton):
         return done | state.descent_state.stationary, result
 
 
+class GaussNewton(AbstractSolver):
+    """Gauss–Newton through optimistix: the structured Newton direction with an Armijo
+    backtracking search (the default solver).
+
+    - `max_steps`, `rtol`, `xtol`: see `AbstractSolver`.
+    - `exact_hessian`: take Newton steps with the exact Hessian (``J^T J`` plus the
+      residual's curvature, which converges quadratically although the residual is not
+      zero at the optimum) wherever it is positive definite, and Gauss–Newton steps
+      elsewhere; `False`: Gauss–Newton steps only. Applies to the PCG path; the dense
+      path (small models) takes Gauss–Newton steps.
+    """
+
+    max_steps: int = eqx.field(static=True, default=100)
+    rtol: float = eqx.field(static=True, default=1e-10)
+    xtol: float = eqx.field(static=True, default=1e-9)
+    exact_hessian: bool = eqx.field(static=True, default=True)
+
+    def options(self, linear, progress=None) -> SolverOptions:
+        options = super().options(linear, progress)
+        return dataclasses.replace(options, exact_hessian=self.exact_hessian)
+
+    @property
+    def uses_rest_preconditioner(self) -> bool:
+        return True
+
+    def minimise(self, problem, init, options) -> RawResult:
+        return gauss_newton(problem, init, options)
+
+
+class LevenbergMarquardt(AbstractSolver):
+    """Levenberg–Marquardt through optimistix: damped Gauss–Newton steps, the damping set
+    by its classical trust region. Options: see `AbstractSolver`."""
+
+    max_steps: int = eqx.field(static=True, default=100)
+    rtol: float = eqx.field(static=True, default=1e-10)
+    xtol: float = eqx.field(static=True, default=1e-9)
+
+    def minimise(self, problem, init, options) -> RawResult:
+        return levenberg_marquardt(problem, init, options)
+
+
 def gauss_newton(problem: Problem, init: RigidTransforms, options: SolverOptions) -> RawResult:
-    """Gauss–Newton: the structured Newton direction with an Armijo backtracking search."""
+    """`GaussNewton`'s loop with the options of one run."""
     return _run(problem, init, options, damped=False)
 
 
 def levenberg_marquardt(problem, init, options) -> RawResult:
-    """Levenberg–Marquardt: optimistix's classical trust region sets the damping."""
+    """`LevenbergMarquardt`'s loop with the options of one run."""
     return _run(problem, init, options, damped=True)
