@@ -20,7 +20,11 @@ def bar():
     ends = np.flatnonzero(np.abs(pts[:, 0]) > 1.99)
     targets = pts[ends].copy()
     targets[pts[ends, 0] > 0, 2] += 1.0
-    model = rd.ReducedModel.from_points(pts, 20)
+    # The untapered Gaussian: with the tapered default, linearise-project on this bar ends
+    # in steps that change the objective only at round-off, and jit and eager stop one or
+    # two steps apart (9 against 7), which the step-count checks below cannot tell from a
+    # lost callback.
+    model = rd.ReducedModel.from_points(pts, 20, weight=rd.Gaussian(cutoff=None))
     return model, pts[ends], targets
 
 
