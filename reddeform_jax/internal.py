@@ -52,4 +52,6 @@ from ._terms.term import (
     AbstractTermJacobian as AbstractTermJacobian,
     RotatedGram as RotatedGram,
 )
+from ._weights.binding import needed_support as needed_support
 from ._weights.families import bind as bind, support_size as support_size
+from ._weights.family import safe_norm as safe_norm, smooth_cutoff as smooth_cutoff

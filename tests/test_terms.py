@@ -23,11 +23,14 @@ from reddeform_jax._weights.families import bind
 def setup():
     mesh = trimesh.creation.box(extents=[3.0, 1.0, 1.0]).subdivide().subdivide()
     pts = np.asarray(mesh.vertices)
-    model = rd.ReducedModel.from_points(pts, num_nodes=12, k_support=5, k_neighbors=5)
+    # The untapered Gaussian, bound to its 5 nearest nodes: a small K keeps these checks
+    # quick, and the tapered default's supports would need a derived, larger one.
+    model = rd.ReducedModel.from_points(pts, num_nodes=12, k_support=5, k_neighbors=5,
+                                        weight=rd.Gaussian(cutoff=None))
     rng = np.random.default_rng(0)
     sources = jnp.asarray(pts[rng.choice(len(pts), 20, replace=False)] + 0.01)
     targets = sources + jnp.asarray(rng.normal(size=sources.shape) * 0.2)
-    binding = bind(model.weight, model.nodes, model.sigma, sources, model.k_support)
+    binding = bind(model.family, model.nodes, model.sigma, sources, model.k_support)
     normals = rng.normal(size=sources.shape)
     normals = jnp.asarray(normals / np.linalg.norm(normals, axis=1, keepdims=True))
     weights = jnp.asarray(rng.uniform(0.0, 2.0, len(sources))).at[3].set(0.0)
@@ -193,7 +196,7 @@ def _plane_problem(num_clusters=0):
     model = rd.ReducedModel.from_points(pts, num_nodes=24, seed=0)
     x = pts[:, 0]
     left, right = pts[x < -1.9], pts[x > 1.9]
-    b = lambda p: bind(model.weight, model.nodes, model.sigma, jnp.asarray(p), model.k_support)
+    b = lambda p: bind(model.family, model.nodes, model.sigma, jnp.asarray(p), model.k_support)
     hb = b(left)
     handles = PointTerm(jnp.asarray(left), jnp.asarray(left), hb, jnp.asarray(1e4),
                         CliquePairs.from_indices(hb.indices))  # fmt: skip

@@ -39,7 +39,7 @@ from .._linear.linear_solvers import AbstractLinearSolver, as_linear_solver
 from .._model.model import ReducedModel, _StaticArray
 from .._terms.cliques import MAX_HANDLE_BLOCK, CliquePairs, handle_groups
 from .._terms.handles import Handles, fitted_start
-from .._weights.families import bind, support_size
+from .._weights.binding import bind, support_size
 from .common import AbstractSolver, ProgressChannel, RawResult, SolverOptions
 from .jaxopt_lm import JaxoptLM
 from .linearize_project import LinearizeProject
@@ -149,7 +149,7 @@ def _problem(params: _Params, support, spec: _Spec) -> Problem:
         quadrature=params.quadrature,
     )
     indices, cliques = support
-    binding = bind(m.weight, m.nodes, m.sigma, params.sources, m.k_support, indices)
+    binding = bind(m.family, m.nodes, m.sigma, params.sources, m.k_support, indices)
     handles = Handles(params.sources, params.targets, binding, params.weight, cliques)
     num_clusters = spec.linear.num_clusters(m.num_nodes)
     return Problem.build(m.nodes, moments, handles, num_clusters, m.sigma, spec.pinned)
@@ -488,7 +488,7 @@ def _prepare(model, sources, energy, solver: AbstractSolver, constraint_weight, 
             f"constraint_weight must be positive and finite, got {constraint_weight!r}"
         )
 
-    k = support_size(model.weight, model.k_support, model.num_nodes)
+    k = support_size(model.family, model.k_support, model.num_nodes)
     # The indices are piecewise constant: under eager autodiff they come from the values
     # being differentiated, and the clique structure with them. A `from_mesh` model binds
     # along the surface (`ReducedModel.support_indices`).
