@@ -1,7 +1,7 @@
 import jax
 import pytest
 
-# float64 is the reference precision of the suite (DESIGN §1).
+# float64 is the reference precision of the suite (docs/design.md §1).
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "standard")
 
