@@ -150,11 +150,13 @@ class _Pairs(eqx.Module):
 
 def _bindings(params: _Params, support: _Support):
     m = params.model
-    return bind(m.weight, m.nodes, m.sigma, params.sources, m.k_support, support.indices)
+    return bind(m.family, m.nodes, m.sigma, params.sources, m.k_support, support.indices)
 
 
 def _sub_binding(binding: Binding, rows) -> Binding:
-    return Binding(binding.indices[rows], binding.weights[rows], binding.raw_sum[rows])
+    return Binding(
+        binding.indices[rows], binding.weights[rows], binding.raw_sum[rows], binding.dropped[rows]
+    )
 
 
 def _projector(spec: _Spec, target_normals, source_normals):

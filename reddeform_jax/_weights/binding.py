@@ -109,5 +109,9 @@ def needed_support(family, nodes, sigma, points) -> np.ndarray:
         w = np.asarray(family.weight(jnp.asarray(x[sl, None, :] - g[j]), jnp.asarray(s[j])))
         positive = inside & (w > 0)
         last = np.where(positive, np.arange(1, j.shape[1] + 1)[None, :], 0).max(axis=1)
-        need[rows[sl]] = last
+        # Nodes tied in distance with the farthest one needed may come in either order
+        # from another neighbour search (the binding's): count every one of them.
+        far = np.take_along_axis(d, np.maximum(last - 1, 0)[:, None], axis=1)
+        tied = np.sum(inside & (d <= far * (1 + 1e-12)), axis=1)
+        need[rows[sl]] = np.where(last > 0, np.maximum(last, tied), 0)
     return need
