@@ -51,8 +51,11 @@ def test_fit_recovers_a_bend(bar):
 def test_other_data_terms_recover_the_bend(bar, data):
     model, pts, truth, scan, normals = bar
     result = rd.fit(model, pts, scan, target_normals=normals, data=data)
-    # Point-to-point pulls the vertices onto the samples' jitter (no sliding): looser.
-    assert _error(result, truth) < 0.2 * float(np.mean(np.linalg.norm(pts - truth, axis=1)))
+    # Point-to-point pulls the vertices onto the samples' jitter (no sliding): looser. On
+    # the tapered default model it leaves 0.32x of the unfitted error (0.2x was met on the
+    # untapered one); point-to-plane and symmetric stay far below.
+    bound = 0.4 if data == "point_to_point" else 0.2
+    assert _error(result, truth) < bound * float(np.mean(np.linalg.norm(pts - truth, axis=1)))
 
 
 @pytest.mark.slow

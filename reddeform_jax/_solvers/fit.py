@@ -39,7 +39,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .._geometry.correspondence import closest_points
 from .._geometry.rigid import RigidTransforms
-from .._geometry.validate import check_choice, is_traced
+from .._geometry.validate import check_choice, is_concrete, is_traced
 from .._io.scan import as_scan, estimate_normals
 from .._linear.cg import LinearSolverConfig, normal_preconditioner, pcg, rotation_mv
 from .._linear.jacobian import curvature
@@ -482,8 +482,8 @@ def fit(
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
     sources = _points(source_points, "source_points", dtype)
     targets = _points(target_points, "target_points", dtype)
-    target_normals = _normals(target_normals, targets, "target_normals", dtype)
-    source_normals = _normals(source_normals, sources, "source_normals", dtype)
+    target_normals = _normals(target_normals, targets, "target_normals", dtype, target_points)
+    source_normals = _normals(source_normals, sources, "source_normals", dtype, source_points)
     for name, value in (("energy_weight", energy_weight), ("landmark_weight", landmark_weight)):
         _positive(value, name)
     if max_distance is not None:
@@ -541,14 +541,17 @@ def _points(points, name, dtype):
     return jnp.asarray(points, dtype)
 
 
-def _normals(normals, points, name, dtype):
-    """Unit normals `(N, 3)` of `points`, estimated by PCA (host) when None. Given normals
-    are divided by their length here, differentiably (a traced or concrete array alike)."""
+def _normals(normals, points, name, dtype, given=None):
+    """Unit normals `(N, 3)` of `points`, estimated by PCA (host) when None from the points
+    as the caller `given` them (inside a trace `points`, a jnp array, is a tracer even for
+    a closed-over constant). Given normals are divided by their length here,
+    differentiably (a traced or concrete array alike)."""
     if normals is None:
-        if is_traced(points):
+        source = points if given is None else given
+        if not is_concrete(source):
             raise ValueError(f"{name} must be given when the points are traced "
                              "(estimating normals is a host step)")  # fmt: skip
-        return jnp.asarray(estimate_normals(np.asarray(points, np.float64)), dtype)
+        return jnp.asarray(estimate_normals(np.asarray(source, np.float64)), dtype)
     shape = tuple(normals.shape) if is_traced(normals) else np.shape(normals)
     if shape != tuple(points.shape):
         raise ValueError(f"{name} must have shape {tuple(points.shape)}, got {shape}")
