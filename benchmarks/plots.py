@@ -85,14 +85,13 @@ def libigl_plot(out: Path):
                                or True))
     labels = []
     for side, config in sides:
-        label = "libigl arap" if side == "libigl" else f"rd {config.split(', ', 1)[-1]}"
+        label = "libigl arap" if side == "libigl" else f"rd {config}"
         if label not in labels:
             labels.append(label)
 
     def find(mesh, label):
         for r in rows:
-            lab = "libigl arap" if r["side"] == "libigl" else \
-                f"rd {r['config'].split(', ', 1)[-1]}"
+            lab = "libigl arap" if r["side"] == "libigl" else f"rd {r['config']}"
             if r["mesh"] == mesh and lab == label:
                 return r
         return None

@@ -21,12 +21,15 @@ COLUMNS = [
     "full_solve_median_s", "interactive_median_s", "interactive_min_s", "interactive_max_s",
     "interactive_ratio_vs_igl", "full_ratio_vs_igl", "handle_error_rel", "arap_energy",
     "edge_strain_rms", "iterations", "interactive_iterations_median",
-    "interactive_handle_error_rel", "interactive_energy_excess",
+    "interactive_handle_error_rel", "interactive_energy_excess", "arap_ratio_vs_igl",
 ]
 MESHES = ("bunny.off", "armadillo.obj", "skull.obj")
 # Interactive updates: rounds of blocks of consecutive timed updates per side (`_interleaved`;
 # quick runs: one round of ctx.repeats).
 INTERACTIVE_ROUNDS, INTERACTIVE_BLOCK = 3, 5
+# The quality target: the ARAP spokes energy of the full solve at this many nodes, against
+# libigl's (the goal and the ambition, ours / libigl's).
+QUALITY_NODES, QUALITY_GOAL, QUALITY_AMBITION = 1000, 2.0, 1.5
 
 
 def run(ctx: C.Context):
@@ -44,24 +47,27 @@ def run(ctx: C.Context):
                 ctx.log(f"libigl suite: {name} not found under {C.MESH_DIR}, skipped")
             else:
                 scenes.append(s)
-    configs = [("defaults", {})]
+    # (label, solve options, nodes, every scene or only the armadillo)
+    configs = [("defaults", {}, num_nodes, True)]
     if not ctx.quick:
-        configs.append(("rtol=1e-6, xtol=1e-5", {"rtol": 1e-6, "xtol": 1e-5}))
+        configs.append(("rtol=1e-6, xtol=1e-5", {"rtol": 1e-6, "xtol": 1e-5}, num_nodes, False))
         # A fixed budget per frame, as arap_solve's fixed iteration count: not converged
         # (the row says so), its handle error and quality are reported beside it.
-        configs.append(("max_steps=2 per update", {"max_steps": 2}))
+        configs.append(("max_steps=2 per update", {"max_steps": 2}, num_nodes, False))
+        # The quality target's node count, with its full solve and set-up timed too.
+        configs.append(("defaults", {}, QUALITY_NODES, True))
     rows, targets = [], []
     rounds, block = ctx.pick(INTERACTIVE_ROUNDS, 1), ctx.pick(INTERACTIVE_BLOCK, ctx.repeats)
     for scene in scenes:
         ctx.advance(scene.name)
         igl_row, igl_update = _igl(ctx, igl, scene)
         sides = []  # (label, row, update, finish) of each reddeform_jax configuration
-        for label, kw in configs:
-            if kw and scene.name != "armadillo.obj":
+        for label, kw, nodes, everywhere in configs:
+            if not everywhere and scene.name != "armadillo.obj":
                 continue  # the looser tolerance only where the target is set
-            ctx.advance(f"{scene.name} reddeform_jax {label}")
+            ctx.advance(f"{scene.name} reddeform_jax {nodes} nodes, {label}")
             full = label == "defaults"
-            sides.append((label, *_rd(ctx, scene, num_nodes, kw, label, full=full)))
+            sides.append((label, *_rd(ctx, scene, nodes, kw, label, full=full)))
         ctx.advance(f"{scene.name} interactive updates")
         timings = _interleaved(ctx, [igl_update] + [update for _, _, update, _ in sides])
         igl_row.update(**C.stats_row("interactive", timings[0]))
@@ -74,14 +80,23 @@ def run(ctx: C.Context):
             if row.get("full_solve_median_s") is not None:
                 row["full_ratio_vs_igl"] = row["full_solve_median_s"] / igl_row[
                     "full_solve_median_s"]
+                row["arap_ratio_vs_igl"] = row["arap_energy"] / igl_row["arap_energy"]
             rows.append(row)
-            if scene.name == "armadillo.obj":
+            nodes = row["nodes"]
+            if scene.name == "armadillo.obj" and nodes == num_nodes:
                 r = row["interactive_ratio_vs_igl"]
                 targets.append(C.target(
                     f"interactive re-solve, {num_nodes} nodes, armadillo ({label})",
                     "<= 0.05 x libigl arap_solve",
                     f"{r:.3g} x ({C.fmt_t(row['interactive_median_s'])} vs "
                     f"{C.fmt_t(igl_row['interactive_median_s'])})", r <= 0.05))
+            if nodes == QUALITY_NODES and scene.name in MESHES:
+                r = row["arap_ratio_vs_igl"]
+                targets.append(C.target(
+                    f"ARAP spokes energy, {nodes} nodes, {scene.name}",
+                    f"<= {QUALITY_GOAL:g} x libigl (ambition {QUALITY_AMBITION:g} x)",
+                    f"{r:.3g} x ({row['arap_energy']:.3g} vs {igl_row['arap_energy']:.3g})",
+                    r <= QUALITY_GOAL))
     if not any(r["mesh"] == "armadillo.obj" for r in rows):
         targets.append(C.target(f"interactive re-solve, {num_nodes} nodes, armadillo",
                                 "<= 0.05 x libigl arap_solve",
@@ -92,7 +107,8 @@ def run(ctx: C.Context):
              "armadillo, a looser-tolerance row; its set-up (like arap_precomputation) builds "
              "the model, binds the vertices and calls rd.prepare once, and every solve is "
              "PreparedSolve.solve. handle_error_rel = max handle miss / "
-             "bounding-box diagonal. "
+             "bounding-box diagonal; arap_ratio_vs_igl = arap_energy / libigl's (full "
+             f"solves; the {QUALITY_NODES}-node rows are the quality target's). "
              "Interactive: each timed call moves the top handles by 1% of the diagonal from "
              "the previous call's targets, warm-started from the previous result, and deforms "
              "all vertices; every configuration starts that loop from a converged solve. "
@@ -196,7 +212,8 @@ def _rd(ctx, scene, num_nodes, kw, label, full=True):
     sol, out = jax.block_until_ready(solve_and_deform(tg, ident))
     cold = time.perf_counter() - t
     row = {"mesh": scene.name, "vertices": len(scene.vertices), "handles": len(src),
-           "side": "reddeform_jax", "config": f"{num_nodes} nodes, {label}"}
+           "side": "reddeform_jax", "config": f"{num_nodes} nodes, {label}",
+           "nodes": num_nodes, "k_support": model.k_support}
     if full:
         full_t = C.timed(lambda: solve_and_deform(tg, ident), repeats=ctx.repeats, warmup=0)
         sol, out = full_t["out"]
