@@ -429,7 +429,15 @@ def arap_spokes_energy(rest: np.ndarray, deformed: np.ndarray, faces: np.ndarray
     with cotangent weights ``w_ij`` (``igl.cotmatrix``; half cotangent sums, clamped at 0
     so that the per-vertex fit is a proper Procrustes problem) and ``R_i`` the best
     rotation per vertex (SVD of its weighted edge covariance). Normalised by the sum of
-    ``w_ij |p_i - p_j|^2`` so that it is dimensionless and comparable across meshes."""
+    ``w_ij |p_i - p_j|^2`` so that it is dimensionless and comparable across meshes.
+    The sum of `arap_spokes_energy_per_vertex`."""
+    return float(np.sum(arap_spokes_energy_per_vertex(rest, deformed, faces)))
+
+
+def arap_spokes_energy_per_vertex(rest: np.ndarray, deformed: np.ndarray,
+                                  faces: np.ndarray) -> np.ndarray:
+    """Vertex ``i``'s share of `arap_spokes_energy` (its spokes' terms, same
+    normalisation), `(N,)`: where a deformation is not locally rigid."""
     rest = np.asarray(rest, np.float64)
     deformed = np.asarray(deformed, np.float64)
     e = _edges(faces)
@@ -457,7 +465,8 @@ def arap_spokes_energy(rest: np.ndarray, deformed: np.ndarray, faces: np.ndarray
     vt[:, 2, :] *= fix[:, None]
     r = np.einsum("nji,nkj->nik", vt, u)
     res = d1 - np.einsum("nab,nb->na", r[i], d0)
-    return float(np.sum(ww * np.sum(res**2, axis=1)) / np.sum(ww * np.sum(d0**2, axis=1)))
+    share = np.bincount(i, weights=ww * np.sum(res**2, axis=1), minlength=n)
+    return share / np.sum(ww * np.sum(d0**2, axis=1))
 
 
 def rms_edge_strain(rest: np.ndarray, deformed: np.ndarray, faces: np.ndarray) -> float:
