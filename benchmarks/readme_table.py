@@ -61,6 +61,7 @@ def block(results: Path, rel: str = "benchmarks/results") -> str:
                 "update's objective excess": r.get("interactive_energy_excess"),
                 "full solve": C.fmt_t(r.get("full_solve_median_s")),
                 "ARAP energy": r.get("arap_energy") if full else None,
+                "ARAP energy vs libigl": _ratio(r.get("arap_ratio_vs_igl")),
                 "edge strain (RMS)": r.get("edge_strain_rms") if full else None,
                 "handle error / diag": r.get("handle_error_rel") if full else None,
             })
