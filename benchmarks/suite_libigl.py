@@ -4,7 +4,9 @@ Same meshes, same handle index sets (fixed base, rotated + moved top), same targ
 each side: set-up, cold solve (reddeform_jax: with compilation), full solve from the rest
 pose, warm interactive re-solve (targets nudged, warm start from the previous result, all
 vertices deformed), handle error, and quality of the full-solve output by one shared
-function (ARAP spokes energy, RMS edge strain; `benchmarks._common`).
+function (ARAP spokes energy, RMS edge strain; `benchmarks._common`). reddeform_jax runs at
+300 nodes (with two more configurations on the armadillo) and at 1000, where the quality
+target is set (``arap_ratio_vs_igl``: its ARAP energy over libigl's).
 """
 
 from __future__ import annotations
