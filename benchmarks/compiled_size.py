@@ -1,25 +1,38 @@
 """The compiled size of prepared solves and the value of every energy (not a suite of
 `python -m benchmarks`): a refactoring of how an energy is chosen must leave both alone.
 
-``python -m benchmarks.compiled_size > out.json`` prints, as JSON, per energy the number
-of lines of the optimised HLO of `PreparedSolve.solve` and of the set-up (`prepare`'s
-program) on a small bar, and per (weight, kind, method, pair weight) the energy of fixed
-random node motions. It uses only the string call forms, so it runs on any commit: run it
-on two commits and compare the files.
+``python -m benchmarks.compiled_size > out.json`` prints, as JSON, per energy the size
+of the optimised HLO of `PreparedSolve.solve` and of the set-up (`prepare`'s
+program, model and sources traced) on a small bar, as the number of instructions and a
+digest of their text, and per (weight, kind, method, pair weight, Botsch form) the energy
+of fixed random node motions. It uses only the string call forms, so it runs on any
+commit: ``cd /tmp && PYTHONPATH=OTHER python REPO/benchmarks/compiled_size.py`` measures
+the checkout OTHER (``python -m`` puts the working folder first on the path); compare the
+two files.
 """
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import json
+import re
 
 import numpy as np
 
+_INSTRUCTION = re.compile(r"^\s*(ROOT )?%?[\w.-]+ = ")
 
-def _hlo_lines(fn, *args) -> int:
+
+def _hlo_instructions(fn, *args) -> tuple[int, str]:
+    """The number of instructions of the optimised HLO and a digest of their text with
+    names and source locations removed. (The text's line count also holds
+    tables of the Python files and functions that traced it, which move with the code.)"""
     import jax
 
-    return len(jax.jit(fn).lower(*args).compile().as_text().splitlines())
+    text = jax.jit(fn).lower(*args).compile().as_text()
+    lines = [line for line in text.splitlines() if _INSTRUCTION.match(line)]
+    norm = [re.sub(r"%[\w.-]+", "%", re.sub(r", metadata=\{[^}]*\}", "", x)) for x in lines]
+    return len(lines), hashlib.sha256("\n".join(norm).encode()).hexdigest()[:16]
 
 
 def main() -> None:
@@ -40,7 +53,7 @@ def main() -> None:
         "gaussian": rd.ReducedModel.from_points(pts, 20, weight=rd.Gaussian(cutoff=None)),
         "cells": rd.ReducedModel.from_points(pts, 12, weight="cells"),
     }
-    out = {"hlo_lines": {}, "energies": {}}
+    out = {"hlo_instructions": {}, "energies": {}}
     solves = [
         ("gaussian", "generalized", {}),
         ("gaussian", "sumner", {}),
@@ -51,10 +64,10 @@ def main() -> None:
         model = models[weight]
         prepared = rd.prepare(model, sources, energy=kind, **kw)
         label = f"{weight}/{kind}/{kw.get('method', 'analytic')}"
-        out["hlo_lines"][label + "/solve"] = _hlo_lines(
+        out["hlo_instructions"][label + "/solve"] = _hlo_instructions(
             lambda p, t: p.solve(t).transforms, prepared, jnp.asarray(targets)
         )
-        out["hlo_lines"][label + "/prepare"] = _hlo_lines(
+        out["hlo_instructions"][label + "/prepare"] = _hlo_instructions(
             lambda m, s: rd.prepare(m, s, energy=kind, constraint_weight=1e4, **kw).problem,
             model, jnp.asarray(sources),
         )

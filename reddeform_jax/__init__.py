@@ -1,6 +1,8 @@
 """reddeform_jax: reduced deformable models in JAX (Chang 2007; Sumner et al. 2007;
 Botsch et al. 2007)."""
 
+from ._energy.abstract import AbstractEnergy as AbstractEnergy
+from ._energy.botsch import Botsch as Botsch
 from ._energy.energy import (
     energy as energy,
     energy_moments as energy_moments,
@@ -8,6 +10,10 @@ from ._energy.energy import (
     overlap_neighbors as overlap_neighbors,
     support_table as support_table,
 )
+from ._energy.generalized import Generalized as Generalized
+from ._energy.generalized_neighbor import GeneralizedNeighbor as GeneralizedNeighbor
+from ._energy.registry import ENERGIES as ENERGIES
+from ._energy.sumner import Sumner as Sumner
 from ._geometry.rigid import RigidTransforms as RigidTransforms, project_twist as project_twist
 from ._linear.linear_solvers import (
     CG as CG,

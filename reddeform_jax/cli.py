@@ -36,11 +36,13 @@ import time
 import warnings
 from pathlib import Path
 
+from ._energy.abstract import METHODS
+from ._energy.registry import ENERGIES
+from ._solvers.solve import SOLVERS
+from ._weights.registry import WEIGHT_FAMILIES as WEIGHTS
+
 EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_CONVERGED, EXIT_INTERRUPTED = 0, 2, 3, 130
-ENERGIES = ("sumner", "botsch", "generalized", "generalized_neighbor")
-SOLVERS = ("gauss_newton", "levenberg_marquardt", "linearize_project", "jaxopt_lm")
-WEIGHTS = ("gaussian", "wendland", "embedded", "cells")
-METHODS = ("analytic", "quadrature")
+# The choices of --energy, --method, --solver and --weight are the library's own aliases.
 CACHE_ENV = "REDDEFORM_CACHE_DIR"
 
 _EPILOG = f"""\

@@ -37,6 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from .._energy.abstract import AbstractEnergy
+from .._energy.registry import as_energy
 from .._geometry.correspondence import closest_points
 from .._geometry.rigid import RigidTransforms
 from .._geometry.validate import check_choice, is_concrete, is_traced
@@ -107,6 +109,7 @@ class _Params(eqx.Module):
     landmark_targets: Float[Array, "K 3"] | None
     energy_weight: Float[Array, ""]
     landmark_weight: Float[Array, ""]
+    energy: AbstractEnergy  # its options are static fields
 
 
 class _Support(eqx.Module):
@@ -125,7 +128,6 @@ class _Spec(eqx.Module):
     """Static description of a fit."""
 
     data: str = eqx.field(static=True)
-    energy: str = eqx.field(static=True)
     robust: object = eqx.field(static=True)  # a kernel name or None
     adaptive_scale: bool = eqx.field(static=True)
     max_iterations: int = eqx.field(static=True)
@@ -173,10 +175,8 @@ def _projector(spec: _Spec, target_normals, source_normals):
 def _problem(params: _Params, support: _Support, pairs: _Pairs, spec: _Spec,
              energy_scale=1.0) -> Problem:  # fmt: skip
     """The weighted least-squares problem of one round (world units in, normalised)."""
-    from .._energy.energy import energy_moments
-
     m = params.model
-    moments = energy_moments(m, kind=spec.energy)
+    moments = params.energy.moments(m)
     binding = _bindings(params, support)
     n_src = params.sources.shape[0]
     num_pairs = moments.mass.shape[0]
@@ -411,7 +411,7 @@ def fit(
     robust: str | None = None,
     robust_scale: float | None = None,
     landmarks=None,
-    energy: str = "generalized",
+    energy: str | AbstractEnergy = "generalized",
     energy_weight: float = 0.01,
     landmark_weight: float = 1.0,
     max_iterations: int = 20,
@@ -445,7 +445,8 @@ def fit(
       over `anneal_rounds`.
     - `landmarks`: None or ``(indices, targets)``: `(K,)` rows of `source_points` and
       their `(K, 3)` target positions; `landmark_weight` their share relative to the data.
-    - `energy`: the deformation energy's kind (see `reddeform_jax.energy`); `energy_weight`
+    - `energy`: the deformation energy, an object or its name (as for `reddeform_jax.solve`);
+      `energy_weight`
       its weight ``alpha`` against the data (larger: stiffer). Over `anneal_rounds` the
       energy weight falls from 4 alpha to alpha.
     - `max_iterations`: rounds at most (re-association + `steps_per_round` Gauss-Newton
@@ -475,6 +476,8 @@ def fit(
         raise ValueError(f"robust must be None or one of {tuple(KERNELS)}, got {robust!r}")
     if not isinstance(model, ReducedModel):
         raise TypeError(f"model must be a ReducedModel, got {type(model).__name__}")
+    energy = as_energy(energy, argument="energy")
+    energy.for_model(model)  # a combination without meaning fails here, not in the trace
     dtype = model.nodes.dtype
     for name, value in (("max_iterations", max_iterations), ("anneal_rounds", anneal_rounds),
                         ("steps_per_round", steps_per_round)):  # fmt: skip
@@ -507,7 +510,7 @@ def fit(
     # dense path of small models takes Gauss-Newton steps, which converge linearly).
     final_options = SolverOptions(max_steps=50, rtol=max(1e-12, floor), xtol=max(1e-10, floor),
                                   linear=linear)  # fmt: skip
-    spec = _Spec(data, energy, robust, robust_scale is None, max_iterations,
+    spec = _Spec(data, robust, robust_scale is None, max_iterations,
                  anneal_rounds, max_angle, oriented, correspondence_tol, round_options,
                  final_options, progress)  # fmt: skip
     indices = _support_indices(model, sources)
@@ -517,7 +520,7 @@ def fit(
         jnp.asarray(max_distance, dtype), jnp.asarray(scale_final, dtype),
     )  # fmt: skip
     weights = jnp.asarray(energy_weight, dtype), jnp.asarray(landmark_weight, dtype)
-    params = _Params(model, sources, targets, target_normals, lm_targets, *weights)
+    params = _Params(model, sources, targets, target_normals, lm_targets, *weights, energy)
     if init is None:
         init = RigidTransforms.identity(model.num_nodes, dtype)
     elif not isinstance(init, RigidTransforms) or init.quat_wxyz.shape != (model.num_nodes, 4):

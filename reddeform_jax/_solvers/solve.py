@@ -31,6 +31,8 @@ import numpy as np
 from jax.custom_batching import custom_vmap
 from jaxtyping import Array, Bool, Float, Int
 
+from .._energy.abstract import AbstractEnergy
+from .._energy.registry import as_energy
 from .._geometry.rigid import RigidTransforms
 from .._geometry.validate import check_choice, check_points, is_concrete, is_traced
 from .._linear.cg import normal_preconditioner, pcg, rotation_mv
@@ -110,12 +112,9 @@ class Solution(eqx.Module):
 
 
 class _Spec(eqx.Module):
-    """Static description of a solve (hashable: strings, numbers, callables, and the
-    solver objects, whose options are static fields)."""
+    """Static description of a solve (hashable: flags, callables, and the solver objects,
+    whose options are static fields)."""
 
-    kind: str = eqx.field(static=True)
-    method: str = eqx.field(static=True)
-    pair_weight: object = eqx.field(static=True)
     solver: AbstractSolver
     linear: AbstractLinearSolver
     pinned: bool = eqx.field(static=True, default=False)  # `Problem.pinned`
@@ -128,26 +127,19 @@ class _Spec(eqx.Module):
 
 
 class _Params(eqx.Module):
-    """Everything the solution depends on differentiably."""
+    """Everything the solution depends on differentiably (the energy's options are static
+    fields of `energy`; a `PointSet` rule's points are its leaves)."""
 
     model: ReducedModel
     sources: Float[Array, "L 3"]
     targets: Float[Array, "L 3"]
     weight: Float[Array, ""]
-    quadrature: object
+    energy: AbstractEnergy
 
 
 def _problem(params: _Params, support, spec: _Spec) -> Problem:
-    from .._energy.energy import energy_moments
-
     m = params.model
-    moments = energy_moments(
-        m,
-        kind=spec.kind,
-        method=spec.method,
-        pair_weight=spec.pair_weight,
-        quadrature=params.quadrature,
-    )
+    moments = params.energy.moments(m)
     indices, cliques = support
     binding = bind(m.family, m.nodes, m.sigma, params.sources, m.k_support, indices)
     handles = Handles(params.sources, params.targets, binding, params.weight, cliques)
@@ -267,44 +259,29 @@ def solve(
     model: ReducedModel,
     sources: Float[Array, "L 3"],
     targets: Float[Array, "L 3"],
-    energy: str = "generalized",
+    energy: str | AbstractEnergy = "generalized",
     solver: str | AbstractSolver = "gauss_newton",
     constraint_weight: float | None = None,
     init: RigidTransforms | None = None,
     *,
-    method: str = "analytic",
-    pair_weight: str | None = None,
-    quadrature=None,
-    linear_solver: str | AbstractLinearSolver = "auto",
     progress: Callable | None = None,
-    max_steps: int | None = None,
-    rtol: float | None = None,
-    xtol: float | None = None,
-    cg_rtol: float | None = None,
-    cg_max_steps: int | None = None,
-    damping: float | None = None,
-    exact_hessian: bool | None = None,
+    **options,
 ) -> Solution:
     """Solve for the node transforms that move handle points ``sources`` to ``targets``.
 
+    ``solve(model, sources, targets, energy, solver, constraint_weight, init, progress=f,
+    **options)`` is ``prepare(model, sources, energy, solver, constraint_weight,
+    **options).solve(targets, init, progress=f)``: the arguments of the set-up are
+    `prepare`'s, documented there once.
+
     **Arguments:**
-    - `model`: the `ReducedModel`.
-    - `sources`, `targets`: `(L, 3)` handle points ``u_l`` in the rest pose and their goals.
-    - `energy`: the deformation energy's kind (see `reddeform_jax.energy`), with `method`,
-      `pair_weight` and `quadrature` passed on to it.
-    - `solver`: a solver object with its options — `GaussNewton(max_steps, rtol, xtol,
-      exact_hessian)` (the default), `LevenbergMarquardt(...)`,
-      `LinearizeProject(..., damping)`, `JaxoptLM(...)` — or its name,
-      `"gauss_newton" | "levenberg_marquardt" | "linearize_project" | "jaxopt_lm"`.
-    - `constraint_weight`: ``lambda`` of eq. 8; default `default_constraint_weight`.
+    - `model`, `sources`, `energy`, `solver`, `constraint_weight`: see `prepare` (the model,
+      the `(L, 3)` handle points ``u_l`` at rest, the energy, the solver, ``lambda``).
+    - `targets`: `(L, 3)` the handle points' goals ``u'_l``.
     - `init`: transforms to start from (a warm start); identity by default. From the
       identity the iteration begins at the handles' fitted start: each node that supports
       handles at the rigid motion that best fits them, every other node at the identity
       (`reddeform_jax._terms.handles.fitted_start`).
-    - `linear_solver`: how each step's normal equations are solved: `Auto()` (the
-      default: `Cholesky()` up to 64 nodes, PCG above), `CG(rtol, max_steps, ...)` or
-      `Cholesky()`, or their names `"auto" | "cg" | "cholesky"`. No step is solved
-      further than about ``xtol / 10`` in the max norm.
     - `progress`: optional ``progress(step, energy, max_handle_error)`` called on the host
       at every accepted iteration (world units), through `jax.debug.callback`; `solve`
       returns once every call is made. Also under an enclosing `jax.jit` (and once per
@@ -314,13 +291,9 @@ def solve(
       that program, so a new one compiles it again. A program with a callback is never
       written to JAX's persistent compilation cache. `JaxoptLM` reports nothing (jaxopt's loop
       has no hook).
-    - The keyword form of the options, kept as aliases: `max_steps`, `rtol`, `xtol`,
-      `damping`, `exact_hessian` set the solver's options of those names (a solver given
-      by name takes those it has and ignores the others; an object refuses one it does not
-      have), `cg_rtol`, `cg_max_steps` the `rtol`, `max_steps` of the linear solver's CG.
-      ``solve(..., solver="gauss_newton", max_steps=50, linear_solver="cg", cg_rtol=1e-4)``
-      is ``solve(..., solver=GaussNewton(max_steps=50), linear_solver=CG(rtol=1e-4))``.
-      Tolerances below ``100 eps`` of the model's dtype are raised to it.
+    - `options`: `prepare`'s keyword options (`method`, `pair_weight`, `quadrature`,
+      `linear_solver`, `max_steps`, `rtol`, `xtol`, `cg_rtol`, `cg_max_steps`, `damping`,
+      `exact_hessian`).
 
     **Returns:** a `Solution`. Failure is a value, never an error: `Solution.result` says
     why the solve stopped (`reddeform_jax.RESULTS`), and `converged` is
@@ -350,12 +323,7 @@ def solve(
     indices) is not available: several times slower per call, and more steps. For an
     interactive loop, `prepare` once and `PreparedSolve.solve` per update is the plainest.
     """
-    prepared = prepare(
-        model, sources, energy, solver, constraint_weight, method=method,
-        pair_weight=pair_weight, quadrature=quadrature, linear_solver=linear_solver,
-        max_steps=max_steps, rtol=rtol, xtol=xtol, cg_rtol=cg_rtol,
-        cg_max_steps=cg_max_steps, damping=damping, exact_hessian=exact_hessian,
-    )  # fmt: skip
+    prepared = prepare(model, sources, energy, solver, constraint_weight, **options)
     return prepared.solve(targets, init, progress=progress)
 
 
@@ -420,11 +388,11 @@ class PreparedSolve(eqx.Module):
 def prepare(
     model: ReducedModel,
     sources: Float[Array, "L 3"],
-    energy: str = "generalized",
+    energy: str | AbstractEnergy = "generalized",
     solver: str | AbstractSolver = "gauss_newton",
     constraint_weight: float | None = None,
     *,
-    method: str = "analytic",
+    method: str | None = None,
     pair_weight: str | None = None,
     quadrature=None,
     linear_solver: str | AbstractLinearSolver = "auto",
@@ -440,10 +408,39 @@ def prepare(
     solves with the same model and handle points (an interactive drag): returns a
     `PreparedSolve`, whose ``solve(targets, init)`` then costs only the iterations.
 
-    Arguments as for `solve`. Outside a trace, bad input raises `ValueError`, as does a
-    handle point that no node's support reaches.
+    **Arguments** (also those of `solve`):
+    - `model`: the `ReducedModel`.
+    - `sources`: `(L, 3)` handle points ``u_l`` in the rest pose.
+    - `energy`: the deformation energy, an object — `Generalized(pair_weight, method,
+      quadrature)` (the default), `GeneralizedNeighbor(...)`, `Sumner(...)`,
+      `Botsch(form, ...)` or a subclass of `AbstractEnergy` — or its name,
+      `"generalized" | "generalized_neighbor" | "sumner" | "botsch"` (see
+      `reddeform_jax.energy`).
+    - `solver`: a solver object with its options — `GaussNewton(max_steps, rtol, xtol,
+      exact_hessian)` (the default), `LevenbergMarquardt(...)`,
+      `LinearizeProject(..., damping)`, `JaxoptLM(...)` — or its name,
+      `"gauss_newton" | "levenberg_marquardt" | "linearize_project" | "jaxopt_lm"`.
+    - `constraint_weight`: ``lambda`` of eq. 8; default `default_constraint_weight`.
+    - `linear_solver`: how each step's normal equations are solved: `Auto()` (the
+      default: `Cholesky()` up to 64 nodes, PCG above), `CG(rtol, max_steps, ...)` or
+      `Cholesky()`, or their names `"auto" | "cg" | "cholesky"`. No step is solved
+      further than about ``xtol / 10`` in the max norm.
+    - The keyword form of the options, kept as aliases: `method` (default
+      ``"analytic"``), `pair_weight` and `quadrature` set the energy's options of those
+      names (with an energy given by name; an object has its own, and a keyword that
+      differs from them raises `ValueError`); `max_steps`, `rtol`, `xtol`, `damping`,
+      `exact_hessian` set the solver's options of those names (a solver given by name
+      takes those it has and ignores the others; an object refuses one it does not have),
+      `cg_rtol`, `cg_max_steps` the `rtol`, `max_steps` of the linear solver's CG.
+      ``solve(..., energy="sumner", solver="gauss_newton", max_steps=50,
+      linear_solver="cg", cg_rtol=1e-4)`` is ``solve(..., energy=Sumner(),
+      solver=GaussNewton(max_steps=50), linear_solver=CG(rtol=1e-4))``. Tolerances below
+      ``100 eps`` of the model's dtype are raised to it.
 
-    When the model, sources, constraint weight and quadrature are concrete (not tracers;
+    Outside a trace, bad input raises `ValueError`, as does a handle point that no node's
+    support reaches.
+
+    When the model, sources, constraint weight and energy are concrete (not tracers;
     also when a `jax.jit`, `jax.vmap` or `jax.grad` closes over them), the set-up is
     computed at once, even inside a trace, so an enclosing program holds only the
     iterations, and it is remembered by content in `SETUP_CACHE` (so `solve` called again
@@ -456,15 +453,15 @@ def prepare(
         sol = prepared.solve(targets, init=sol.transforms)
     ```
     """
+    energy = as_energy(energy, argument="energy", method=method, pair_weight=pair_weight,
+                       quadrature=quadrature)  # fmt: skip
     solver = as_solver(solver, max_steps=max_steps, rtol=rtol, xtol=xtol, damping=damping,
                        exact_hessian=exact_hessian)  # fmt: skip
     linear = as_linear_solver(linear_solver, cg_rtol, cg_max_steps)
-    settings = (energy, solver, method, pair_weight, linear)
-    args = (model, sources, energy, solver, constraint_weight, method, pair_weight,
-            quadrature, linear)  # fmt: skip
-    if not is_concrete(model, sources, constraint_weight, quadrature):
+    args = (model, sources, energy, solver, constraint_weight, linear)
+    if not is_concrete(model, sources, constraint_weight, energy):
         return _prepare(*args)
-    key = _content_key((model, sources, constraint_weight, quadrature), settings)
+    key = _content_key((model, sources, constraint_weight, energy), (solver, linear))
     found = SETUP_CACHE.get(key)
     if found is not None:
         return found
@@ -474,12 +471,12 @@ def prepare(
     return prepared
 
 
-def _prepare(model, sources, energy, solver: AbstractSolver, constraint_weight, method,
-             pair_weight, quadrature, linear: AbstractLinearSolver) -> PreparedSolve:  # fmt: skip
-    """`prepare` without its cache."""
+def _prepare(model, sources, energy: AbstractEnergy, solver: AbstractSolver, constraint_weight,
+             linear: AbstractLinearSolver) -> PreparedSolve:  # fmt: skip
+    """`prepare` without its cache, from the objects."""
     sources = check_points(sources, "sources", dtype=model.nodes.dtype)
     if constraint_weight is None:
-        num_terms = _num_terms(model, energy, method, pair_weight, quadrature)
+        num_terms = _num_terms(model, energy)
         constraint_weight = default_constraint_weight(num_terms, sources.shape[0])
     if not is_traced(constraint_weight) and not (
         np.isfinite(constraint_weight) and constraint_weight > 0
@@ -512,10 +509,10 @@ def _prepare(model, sources, energy, solver: AbstractSolver, constraint_weight, 
             solver, rtol=max(solver.rtol, floor), xtol=max(solver.xtol, floor)
         )
     pinned = sources_value is not None and _spans_plane(sources_value)
-    spec = _Spec(energy, method, pair_weight, solver, linear, pinned)
+    spec = _Spec(solver, linear, pinned)
     weight = jnp.asarray(constraint_weight, model.nodes.dtype)
     # The targets are filled in by each solve; nothing prepared depends on them.
-    params = _Params(model, sources, sources, weight, quadrature)
+    params = _Params(model, sources, sources, weight, energy)
     support = (indices, cliques)
     problem, support_min = _prepare_jit(params, support, spec)
     if not is_traced(support_min) and not float(support_min) > 0:
@@ -655,23 +652,16 @@ def _prepare_jit(params: _Params, support, spec: _Spec):
     return problem, jnp.min(problem.handles.binding.raw_sum)
 
 
-def _num_terms(model, energy, method, pair_weight, quadrature) -> int:
+def _num_terms(model, energy: AbstractEnergy) -> int:
     """Number of energy terms (for the default constraint weight): it depends on shapes
-    and static fields only, so it is traced once per those and remembered in
-    `SETUP_CACHE`."""
-    from .._energy.energy import energy_moments
-
-    trees = (model, quadrature)
-    leaves, treedef = jax.tree_util.tree_flatten(trees)
-    key = ("num_terms", treedef, tuple((np.shape(x), jnp.result_type(x)) for x in leaves),
-           energy, method, pair_weight)  # fmt: skip
+    and static fields only (the energy's options are in its tree structure), so it is
+    traced once per those and remembered in `SETUP_CACHE`."""
+    leaves, treedef = jax.tree_util.tree_flatten((model, energy))
+    key = ("num_terms", treedef, tuple((np.shape(x), jnp.result_type(x)) for x in leaves))
     found = SETUP_CACHE.get(key)
     if found is not None:
         return found
-    fn = lambda m, q: energy_moments(
-        m, kind=energy, method=method, pair_weight=pair_weight, quadrature=q
-    )
-    num = jax.eval_shape(fn, model, quadrature).mass.shape[0]
+    num = jax.eval_shape(lambda m, e: e.moments(m), model, energy).mass.shape[0]
     SETUP_CACHE.put(key, num)
     return num
 
@@ -700,7 +690,7 @@ class SetupCache:
     """A bounded host-side memory of set-ups by content, least recently used out.
 
     `prepare` keeps here the `PreparedSolve` of concrete inputs, keyed by the bytes of the
-    model, the sources, the constraint weight and the quadrature rule, and by every
+    model, the sources, the constraint weight and the energy (its rule's points), and by every
     setting (`_content_key`), and the energy's term count per model shape. Only Python
     code at the call boundary reads it, never traced code: a compiled program holds the
     values it was traced with. ``maxsize`` entries at most (0 turns it off); `clear`
