@@ -161,6 +161,24 @@ def test_help_exits_0(capsys):
     assert "--handles" in capsys.readouterr().out
 
 
+def test_choices_are_the_librarys_own_aliases():
+    """--energy, --method, --solver and --weight offer what the library registers (the very
+    objects, not copies that could drift), and nothing else."""
+    from reddeform_jax._energy import registry as energies
+    from reddeform_jax._energy.abstract import METHODS
+    from reddeform_jax._solvers import solve as solvers
+    from reddeform_jax._weights import registry as families
+
+    assert cli.ENERGIES is energies.ENERGIES and set(cli.ENERGIES) == set(energies.ENERGY_CLASSES)
+    assert cli.SOLVERS is rd.SOLVERS and set(cli.SOLVERS) == set(solvers.SOLVER_CLASSES)
+    assert cli.WEIGHTS is rd.WEIGHT_FAMILIES and set(cli.WEIGHTS) == set(families.FAMILIES)
+    assert cli.METHODS is METHODS
+    deform = next(a for a in cli._parser()._actions if a.dest == "command").choices["deform"]
+    offered = {a.dest: tuple(a.choices) for a in deform._actions if a.choices}
+    assert offered["energy"] == rd.ENERGIES and offered["solver"] == rd.SOLVERS
+    assert offered["weight"] == rd.WEIGHT_FAMILIES and offered["method"] == METHODS
+
+
 def test_subprocess_bad_json_exits_2_without_traceback(tmp_path, mesh_path):
     h = _handles(tmp_path, "{oops")
     out = tmp_path / "out.obj"

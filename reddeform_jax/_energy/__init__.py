@@ -1,1 +1,1 @@
-"""The deformation energies as pair moments."""
+"""The deformation energies as pair moments: one class per energy, the strings aliases."""
