@@ -1,9 +1,10 @@
 """What tests, benchmarks and advanced users reach for below the public surface: the
-solver's problem and its linear algebra, the terms (the energy's pair terms, point terms
-such as the handles), the binding and the set-up cache. Names here are kept stable
-between releases more loosely than those of `reddeform_jax`; modules not re-exported here
-may move without notice."""
+solver's problem and its linear algebra, the aliases of energies and solvers, the terms
+(the energy's pair terms, point terms such as the handles), the binding and the set-up
+cache. Names here are kept stable between releases more loosely than those of
+`reddeform_jax`; modules not re-exported here may move without notice."""
 
+from ._energy.registry import as_energy as as_energy
 from ._geometry.correspondence import (
     Correspondences as Correspondences,
     closest_points as closest_points,

@@ -15,9 +15,8 @@ import pytest
 import trimesh
 
 import reddeform_jax as rd
-from reddeform_jax._energy.abstract import both_orientations
-from reddeform_jax._energy.registry import ENERGY_CLASSES, as_energy, valid_pair_weights
-from reddeform_jax._weights.density import Density, make_pair_moments
+from reddeform_jax._energy.registry import ENERGY_CLASSES, valid_pair_weights
+from reddeform_jax.internal import as_energy
 
 PTS = np.random.default_rng(0).uniform(-1, 1, size=(200, 3)) * [2.0, 1.0, 0.8]
 
@@ -148,8 +147,8 @@ def test_an_object_with_loose_options():
 
 class NeighbourCentres(rd.AbstractEnergy):
     """``scale sum |T_j(g_k) - T_k(g_k)|^2`` over both orientations of every pair: Sumner's
-    energy with uniform weights, written here from `PairMoments` alone, with an option
-    of its own."""
+    energy with uniform weights, written here from the public `rd.PairMoments` alone, with
+    an option of its own."""
 
     name: ClassVar[str] = "neighbour_centres"
     pair_weights: ClassVar[tuple] = ("uniform",)
@@ -166,10 +165,12 @@ class NeighbourCentres(rd.AbstractEnergy):
         return ("uniform",)
 
     def pair_moments(self, model, pairs, coefficient):
-        j, k = both_orientations(pairs)
+        j = np.concatenate([pairs[:, 0], pairs[:, 1]])
+        k = np.concatenate([pairs[:, 1], pairs[:, 0]])
         mass = self.scale * jnp.concatenate([coefficient, coefficient])
         zero = jnp.zeros((len(k), 3, 3), model.nodes.dtype)
-        return make_pair_moments(j, k, mass, Density(mass, model.nodes[k], zero, zero))
+        return rd.PairMoments(jnp.asarray(j, jnp.int32), jnp.asarray(k, jnp.int32), mass,
+                              model.nodes[k], zero)  # fmt: skip
 
 
 @pytest.fixture(scope="module")
