@@ -7,7 +7,7 @@ import pytest
 import scipy.integrate
 
 import reddeform_jax as rd
-from reddeform_jax._energy.energy import _Analytic
+from reddeform_jax._energy.abstract import ClosedForm
 from reddeform_jax._weights.box import cube_density
 from reddeform_jax._weights.density import moments_from_samples, safe_cholesky
 from reddeform_jax._weights.families import bind
@@ -40,8 +40,8 @@ def test_gauss_hermite_exact_for_gaussian(order):
     rule = rd.GaussHermite(order)
     j, k = model.pairs[:, 0], model.pairs[:, 1]
     for got, want in [
-        (rule.node_density(model), _Analytic.node_density(model)),
-        (rule.product_density(model, j, k), _Analytic.product_density(model, j, k)),
+        (rule.node_density(model), ClosedForm.node_density(model)),
+        (rule.product_density(model, j, k), ClosedForm.product_density(model, j, k)),
     ]:
         for f in ("mass", "mean", "cov"):
             assert _rel(getattr(got, f), getattr(want, f)) < 1e-10, f
@@ -95,7 +95,7 @@ def test_monte_carlo_converges_for_every_integrable_family(weight):
     """Monte Carlo node masses against the closed forms (tolerance 5% at N = 20000)."""
     model = _model(weight, n=12, k_support=4)
     mc = rd.MonteCarlo(20000, 0).node_density(model)
-    assert _rel(mc.mass, _Analytic.node_density(model).mass) < 0.05
+    assert _rel(mc.mass, ClosedForm.node_density(model).mass) < 0.05
 
 
 def test_embedded_needs_a_point_set():
