@@ -216,3 +216,27 @@ def test_a_name_and_its_object_share_one_set_up(bar):
     assert b.params.energy == rd.GeneralizedNeighbor(pair_weight="uniform")
     with pytest.raises(TypeError, match="unexpected keyword"):
         rd.solve(model, sources, sources, metod="quadrature")
+
+
+@pytest.mark.slow
+def test_a_point_set_energy_through_the_solve():
+    """A `PointSet` rule's points are array leaves of the energy: the name with keywords and
+    the object share one set-up, and the gradient through the solve is the central
+    difference's."""
+    pts = np.asarray(trimesh.creation.box(extents=(4, 1, 1)).subdivide_to_size(0.5).vertices)
+    ends = np.flatnonzero(np.abs(pts[:, 0]) > 1.99)
+    targets = pts[ends].copy()
+    targets[pts[ends, 0] > 0, 2] += 1.0
+    model = rd.ReducedModel.from_points(pts, 12, weight="embedded")
+    rule = rd.PointSet(pts, jnp.full(len(pts), 0.01))
+    e = rd.Generalized(method="quadrature", quadrature=rule)
+    a = rd.prepare(model, pts[ends], energy=e)
+    assert a is rd.prepare(model, pts[ends], energy="generalized", method="quadrature",
+                           quadrature=rule)  # fmt: skip
+    probe = np.asarray(pts[::7])
+    loss = lambda t: jnp.sum(rd.deform(model, a.solve(t).transforms, probe) ** 2)
+    t0 = jnp.asarray(targets)
+    d = jnp.asarray(np.random.default_rng(1).normal(size=targets.shape))
+    eps = 1e-5
+    fd = (loss(t0 + eps * d) - loss(t0 - eps * d)) / (2 * eps)
+    assert float(jnp.sum(jax.grad(loss)(t0) * d)) == pytest.approx(float(fd), rel=1e-4)
