@@ -245,3 +245,23 @@ def test_a_plane_term_pulls_a_bar_end_onto_a_plane():
         np.testing.assert_allclose(e, ref, rtol=1e-6, err_msg=name)
     moved = rd.deform(model, problem.to_world(runs["gauss_newton"].transforms), right)
     np.testing.assert_allclose(np.asarray(moved)[:, 1] - right[:, 1], 0.4, atol=2e-3)
+
+
+@pytest.mark.parametrize("kind", ["weighted", "plane", "projected"])
+@pytest.mark.parametrize("rows", [2**22, 100])
+def test_dense_normal_of_a_point_term_is_jt_j(setup, kind, rows, monkeypatch):
+    """`PointJacobian.dense_normal` (dense rows, multiplied; in one chunk and in chunks of
+    a few points) against ``J^T J`` of ``J`` materialised by `jax.jacfwd` of its product,
+    and against the blocks added into place (the default route)."""
+    from reddeform_jax._terms import points
+    from reddeform_jax._terms.term import AbstractTermJacobian
+
+    monkeypatch.setattr(points, "DENSE_ROWS", rows)
+    model, *_, pose = setup
+    n = model.num_nodes
+    jac = _variants(setup)[kind].jacobian(model.nodes, pose)
+    dense = np.asarray(jac.dense_normal())
+    j = np.asarray(jax.jacfwd(lambda x: jac.mv(x.reshape(n, 6)).reshape(-1))(jnp.zeros(6 * n)))
+    np.testing.assert_allclose(dense, j.T @ j, atol=1e-10)
+    np.testing.assert_allclose(dense, np.asarray(AbstractTermJacobian.dense_normal(jac)),
+                               atol=1e-10)  # fmt: skip

@@ -185,9 +185,12 @@ class BlockJacobian(eqx.Module):
         normal = self.assembled()
         nodes = jnp.arange(n)
         h = jnp.zeros((n, n, 6, 6), normal.diagonal.dtype).at[nodes, nodes].add(normal.diagonal)
-        for rows, cols, blocks in normal.entries():
+        if normal.coupling is not None:
+            rows, cols, blocks = normal.coupling.entries()
             h = h.at[rows, cols].add(blocks)
-        return jnp.transpose(h, (0, 2, 1, 3)).reshape(6 * n, 6 * n)
+        out = jnp.transpose(h, (0, 2, 1, 3)).reshape(6 * n, 6 * n)
+        # Matrix-free terms form theirs as they can best (`AbstractTermJacobian.dense_normal`).
+        return _total([out] + [t.dense_normal() for t in normal.free])
 
 
 def _total(parts):

@@ -41,6 +41,9 @@ from .term import (
 )
 
 _seg = jax.ops.segment_sum
+# Elements of one chunk of a dense Jacobian in `PointJacobian.dense_normal` (32 MiB of
+# float64).
+DENSE_ROWS = 2**22
 
 
 def _safe_sqrt(x):
@@ -286,6 +289,35 @@ class PointJacobian(AbstractTermJacobian):
         rows = jnp.broadcast_to(h[:, :, None], pairs.shape[:3]).reshape(-1)
         cols = jnp.broadcast_to(h[:, None, :], pairs.shape[:3]).reshape(-1)
         return rows, cols, pairs.reshape(-1, 6, 6)
+
+    def dense_normal(self):
+        """Without clique sums, ``J^T J`` from ``J`` written densely, a chunk of points
+        at a time (`DENSE_ROWS`), and multiplied: adding every point's ``K^2`` blocks
+        into place instead cost XLA's CPU scatter 0.1 s for 3.5k points on 18 clusters
+        (the fit's coarse level), against a few milliseconds."""
+        if self.gram is not None:
+            return super().dense_normal()
+        blocks = point_block(self.scale, self.arm)  # (L, K, 3, 6)
+        if self.projector is not None:
+            blocks = jnp.einsum("lma,lkab->lkmb", self.projector, blocks)
+        num, k, m, _ = blocks.shape
+        n = self.num_nodes
+        chunk = max(1, min(num, DENSE_ROWS // (m * 6 * n)))
+        count = -(-num // chunk)
+        pad = count * chunk - num
+        blocks = jnp.pad(blocks, ((0, pad), (0, 0), (0, 0), (0, 0)))  # zero rows
+        nodes = jnp.pad(self.nodes, ((0, pad), (0, 0)))
+        rows = jnp.arange(chunk)[:, None]
+
+        def add(normal, part):
+            b, h = part
+            dense = jnp.zeros((chunk, n, m, 6), b.dtype).at[rows, h].add(b)
+            flat = jnp.transpose(dense, (0, 2, 1, 3)).reshape(chunk * m, 6 * n)
+            return normal + flat.T @ flat, None
+
+        parts = (blocks.reshape(count, chunk, k, m, 6), nodes.reshape(count, chunk, k))
+        zero = jnp.zeros((6 * n, 6 * n), blocks.dtype)
+        return jax.lax.scan(add, zero, parts)[0]
 
     def coupled(self):
         # Without clique sums the preconditioner's staleness is judged on the other

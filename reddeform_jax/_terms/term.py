@@ -178,6 +178,14 @@ class AbstractTermJacobian(eqx.Module):
             rows, cols, blocks = rows + [r], cols + [c], blocks + [b]
         return jnp.concatenate(rows), jnp.concatenate(cols), jnp.concatenate(blocks)
 
+    def dense_normal(self) -> Float[Array, "6n 6n"]:
+        """``J^T J`` as a dense `(6n, 6n)` matrix (small ``n``: the dense path, the
+        coarse level): its `entries` added into place."""
+        n = self.num_nodes
+        rows, cols, blocks = self.entries()
+        h = jnp.zeros((n, n, 6, 6), blocks.dtype).at[rows, cols].add(blocks)
+        return jnp.transpose(h, (0, 2, 1, 3)).reshape(6 * n, 6 * n)
+
     @abc.abstractmethod
     def coupled(self):
         """``(a, b)`` int arrays of node pairs this term couples (for deciding when a
