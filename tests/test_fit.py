@@ -188,3 +188,27 @@ def test_cli_fit_writes_the_fitted_mesh_and_picture(tmp_path, bar, capsys):
     assert code == 0
     assert out.stat().st_size > 0 and png.read_bytes()[:4] == b"\x89PNG"
     assert "round 1:" in capsys.readouterr().out
+
+
+def test_a_warm_fit_and_a_new_progress_callable_compile_nothing(bar):
+    """A second fit of the same shapes compiles nothing; called directly, a fit reports
+    through a channel compiled in, not the callable: a fresh ``lambda`` per call compiles
+    nothing new, and each call's reports reach its own callable only."""
+    from benchmarks._common import CompileCounter
+
+    model, pts, _, scan, normals = bar
+    kw = {"target_normals": normals, "max_iterations": 3}
+    rd.fit(model, pts, scan, **kw)
+    with CompileCounter() as compiled:
+        rd.fit(model, pts, scan, **kw)
+    assert compiled.count == 0
+    first, second = [], []
+    rd.fit(model, pts, scan, progress=lambda *a: first.append(a), **kw)
+    with CompileCounter() as compiled:
+        result = rd.fit(model, pts, scan, progress=lambda *a: second.append(a), **kw)
+    assert compiled.count == 0
+    assert len(second) == len(first) == int(result.num_iterations)
+    assert [k for k, _ in second] == list(range(len(second)))
+    assert set(second[0][1]) == set(result.report)
+    with pytest.raises(TypeError, match="progress"):
+        rd.fit(model, pts, scan, progress=3, **kw)

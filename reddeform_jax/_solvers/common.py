@@ -113,17 +113,20 @@ class ProgressChannel:
 
     A compiled program keeps its host callback for good, so a callable baked into it
     would compile the solve again for every new callable (a fresh ``lambda`` per call).
-    A `PreparedSolve` owns one channel and bakes it in instead; each eager call lends it
-    the user's callable for its duration (`listening`). One call listens at a time."""
+    A `PreparedSolve` owns one channel and bakes it in instead, and `fit` keeps one per
+    static configuration (`fit_channel`); each eager call lends it the user's callable
+    for its duration (`listening`). One call listens at a time."""
 
     def __init__(self):
         self._lock = threading.Lock()
         self._listener: Callable | None = None
 
-    def __call__(self, step: int, energy: float, handle_error: float) -> None:
+    def __call__(self, *report) -> None:
+        """Forward one report (a solve's ``(step, energy, handle_error)``, a fit's
+        ``(round, row)``) to the listener, if any."""
         listener = self._listener
         if listener is not None:
-            listener(step, energy, handle_error)
+            listener(*report)
 
     @contextlib.contextmanager
     def listening(self, fn: Callable):

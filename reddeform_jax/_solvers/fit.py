@@ -29,6 +29,7 @@ exact Hessian, as in `reddeform_jax._solvers.solve`.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import equinox as eqx
@@ -49,7 +50,7 @@ from .._terms.pairs import PairTerm
 from .._terms.points import PointTerm
 from .._terms.robust import KERNELS, robust_kernel
 from .._weights.families import Binding, bind
-from .common import SolverOptions
+from .common import ProgressChannel, SolverOptions
 from .optimistix_gn import gauss_newton
 from .problem import Problem, chart, sum_squares
 
@@ -457,7 +458,9 @@ def fit(
     - `init`: transforms to start from (identity by default).
     - `linear_solver`: as for `reddeform_jax.solve`.
     - `progress`: optional ``progress(round, row)`` called on the host after every
-      round with that round's `FitResult.report` entries (a new callable recompiles).
+      round with that round's `FitResult.report` entries. Called directly, one
+      compilation serves every callable (they report through a `ProgressChannel` kept
+      per configuration); under an enclosing trace the callable is part of that program.
 
     **Returns:** a `FitResult`. Not converging is a result code, never an error.
 
@@ -501,15 +504,20 @@ def fit(
     scale_final = robust_scale if robust_scale is not None else 1.0
     linear = LinearSolverConfig(linear_solver)
     floor = 100 * float(jnp.finfo(dtype).eps)
+    # A round's few steps aim at a minimiser that the next association moves: Gauss-Newton
+    # steps serve, where the exact Hessian, often indefinite at an early round's large
+    # residuals, cost a refused CG solve before the fallback (bunny, 150 nodes: the warm
+    # fit 0.87 s -> 0.65 s, the same error).
     round_options = SolverOptions(max_steps=steps_per_round, rtol=max(1e-6, floor),
-                                  xtol=max(xtol, floor), linear=linear)  # fmt: skip
+                                  xtol=max(xtol, floor), linear=linear,
+                                  exact_hessian=False)  # fmt: skip
     # The last solve is the one differentiated: its minimiser must be met closely (the
     # dense path of small models takes Gauss-Newton steps, which converge linearly).
     final_options = SolverOptions(max_steps=50, rtol=max(1e-12, floor), xtol=max(1e-10, floor),
                                   linear=linear)  # fmt: skip
     spec = _Spec(data, energy, robust, robust_scale is None, max_iterations,
                  anneal_rounds, max_angle, oriented, correspondence_tol, round_options,
-                 final_options, progress)  # fmt: skip
+                 final_options)  # fmt: skip
     indices = _support_indices(model, sources)
     support = _Support(
         indices, lm_rows, source_normals,
@@ -522,7 +530,34 @@ def fit(
         init = RigidTransforms.identity(model.num_nodes, dtype)
     elif not isinstance(init, RigidTransforms) or init.quat_wxyz.shape != (model.num_nodes, 4):
         raise ValueError(f"init must be RigidTransforms of the model's {model.num_nodes} nodes")
-    return _fit_jit(params, support, spec, init)
+    if progress is None:
+        return _fit_jit(params, support, spec, init)
+    if not callable(progress):
+        raise TypeError(f"progress must be callable, got {type(progress).__name__}")
+    if not is_concrete(params, support, init):
+        # Under an enclosing trace the reports come when that program runs, after this
+        # call: the callable itself goes into the program.
+        return _fit_jit(params, support, dataclasses.replace(spec, progress=progress), init)
+    channel = fit_channel(spec)
+    with channel.listening(progress):
+        # Every report has been made once the result is ready.
+        return jax.block_until_ready(
+            _fit_jit(params, support, dataclasses.replace(spec, progress=channel), init)
+        )
+
+
+def fit_channel(spec: _Spec) -> ProgressChannel:
+    """The `ProgressChannel` that eager fits of static configuration `spec` report
+    through: one per configuration, kept in `SETUP_CACHE` (host code alone reads it), so
+    that a new callable reuses the compiled fit."""
+    from .solve import SETUP_CACHE
+
+    key = ("fit_channel", spec, bool(jax.config.jax_enable_x64))
+    found = SETUP_CACHE.get(key)
+    if found is None:
+        found = ProgressChannel()
+        SETUP_CACHE.put(key, found)
+    return found
 
 
 def _points(points, name, dtype):

@@ -739,7 +739,8 @@ class SetupCache:
 
     def clear(self, kind: str | None = None) -> None:
         """Empty the cache (and its counters), or drop only the entries of one ``kind``:
-        ``"prepare"`` (set-ups) or ``"num_terms"`` (term counts per model shape)."""
+        ``"prepare"`` (set-ups), ``"num_terms"`` (term counts per model shape) or
+        ``"fit_channel"`` (`fit`'s progress channels)."""
         with self._lock:
             if kind is None:
                 self._entries.clear()
