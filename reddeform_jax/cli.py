@@ -1,8 +1,8 @@
 """The ``reddeform`` command line: ``reddeform demo``, ``reddeform deform`` and
 ``reddeform fit`` (its body in `reddeform_jax._app.fit_command`).
 
-Exit status: 0 done; 2 bad input (one line on stderr, no traceback); 3 the solve did not
-converge; 130 interrupted (Ctrl-C or SIGINT; one line on stderr). On any non-zero exit no
+Exit status: 0 done; 2 bad input (one line on stderr, no traceback); 3 the solve (of
+``deform``) or the fit (of ``fit``) did not converge; 130 interrupted (Ctrl-C or SIGINT; one line on stderr). On any non-zero exit no
 output file is created and an existing one is untouched: every destination is checked
 before the work starts (its suffix, that its folder exists and takes new files, that it
 is neither an input nor the other output), and the outputs are committed together after
@@ -44,8 +44,8 @@ METHODS = ("analytic", "quadrature")
 CACHE_ENV = "REDDEFORM_CACHE_DIR"
 
 _EPILOG = f"""\
-exit status: 0 done; 2 bad input (one line on stderr); 3 the solve did not converge;
-130 interrupted (Ctrl-C). On a non-zero exit no output file is written and an existing
+exit status: 0 done; 2 bad input (one line on stderr); 3 the solve or the fit did not
+converge; 130 interrupted (Ctrl-C). On a non-zero exit no output file is written and an existing
 one is left untouched.
 
 compilation cache: compiled solver programs are kept in ${CACHE_ENV} if set, else

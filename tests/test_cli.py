@@ -559,3 +559,39 @@ def test_no_cache_flag_writes_no_cache(tmp_path, mesh_path, capsys, monkeypatch)
     assert cli.main(_good_run(tmp_path, mesh_path, "--out", str(tmp_path / "o.obj"),
                               "--no-cache", "--quiet")) == 0
     assert not (tmp_path / "cache").exists()
+
+
+def _fit_files(tmp_path, shift=0.0):
+    """The 42-vertex sphere and a scan of it (a slightly larger sphere, points with
+    normals), moved by `shift` along x."""
+    source = tmp_path / "sphere.off"
+    trimesh.creation.icosphere(subdivisions=1).export(source)
+    scan = trimesh.creation.icosphere(subdivisions=2)
+    points = 1.05 * np.asarray(scan.vertices) + [shift, 0.0, 0.0]
+    target = tmp_path / "scan.xyz"
+    np.savetxt(target, np.hstack([points, np.asarray(scan.vertex_normals)]))
+    return source, target
+
+
+@pytest.mark.parametrize("shift, rounds, reason", [
+    (0.0, 1, "max_iterations"),
+    pytest.param(50.0, 3, "no_correspondences", marks=pytest.mark.slow),
+])
+def test_fit_that_does_not_converge_exits_3_and_writes_nothing(tmp_path, capsys, shift,
+                                                               rounds, reason):
+    """As `deform` on a solve that did not converge: exit 3, one line on stderr naming the
+    reason, the existing output untouched and no picture (out of rounds: one round cannot
+    settle; no correspondences: the scan lies beyond the distance gate)."""
+    source, target = _fit_files(tmp_path, shift)
+    out, png = tmp_path / "fitted.obj", tmp_path / "fit.png"
+    out.write_text("keep me")
+    code = cli.main(["fit", str(source), str(target), "--out", str(out), "--png", str(png),
+                     "--nodes", "8", "--max-iterations", str(rounds), "--no-cache",
+                     "--quiet"])  # fmt: skip
+    assert code == cli.EXIT_NOT_CONVERGED == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("reddeform: error: the fit did not converge")
+    assert reason in err[0] and "nothing written" in err[0]
+    assert out.read_text() == "keep me" and not png.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name not in
+                {"sphere.off", "scan.xyz", "fitted.obj"}]  # no temporary files left

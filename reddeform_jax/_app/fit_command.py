@@ -6,7 +6,9 @@ local PCA (`reddeform_jax._io.scan.load_scan`). ``--landmarks`` takes a handle f
 (the format of ``reddeform deform --handles``): its vertices are landmarks of SOURCE and
 its targets their positions on the scan. Exit codes, progress lines and atomic writes are
 the command line's (`reddeform_jax.cli`), whose helpers are passed in as ``cli`` (this
-module does not import it: the command line imports this one).
+module does not import it: the command line imports this one): 3 when the fit did not
+converge (`FitResult.result` other than converged: out of rounds, no correspondences, a
+non-finite result), as `deform` on a solve that did not, with nothing written.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from .._solvers.fit import DATA_TERMS, RESULT_NAMES
+from .._solvers.fit import CONVERGED, DATA_TERMS, RESULT_NAMES
 from .._terms.robust import KERNELS
 
 
@@ -85,9 +87,12 @@ def fit_command(args, *, cache, cli) -> int:
         for k in range(rounds):
             print(f"  round {k + 1}: {100 * rows['valid'][k]:.0f}% paired, mean distance "
                   f"{rows['distance'][k]:.3g}, {100 * rows['changed'][k]:.1f}% re-paired")
-    if code not in (0, 1) or not np.all(np.isfinite(after)):
-        print(f"reddeform: error: the fit failed ({RESULT_NAMES[code]}); "
-              "nothing written", file=cli.sys.stderr)  # fmt: skip
+    # As for `deform`: a fit that did not converge (out of rounds, no pairs, a
+    # non-finite result) is exit 3 and writes nothing.
+    if code != CONVERGED or not np.all(np.isfinite(after)):
+        reason = RESULT_NAMES[code] if code != CONVERGED else "not_finite"
+        print(f"reddeform: error: the fit did not converge after {rounds} rounds "
+              f"({reason}); nothing written", file=cli.sys.stderr)  # fmt: skip
         return cli.EXIT_NOT_CONVERGED
     diag = float(np.linalg.norm(np.ptp(rest, axis=0)))
     distance = float(np.asarray(result.report["distance"])[rounds - 1])
