@@ -19,7 +19,7 @@ BUDGET_S = 180.0
 def test_there_are_notebooks():
     names = [p.name for p in NOTEBOOKS]
     for stem in ("01_model_and_energies", "02_solving_with_handles",
-                 "03_differentiable_pipeline", "04_benchmarks"):
+                 "03_differentiable_pipeline", "04_benchmarks", "05_fitting_scans"):
         assert f"{stem}.ipynb" in names
 
 
