@@ -553,6 +553,10 @@ def fit_channel(spec: _Spec) -> ProgressChannel:
     from .solve import SETUP_CACHE
 
     key = ("fit_channel", spec, bool(jax.config.jax_enable_x64))
+    try:
+        hash(key)
+    except TypeError:  # an unhashable option: a channel for this call alone
+        return ProgressChannel()
     found = SETUP_CACHE.get(key)
     if found is None:
         found = ProgressChannel()
