@@ -1,0 +1,100 @@
+"""The fit's speed-ups of issue 20, before and after, in one process (not a suite of
+`python -m benchmarks`).
+
+``python -m benchmarks.fit_before_after [REPEATS] [--sumner]``: the fit suite's three
+scenes (the bunny, 150 nodes, Welsch with its adaptive scale, as `suite_fit.rd_fit`) and
+the issue's size (10k scan points of the posed bunny, 300 nodes). "before" traces the fit
+with the routes it had: a point term's dense ``J^T J`` (the coarse level's) added block by
+block into place, and rounds that try the exact Hessian; "after" with today's. Both are
+compiled first, then timed in turns (``REPEATS`` each, default 5), so that a shared
+machine's load falls on both alike. With ``--sumner`` one call of
+`trimesh.registration.nricp_sumner` per scene, for the ratio of the issue's target.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+
+import numpy as np
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import reddeform_jax as rd
+    from reddeform_jax._io.scan import face_normals_at_vertices
+    from reddeform_jax._solvers import fit as F
+    from reddeform_jax._terms.points import PointJacobian
+    from reddeform_jax._terms.term import AbstractTermJacobian
+
+    from . import _common as C, suite_fit as S
+
+    repeats = int(next((a for a in argv if a.isdigit()), 5))
+    ctx = C.Context(quick=False, smoke=False, repeats=1, device="cpu", rows=())
+    scenes = S.make_scenes(ctx)
+    if not scenes:
+        print(f"the meshes are not under {C.MESH_DIR}: nothing to measure")
+        return 0
+    s0 = scenes[0]
+    pts, nrm = S.scan_surface(s0.truth, s0.faces, 10000, 0.0025 * s0.diagonal, seed=0)
+    big = dataclasses.replace(s0, name=f"{s0.name}, 10k points", target_points=pts,
+                              target_normals=nrm)  # fmt: skip
+    today = PointJacobian.dense_normal
+    for scene, nodes in [(sc, S.FIT_NODES) for sc in scenes] + [(big, 300)]:
+        model = rd.ReducedModel.from_points(scene.vertices, num_nodes=nodes, seed=0)
+        landmarks = None
+        if scene.landmarks is not None:
+            landmarks = (scene.landmarks, scene.landmark_targets)
+        captured = {}
+        compiled = F._fit_jit
+        F._fit_jit = lambda *a: captured.update(args=a)  # the fit's arguments, unrun
+        try:
+            rd.fit(model, scene.vertices, scene.target_points,
+                   target_normals=scene.target_normals, robust="welsch", landmarks=landmarks,
+                   source_normals=face_normals_at_vertices(scene.vertices, scene.faces))
+        finally:
+            F._fit_jit = compiled
+        params, support, after, init = captured["args"]
+        rounds = dataclasses.replace(after.round_options, exact_hessian=True)
+        before = dataclasses.replace(after, round_options=rounds)
+
+        def run(spec):
+            t = time.perf_counter()
+            out = compiled(params, support, spec, init)
+            jax.block_until_ready(out.points)
+            return time.perf_counter() - t, out
+
+        PointJacobian.dense_normal = AbstractTermJacobian.dense_normal
+        try:
+            _, old = run(before)  # traced (and compiled) with the old route
+        finally:
+            PointJacobian.dense_normal = today
+        _, new = run(after)
+        times = {"before": [], "after": []}
+        for _ in range(repeats):
+            times["before"].append(run(before)[0])
+            times["after"].append(run(after)[0])
+        b, a = np.asarray(times["before"]), np.asarray(times["after"])
+        eb, ea = S.vertex_error_pct(scene, old.points), S.vertex_error_pct(scene, new.points)
+        line = (f"{scene.name} ({nodes} nodes, {len(scene.target_points)} points): before "
+                f"min {b.min():.3f} s median {np.median(b):.3f} s, after min {a.min():.3f} s "
+                f"median {np.median(a):.3f} s; after/before min {a.min() / b.min():.2f} "
+                f"median {np.median(a) / np.median(b):.2f}; mean error before {eb[0]:.3f}% "
+                f"after {ea[0]:.3f}%; rounds {int(old.num_iterations)} / "
+                f"{int(new.num_iterations)}")  # fmt: skip
+        if "--sumner" in argv:
+            t = time.perf_counter()
+            out = S.nricp_sumner(scene)
+            ts = time.perf_counter() - t
+            line += (f"; nricp_sumner {ts:.1f} s ({S.vertex_error_pct(scene, out)[0]:.3f}%), "
+                     f"after / nricp_sumner {np.median(a) / ts:.3f}")
+        print(line, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
