@@ -2,8 +2,8 @@
 ``reddeform fit`` (its body in `reddeform_jax._app.fit_command`).
 
 Exit status: 0 done; 2 bad input (one line on stderr, no traceback); 3 the solve (of
-``deform``) or the fit (of ``fit``) did not converge; 130 interrupted (Ctrl-C or SIGINT; one line on stderr). On any non-zero exit no
-output file is created and an existing one is untouched: every destination is checked
+``deform``) or the fit (of ``fit``) did not converge; 130 interrupted (Ctrl-C or SIGINT;
+one line on stderr). On any non-zero exit no output file is created and an existing one is untouched: every destination is checked
 before the work starts (its suffix, that its folder exists and takes new files, that it
 is neither an input nor the other output), and the outputs are committed together after
 the work succeeds: each is written to a temporary file beside its destination, then all
