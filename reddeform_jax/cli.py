@@ -3,9 +3,9 @@
 
 Exit status: 0 done; 2 bad input (one line on stderr, no traceback); 3 the solve (of
 ``deform``) or the fit (of ``fit``) did not converge; 130 interrupted (Ctrl-C or SIGINT;
-one line on stderr). On any non-zero exit no output file is created and an existing one is untouched: every destination is checked
-before the work starts (its suffix, that its folder exists and takes new files, that it
-is neither an input nor the other output), and the outputs are committed together after
+one line on stderr). On any non-zero exit no output file is created and an existing one
+is untouched: every destination is checked before the work starts (its suffix, that its
+folder exists and takes new files, that it is neither an input nor the other output), and the outputs are committed together after
 the work succeeds: each is written to a temporary file beside its destination, then all
 are renamed into place; a failure or an interrupt on the way removes the temporary files
 and undoes the renames already done.
