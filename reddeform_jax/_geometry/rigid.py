@@ -42,8 +42,21 @@ def matrix_to_quat_wxyz(r: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 4
 
 
 def quat_wxyz_multiply(a: Float[Array, "*batch 4"], b: Float[Array, "*batch 4"]):
-    """Hamilton product ``a b`` (rotation ``b`` first, then ``a``)."""
-    return (jaxlie.SO3(a) @ jaxlie.SO3(b)).wxyz
+    """Hamilton product ``a b`` (rotation ``b`` first, then ``a``).
+
+    Written out rather than jaxlie's, whose sign table is an integer array and so is
+    refused under strict dtype promotion."""
+    aw, ax, ay, az = jnp.moveaxis(a, -1, 0)
+    bw, bx, by, bz = jnp.moveaxis(b, -1, 0)
+    return jnp.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
 
 
 def project_twist(omega: Float[Array, "*batch 3"]) -> Float[Array, "*batch 4"]:

@@ -112,7 +112,7 @@ class RotatedGram(eqx.Module):
 
     def block_diagonal(self, num_nodes: int):
         c = self.blocks()
-        blocks = (c + jnp.swapaxes(c, -1, -2)) * (self.a == self.b)[:, None, None]
+        blocks = jnp.where((self.a == self.b)[:, None, None], c + jnp.swapaxes(c, -1, -2), 0.0)
         return _seg(blocks, self.a, num_nodes)
 
     def coarsened(self, labels, offset) -> RotatedGram:
