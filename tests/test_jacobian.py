@@ -6,6 +6,7 @@ import jaxlie
 import numpy as np
 import pytest
 import trimesh
+from helpers import scattered_handles
 
 import reddeform_jax as rd
 from reddeform_jax._linear.cg import LinearSolverConfig, block_jacobi, pcg, solve_normal
@@ -17,26 +18,13 @@ from reddeform_jax._terms.handles import (
     constraint_residuals,
     paper_identity_gradients,
 )
-from reddeform_jax._weights.families import bind
 
 
 @pytest.fixture(scope="module")
 def setup():
-    mesh = trimesh.creation.box(extents=[3.0, 1.0, 1.0]).subdivide().subdivide()
-    pts = np.asarray(mesh.vertices)
-    # The untapered Gaussian, bound to its 5 nearest nodes: a small K keeps these checks
-    # quick, and the tapered default's supports would need a derived, larger one.
-    model = rd.ReducedModel.from_points(pts, num_nodes=12, k_support=5, k_neighbors=5,
-                                        weight=rd.Gaussian(cutoff=None))
-    rng = np.random.default_rng(0)
-    sources = jnp.asarray(pts[rng.choice(len(pts), 25, replace=False)] + 0.01)
-    targets = sources + jnp.asarray(rng.normal(size=sources.shape) * 0.1)
-    binding = bind(model.family, model.nodes, model.sigma, sources, model.k_support)
+    model, sources, targets, binding, pose = scattered_handles(12, 25, spread=0.1)
     handles = Handles(
         sources, targets, binding, jnp.asarray(7.0), CliquePairs.from_indices(binding.indices)
-    )
-    pose = rd.RigidTransforms.identity(model.num_nodes).retract_exp(
-        jnp.asarray(rng.normal(size=(model.num_nodes, 6)) * 0.6)
     )
     return model, handles, pose
 

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import trimesh
+from helpers import lifted_bar
 
 import reddeform_jax as rd
 from reddeform_jax._linear import cg as _cg
@@ -17,14 +17,7 @@ SOLVERS = ["gauss_newton", "levenberg_marquardt", "linearize_project",
 
 @pytest.fixture(scope="module")
 def bar():
-    """A 4 x 1 x 1 box at edge 0.5 with 20 nodes (the dense linear path), its end caps as
-    handles, the right one lifted by 1."""
-    pts = np.asarray(trimesh.creation.box(extents=(4, 1, 1)).subdivide_to_size(0.5).vertices)
-    ends = np.flatnonzero(np.abs(pts[:, 0]) > 1.99)
-    targets = pts[ends].copy()
-    targets[pts[ends, 0] > 0, 2] += 1.0
-    model = rd.ReducedModel.from_points(pts, 20)
-    return model, pts[ends], targets
+    return lifted_bar(20)
 
 
 def test_a_solve_that_converges_is_successful(bar):

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import trimesh
+from helpers import lifted_bar
 
 import reddeform_jax as rd
 from reddeform_jax.internal import as_linear_solver, as_solver
@@ -14,18 +15,11 @@ from reddeform_jax.internal import as_linear_solver, as_solver
 
 @pytest.fixture(scope="module")
 def bar():
-    """A 4 x 1 x 1 box at edge 0.5 with 20 nodes (the dense linear path), its end caps as
-    handles, the right one lifted by 1."""
-    pts = np.asarray(trimesh.creation.box(extents=(4, 1, 1)).subdivide_to_size(0.5).vertices)
-    ends = np.flatnonzero(np.abs(pts[:, 0]) > 1.99)
-    targets = pts[ends].copy()
-    targets[pts[ends, 0] > 0, 2] += 1.0
     # The untapered Gaussian: with the tapered default, linearise-project on this bar ends
     # in steps that change the objective only at round-off, and jit and eager stop one or
     # two steps apart (9 against 7), which the step-count checks below cannot tell from a
     # lost callback.
-    model = rd.ReducedModel.from_points(pts, 20, weight=rd.Gaussian(cutoff=None))
-    return model, pts[ends], targets
+    return lifted_bar(20, weight=rd.Gaussian(cutoff=None))
 
 
 # (string, keywords) and the object they stand for.

@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import trimesh
+from helpers import scattered_handles
 
 import reddeform_jax as rd
 from reddeform_jax._linear.cg import LinearSolverConfig
@@ -21,22 +22,11 @@ from reddeform_jax._weights.families import bind
 
 @pytest.fixture(scope="module")
 def setup():
-    mesh = trimesh.creation.box(extents=[3.0, 1.0, 1.0]).subdivide().subdivide()
-    pts = np.asarray(mesh.vertices)
-    # The untapered Gaussian, bound to its 5 nearest nodes: a small K keeps these checks
-    # quick, and the tapered default's supports would need a derived, larger one.
-    model = rd.ReducedModel.from_points(pts, num_nodes=12, k_support=5, k_neighbors=5,
-                                        weight=rd.Gaussian(cutoff=None))
-    rng = np.random.default_rng(0)
-    sources = jnp.asarray(pts[rng.choice(len(pts), 20, replace=False)] + 0.01)
-    targets = sources + jnp.asarray(rng.normal(size=sources.shape) * 0.2)
-    binding = bind(model.family, model.nodes, model.sigma, sources, model.k_support)
+    model, sources, targets, binding, pose = scattered_handles(12, 20, spread=0.2)
+    rng = np.random.default_rng(1)
     normals = rng.normal(size=sources.shape)
     normals = jnp.asarray(normals / np.linalg.norm(normals, axis=1, keepdims=True))
     weights = jnp.asarray(rng.uniform(0.0, 2.0, len(sources))).at[3].set(0.0)
-    pose = rd.RigidTransforms.identity(model.num_nodes).retract_exp(
-        jnp.asarray(rng.normal(size=(model.num_nodes, 6)) * 0.6)
-    )
     return model, sources, targets, binding, normals, weights, pose
 
 

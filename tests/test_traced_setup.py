@@ -6,27 +6,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import trimesh
+from helpers import turned_bar
 
 import reddeform_jax as rd
 from reddeform_jax._solvers import solve as _solve
 from reddeform_jax._terms.handles import CliquePairs
-
-
-def _bar(num_nodes=80):
-    mesh = trimesh.creation.box(extents=[4.0, 1.0, 1.0])
-    for _ in range(3):
-        mesh = mesh.subdivide()
-    pts = np.asarray(mesh.vertices)
-    model = rd.ReducedModel.from_points(pts, num_nodes=num_nodes, seed=0)
-    x = pts[:, 0]
-    left, right = np.flatnonzero(x < x.min() + 0.2), np.flatnonzero(x > x.max() - 0.2)
-    src = pts[np.r_[left, right]]
-    c, s = np.cos(0.6), np.sin(0.6)
-    turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    tg = src.copy()
-    tg[len(left):] = src[len(left):] @ turn.T + [0.0, 0.5, 0.0]
-    return pts, model, src, tg
 
 
 @pytest.mark.parametrize("cut", [False, True])
@@ -34,7 +18,7 @@ def test_traced_cliques_are_the_concrete_ones_padded(cut, monkeypatch):
     """Pairs, index and nodes are the concrete ones followed by padding; the groups are
     the concrete rows (or, when those do not fit the static layout, the same nodes packed
     into rows of `MAX_HANDLE_BLOCK`), each node once."""
-    pts, model, src, _ = _bar()
+    pts, model, src, _ = turned_bar()
     if cut:  # tiny pieces: more concrete rows than the static layout has
         monkeypatch.setattr("reddeform_jax._terms.cliques.MAX_HANDLE_BLOCK", 2)
         monkeypatch.setattr("reddeform_jax._terms.cliques.MAX_HANDLE_GROUP", 1)
@@ -62,7 +46,7 @@ def test_traced_cliques_are_the_concrete_ones_padded(cut, monkeypatch):
 
 @pytest.mark.slow
 def test_solve_with_traced_model_and_sources_takes_the_concrete_steps():
-    pts, model, src, tg = _bar()
+    pts, model, src, tg = turned_bar()
     concrete = rd.solve(model, src, tg)
     traced = jax.jit(lambda m, s, t: rd.solve(m, s, t))(model, jnp.asarray(src), jnp.asarray(tg))
     assert bool(traced.converged)

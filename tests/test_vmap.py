@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import trimesh
+from helpers import turned_bar
 
 import reddeform_jax as rd
 from reddeform_jax._linear import spd as _spd
@@ -58,18 +58,7 @@ def test_vmapped_inverses_keep_every_lapack_call_inline(num, d):
 
 
 def _bar(num_nodes):
-    mesh = trimesh.creation.box(extents=[4.0, 1.0, 1.0])
-    for _ in range(3):
-        mesh = mesh.subdivide()
-    pts = np.asarray(mesh.vertices)
-    model = rd.ReducedModel.from_points(pts, num_nodes=num_nodes, seed=0)
-    x = pts[:, 0]
-    left, right = np.flatnonzero(x < x.min() + 0.2), np.flatnonzero(x > x.max() - 0.2)
-    src = pts[np.r_[left, right]]
-    c, s = np.cos(0.6), np.sin(0.6)
-    turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    tg = src.copy()
-    tg[len(left):] = src[len(left):] @ turn.T + [0.0, 0.5, 0.0]
+    pts, model, src, tg = turned_bar(num_nodes)
     return pts, model, rd.prepare(model, src), jnp.asarray(tg)
 
 

@@ -45,7 +45,7 @@ class Correspondences(eqx.Module):
     valid: Bool[Array, " N"]
     distances: Float[Array, " N"]
 
-    def gather(self, values: Float[Array, "M ..."]) -> Float[Array, "N ..."]:
+    def gather(self, values: Float[ArrayLike, "M ..."]) -> Float[Array, "N ..."]:
         """Per-target values `(M, ...)` (points, normals, weights) at each source point's
         partner, `(N, ...)`."""
         return jnp.asarray(values)[self.indices]
@@ -56,11 +56,11 @@ class Correspondences(eqx.Module):
 
 
 def closest_points(
-    source_points: Float[ArrayLike, "N 3"],
-    target_points: Float[ArrayLike, "M 3"],
+    source_points: ArrayLike,
+    target_points: ArrayLike,
     *,
-    source_normals: Float[ArrayLike, "N 3"] | None = None,
-    target_normals: Float[ArrayLike, "M 3"] | None = None,
+    source_normals: ArrayLike | None = None,
+    target_normals: ArrayLike | None = None,
     max_distance: Float[ArrayLike, ""] | None = None,
     max_angle: float | None = None,
     oriented: bool = True,

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.spatial
-from jaxtyping import Array, Int
+from jaxtyping import Array, ArrayLike, Int
 
 METHODS = ("auto", "kdtree", "callback", "brute_force")
 
@@ -60,7 +60,7 @@ class _HostSearch:
         self.k = k
         self._last = None  # (nodes, points, indices); replaced whole, so reads are atomic
 
-    def __call__(self, nodes: np.ndarray, points: np.ndarray) -> np.ndarray:
+    def __call__(self, nodes: ArrayLike, points: ArrayLike) -> np.ndarray:
         last = self._last
         if (
             last is not None

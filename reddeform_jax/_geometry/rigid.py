@@ -128,8 +128,8 @@ class RigidTransforms(eqx.Module):
     @classmethod
     def from_matrices(
         cls,
-        rotations: Float[ArrayLike, "*batch n 3 3"],
-        translations: Float[ArrayLike, "*batch n 3"],
+        rotations: ArrayLike,
+        translations: ArrayLike,
     ) -> RigidTransforms:
         """From rotation matrices ``R_j`` and node-centred translations ``t_j``.
 

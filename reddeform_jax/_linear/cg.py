@@ -187,7 +187,7 @@ def rotation_mv(curvature, x):
     return jnp.concatenate([jnp.zeros_like(turn), turn], axis=-1)
 
 
-def _block_diag(blocks: Float[Array, "n 6 6"]) -> Float[Array, "6n 6n"]:
+def _block_diag(blocks: Float[Array, "n 6 6"]) -> Float[Array, "dof dof"]:
     n = blocks.shape[0]
     eye = jnp.eye(n, dtype=blocks.dtype)
     return jnp.einsum("ij,iab->iajb", eye, blocks).reshape(6 * n, 6 * n)

@@ -125,7 +125,7 @@ class CoarseLevel(eqx.Module):
         mat = mat + (1e-10 * scale + jnp.finfo(mat.dtype).tiny) * eye
         return Partial(_correct, self, spd_solver(mat[None], precision))
 
-    def _rigid_floor(self, jac: BlockJacobian) -> Float[Array, "6c 6c"]:
+    def _rigid_floor(self, jac: BlockJacobian) -> Float[Array, "dof dof"]:
         """``nu Q Q^T`` for ``Q`` an orthonormal basis of the global rigid motions in the
         coarse space and ``nu`` `RIGID_FLOOR` of a cluster's energy stiffness.
 

@@ -179,7 +179,7 @@ class BlockJacobian(eqx.Module):
         mat = mat + (damping + 1e-12 * scale + jnp.finfo(mat.dtype).tiny) * eye
         return Partial(_grouped, spd_solver(mat, precision))
 
-    def dense_normal(self) -> Float[Array, "6n 6n"]:
+    def dense_normal(self) -> Float[Array, "dof dof"]:
         """``J^T J`` as a dense `(6n, 6n)` matrix, assembled from blocks (small ``n`` only)."""
         n = self.num_nodes
         normal = self.assembled()

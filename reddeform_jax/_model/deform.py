@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from .._geometry.rigid import RigidTransforms
 from .._geometry.validate import check_points, is_traced
@@ -47,7 +47,7 @@ _compiled_blend = jax.jit(blend)
 def deform(
     model: ReducedModel,
     transforms: RigidTransforms,
-    points: Float[Array, "N 3"],
+    points: ArrayLike,
     binding: Binding | None = None,
 ) -> Float[Array, "N 3"]:
     """Deform ``points`` `(N, 3)` by the blend of the node-centred ``transforms``.

@@ -173,7 +173,7 @@ class ReducedModel(eqx.Module):
         weight: str | AbstractWeightFamily = "gaussian",
         k_support: int | None = None,
         k_neighbors: int = 8,
-        seed: int = 0,
+        seed=0,
         *,
         sampling: str = "farthest_point",
         width_scale: float = 1.0,
@@ -254,7 +254,7 @@ class ReducedModel(eqx.Module):
         faces,
         num_nodes: int = 200,
         weight: str | AbstractWeightFamily = "gaussian",
-        seed: int = 0,
+        seed=0,
         *,
         distance: str = "geodesic",
         k_support: int | None = None,
@@ -476,7 +476,7 @@ class ReducedModel(eqx.Module):
         inside one, the first raise at run time (`equinox.error_if`), never a silent NaN,
         and the second is the value `Binding.dropped`.
         """
-        points = check_points(points, "points")
+        points = check_points(points, "points", dtype=self.nodes.dtype)
         b = bind(
             self.family, self.nodes, self.sigma, points, self.k_support,
             None if self._surface is None else self.support_indices(points),

@@ -35,7 +35,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .._geometry.correspondence import closest_points
 from .._geometry.rigid import RigidTransforms
@@ -402,11 +402,11 @@ def _fit_jit(params: _Params, support: _Support, spec: _Spec, init: RigidTransfo
 
 def fit(
     model: ReducedModel,
-    source_points: Float[Array, "N 3"],
-    target_points: Float[Array, "M 3"],
+    source_points: ArrayLike,
+    target_points: ArrayLike,
     *,
-    target_normals: Float[Array, "M 3"] | None = None,
-    source_normals: Float[Array, "N 3"] | None = None,
+    target_normals: ArrayLike | None = None,
+    source_normals: ArrayLike | None = None,
     data: str = "point_to_plane",
     robust: str | None = None,
     robust_scale: float | None = None,

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.custom_batching import custom_vmap
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .._geometry.rigid import RigidTransforms
 from .._geometry.validate import check_choice, check_points, is_concrete, is_traced
@@ -265,8 +265,8 @@ def default_constraint_weight(num_terms: int, num_handles: int) -> float:
 
 def solve(
     model: ReducedModel,
-    sources: Float[Array, "L 3"],
-    targets: Float[Array, "L 3"],
+    sources: ArrayLike,
+    targets: ArrayLike,
     energy: str = "generalized",
     solver: str | AbstractSolver = "gauss_newton",
     constraint_weight: float | None = None,
@@ -386,7 +386,7 @@ class PreparedSolve(eqx.Module):
 
     def solve(
         self,
-        targets: Float[Array, "L 3"],
+        targets: ArrayLike,
         init: RigidTransforms | None = None,
         progress: Callable | None = None,
     ) -> Solution:
@@ -419,7 +419,7 @@ class PreparedSolve(eqx.Module):
 
 def prepare(
     model: ReducedModel,
-    sources: Float[Array, "L 3"],
+    sources: ArrayLike,
     energy: str = "generalized",
     solver: str | AbstractSolver = "gauss_newton",
     constraint_weight: float | None = None,

@@ -201,7 +201,7 @@ class PointTerm(AbstractTerm):
 
 def _sums_gradient(term: PointTerm, nodes) -> bool:
     """Whether `PointTerm.gradient` takes the Gram route: with `gram`, in float64."""
-    return term.gram is not None and jnp.finfo(nodes.dtype).eps < 1e-10
+    return term.gram is not None and bool(jnp.finfo(nodes.dtype).eps < 1e-10)
 
 
 def target_moments(points: PointTerm, nodes: Float[Array, "n 3"]) -> Float[Array, "n 3 4"]:

@@ -202,8 +202,8 @@ class GeometricSchedule(eqx.Module):
         self.final = _positive_scale(final)
         self.steps = steps
 
-    def scale(self, i: Int[ArrayLike, ""]) -> Float[Array, ""]:
-        """The scale of round ``i`` (0-based)."""
+    def scale(self, i: Int[ArrayLike, "*rounds"]) -> Float[Array, "*rounds"]:
+        """The scale of round ``i`` (0-based), elementwise over an array of rounds."""
         if self.steps == 1:
             return jnp.asarray(self.final)
         t = jnp.clip(jnp.asarray(i) / (self.steps - 1), 0.0, 1.0)
@@ -216,7 +216,7 @@ class GeometricSchedule(eqx.Module):
 
 
 def mad_scale(
-    r: Float[Array, " N"], valid=None, *, floor: ArrayLike = 0.0
+    r: Float[ArrayLike, " N"], valid=None, *, floor: ArrayLike = 0.0
 ) -> Float[Array, ""]:
     """A robust estimate of the residuals' spread, ``1.4826 median(|r|)`` over the valid
     entries (the median absolute deviation about zero, scaled to equal the standard
