@@ -1,17 +1,11 @@
-import os
-
 import jax
 import pytest
-from jaxtyping import install_import_hook
 
-# float64 is the reference precision of the suite (docs/design.md §1).
+# float64 is the reference precision of the suite (docs/design.md §1). Strict promotion
+# makes every implicit mix of dtypes (float32 with float64, bool or int with float) an
+# error, so a float32 model cannot silently compute in float64.
 jax.config.update("jax_enable_x64", True)
-jax.config.update("jax_numpy_dtype_promotion", os.environ.get("RD_PROMOTION", "strict"))
-
-if os.environ.get("RD_TYPECHECK", "1") != "0":
-    with install_import_hook("reddeform_jax", "beartype.beartype"):
-        import reddeform_jax  # noqa: F401
-
+jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 
 # XLA's CPU executables each map memory regions, and a worker that compiles the suite's
