@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.custom_batching import custom_vmap
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .._energy.abstract import AbstractEnergy
 from .._energy.registry import as_energy
@@ -257,8 +257,8 @@ def default_constraint_weight(num_terms: int, num_handles: int) -> float:
 
 def solve(
     model: ReducedModel,
-    sources: Float[Array, "L 3"],
-    targets: Float[Array, "L 3"],
+    sources: ArrayLike,
+    targets: ArrayLike,
     energy: str | AbstractEnergy = "generalized",
     solver: str | AbstractSolver = "gauss_newton",
     constraint_weight: float | None = None,
@@ -354,7 +354,7 @@ class PreparedSolve(eqx.Module):
 
     def solve(
         self,
-        targets: Float[Array, "L 3"],
+        targets: ArrayLike,
         init: RigidTransforms | None = None,
         progress: Callable | None = None,
     ) -> Solution:
@@ -387,7 +387,7 @@ class PreparedSolve(eqx.Module):
 
 def prepare(
     model: ReducedModel,
-    sources: Float[Array, "L 3"],
+    sources: ArrayLike,
     energy: str | AbstractEnergy = "generalized",
     solver: str | AbstractSolver = "gauss_newton",
     constraint_weight: float | None = None,
