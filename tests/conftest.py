@@ -1,9 +1,11 @@
 import jax
 import pytest
 
-# float64 is the reference precision of the suite (docs/design.md §1).
+# float64 is the reference precision of the suite (docs/design.md §1). Strict promotion
+# makes every implicit mix of dtypes (float32 with float64, bool or int with float) an
+# error, so a float32 model cannot silently compute in float64.
 jax.config.update("jax_enable_x64", True)
-jax.config.update("jax_numpy_dtype_promotion", "standard")
+jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 
 # XLA's CPU executables each map memory regions, and a worker that compiles the suite's

@@ -35,10 +35,11 @@ def _node_increment(pose, nodes, d, frame):
     if frame == "node":
         return pose.retract_exp(inc)
     # world frame: T -> (x -> exp(c) T(x) + cbar): R <- exp(c) R, p <- exp(c) p + cbar
-    rot = jaxlie.SO3.exp(inc[:, 3:])
-    p = nodes + pose.translation
-    new_p = jax.vmap(lambda r, x: r @ x)(rot, p) + inc[:, :3]
-    q = jax.vmap(lambda r, q: (r @ jaxlie.SO3(q)).wxyz)(rot, pose.quat_wxyz)
+    with jax.numpy_dtype_promotion("standard"):  # jaxlie's tables are integer arrays
+        rot = jaxlie.SO3.exp(inc[:, 3:])
+        p = nodes + pose.translation
+        new_p = jax.vmap(lambda r, x: r @ x)(rot, p) + inc[:, :3]
+        q = jax.vmap(lambda r, q: (r @ jaxlie.SO3(q)).wxyz)(rot, pose.quat_wxyz)
     return rd.RigidTransforms(q, new_p - nodes)
 
 
@@ -178,7 +179,8 @@ def test_chart_left_jacobian_inverse(phi):
 
     phi = jnp.asarray(phi)
     f = lambda d: (jaxlie.SO3.exp(phi + d) @ jaxlie.SO3.exp(phi).inverse()).log()
-    left = jax.jacfwd(f)(jnp.zeros(3))
+    with jax.numpy_dtype_promotion("standard"):  # jaxlie's tables are integer arrays
+        left = jax.jacfwd(f)(jnp.zeros(3))
     np.testing.assert_allclose(
         np.asarray(so3_left_jacobian_inverse(phi) @ left), np.eye(3), atol=1e-9
     )

@@ -257,7 +257,7 @@ def _associate(params, support, spec, binding, t, k, diagonal):
 
 def _report_row(k, pairs, scale, info, moved_by, energy, steps):
     corr, r, valid = info
-    fv = jnp.maximum(jnp.sum(valid), 1)
+    fv = jnp.maximum(jnp.sum(valid, dtype=r.dtype), 1.0)
     return {
         "valid": jnp.mean(valid),
         "distance": jnp.sum(jnp.where(valid, corr.distances, 0.0)) / fv,

@@ -55,7 +55,8 @@ def jaxopt_lm(problem: Problem, init: RigidTransforms, options: SolverOptions) -
         jit=True,
     )
     y0 = jnp.zeros(6 * n, init.translation.dtype)
-    out = lm.run(y0)
+    with jax.numpy_dtype_promotion("standard"):  # jaxopt mixes int and float internally
+        out = lm.run(y0)
     steps = out.state.iter_num
     # jaxopt's loop has no failure codes: a non-finite answer or residual is reported as
     # such, running to `maxiter` as the step limit.
