@@ -312,7 +312,7 @@ def _loop(params: _Params, support: _Support, spec: _Spec, init: RigidTransforms
         if spec.progress is not None:
             jax.debug.callback(lambda k, r: _dispatch(spec.progress, k, r), c.k, row,
                                ordered=True)  # fmt: skip
-        report = {name: c.report[name].at[c.k].set(row[name]) for name in names}
+        report = {name: c.report[name].at[c.k].set(row[name].astype(dtype)) for name in names}
         annealed = c.k + 1 >= spec.anneal_rounds
         settled = (changed <= spec.correspondence_tol) | (moved_by <= spec.round_options.xtol)
         finite = jnp.all(jnp.isfinite(t.translation)) & jnp.all(jnp.isfinite(t.quat_wxyz))
