@@ -13,6 +13,7 @@ import jaxlie
 import numpy as np
 import pytest
 import trimesh
+from helpers import lifted_bar
 
 import reddeform_jax as rd
 from reddeform_jax._energy.registry import ENERGY_CLASSES, valid_pair_weights
@@ -175,12 +176,7 @@ class NeighbourCentres(rd.AbstractEnergy):
 
 @pytest.fixture(scope="module")
 def bar():
-    pts = np.asarray(trimesh.creation.box(extents=(4, 1, 1)).subdivide_to_size(0.5).vertices)
-    ends = np.flatnonzero(np.abs(pts[:, 0]) > 1.99)
-    targets = pts[ends].copy()
-    targets[pts[ends, 0] > 0, 2] += 1.0
-    model = rd.ReducedModel.from_points(pts, 16, weight=rd.Gaussian(cutoff=None))
-    return model, pts[ends], targets
+    return lifted_bar(16, weight=rd.Gaussian(cutoff=None))
 
 
 def test_an_energy_defined_outside_the_package(bar):
