@@ -26,7 +26,7 @@ from .._geometry.rigid import RigidTransforms
 from .._terms.cliques import HandleGram
 from .._terms.pairs import PairTerm, pair_jacobian_blocks as pair_jacobian_blocks
 from .._terms.points import PointTerm
-from .._terms.term import RotatedGram as RotatedGram
+from .._terms.term import RotatedGram as RotatedGram, dense_from_blocks
 from .._weights.density import PairMoments
 from .spd import spd_solver
 
@@ -181,14 +181,15 @@ class BlockJacobian(eqx.Module):
 
     def dense_normal(self) -> Float[Array, "dof dof"]:
         """``J^T J`` as a dense `(6n, 6n)` matrix, assembled from blocks (small ``n`` only)."""
-        n = self.num_nodes
         normal = self.assembled()
-        nodes = jnp.arange(n)
-        h = jnp.zeros((n, n, 6, 6), normal.diagonal.dtype).at[nodes, nodes].add(normal.diagonal)
+        nodes = jnp.arange(self.num_nodes)
+        rows, cols, blocks = nodes, nodes, normal.diagonal
         if normal.coupling is not None:
-            rows, cols, blocks = normal.coupling.entries()
-            h = h.at[rows, cols].add(blocks)
-        out = jnp.transpose(h, (0, 2, 1, 3)).reshape(6 * n, 6 * n)
+            r, c, b = normal.coupling.entries()
+            rows = jnp.concatenate([rows, r.astype(rows.dtype)])
+            cols = jnp.concatenate([cols, c.astype(cols.dtype)])
+            blocks = jnp.concatenate([blocks, b])
+        out = dense_from_blocks(self.num_nodes, rows, cols, blocks)
         # Matrix-free terms form theirs as they can best (`AbstractTermJacobian.dense_normal`).
         return _total([out] + [t.dense_normal() for t in normal.free])
 

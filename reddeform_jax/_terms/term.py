@@ -38,6 +38,19 @@ from .._geometry.rigid import RigidTransforms, skew
 _seg = jax.ops.segment_sum
 
 
+def dense_from_blocks(
+    num_nodes: int,
+    rows: Int[Array, " B"],
+    cols: Int[Array, " B"],
+    blocks: Float[Array, "B 6 6"],
+) -> Float[Array, "dof dof"]:
+    """The dense `(6n, 6n)` matrix whose `(6, 6)` block at nodes ``(rows[i], cols[i])``
+    is the sum of the ``blocks[i]`` placed there."""
+    n = num_nodes
+    h = jnp.zeros((n, n, 6, 6), blocks.dtype).at[rows, cols].add(blocks)
+    return jnp.transpose(h, (0, 2, 1, 3)).reshape(6 * n, 6 * n)
+
+
 def point_block(c: Float[Array, "*b"], arm: Float[Array, "*b 3"]) -> Float[Array, "*b 3 6"]:
     """``c [ I | -[arm]x ]``: how a point ``arm`` away from the rotation centre moves under
     a left increment ``(v, omega)``, scaled by ``c``."""
@@ -178,13 +191,10 @@ class AbstractTermJacobian(eqx.Module):
             rows, cols, blocks = rows + [r], cols + [c], blocks + [b]
         return jnp.concatenate(rows), jnp.concatenate(cols), jnp.concatenate(blocks)
 
-    def dense_normal(self) -> Float[Array, "6n 6n"]:
+    def dense_normal(self) -> Float[Array, "dof dof"]:
         """``J^T J`` as a dense `(6n, 6n)` matrix (small ``n``: the dense path, the
         coarse level): its `entries` added into place."""
-        n = self.num_nodes
-        rows, cols, blocks = self.entries()
-        h = jnp.zeros((n, n, 6, 6), blocks.dtype).at[rows, cols].add(blocks)
-        return jnp.transpose(h, (0, 2, 1, 3)).reshape(6 * n, 6 * n)
+        return dense_from_blocks(self.num_nodes, *self.entries())
 
     @abc.abstractmethod
     def coupled(self):
