@@ -86,6 +86,7 @@ def test_a_method_plugs_in(scenes, monkeypatch):
 
 @pytest.mark.slow
 def test_suite_runs_alone_and_writes_results(tmp_path):
+    pytest.importorskip("igl")  # the scenes are posed by libigl ARAP
     out = tmp_path / "results"
     env = {**os.environ, "MPLBACKEND": "Agg", "PYTHONPATH": str(REPO)}
     proc = subprocess.run(
