@@ -140,6 +140,33 @@ class ProgressChannel:
                 self._listener = None
 
 
+def run_with_progress(
+    run: Callable[[Callable | None], object],
+    progress: Callable | None,
+    channel: Callable[[], ProgressChannel | None],
+    concrete: Callable[[], bool],
+):
+    """``run(reporter)``, the compiled program with `reporter` as its progress callable,
+    chosen for the user's `progress`:
+
+    - none: ``run(None)``;
+    - under an enclosing trace (``concrete()`` false) or without a channel: `progress`
+      itself, since its reports come when the enclosing program runs, after this call;
+    - otherwise the lasting ``channel()``, lent `progress` until the result is ready, so
+      that a new callable reuses the compiled program and every report has arrived.
+
+    `channel` and `concrete` are called only when needed."""
+    if progress is None:
+        return run(None)
+    if not callable(progress):
+        raise TypeError(f"progress must be callable, got {type(progress).__name__}")
+    lasting = channel() if concrete() else None
+    if lasting is None:
+        return run(progress)
+    with lasting.listening(progress):
+        return jax.block_until_ready(run(lasting))
+
+
 def _call(fn, step, energy, handle_error):
     fn(int(step), float(energy), float(handle_error))
 

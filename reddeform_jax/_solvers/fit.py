@@ -52,7 +52,7 @@ from .._terms.pairs import PairTerm
 from .._terms.points import PointTerm
 from .._terms.robust import KERNELS, robust_kernel
 from .._weights.families import Binding, bind
-from .common import ProgressChannel, SolverOptions
+from .common import ProgressChannel, SolverOptions, run_with_progress
 from .optimistix_gn import gauss_newton
 from .problem import Problem, chart, sum_squares
 
@@ -533,20 +533,10 @@ def fit(
         init = RigidTransforms.identity(model.num_nodes, dtype)
     elif not isinstance(init, RigidTransforms) or init.quat_wxyz.shape != (model.num_nodes, 4):
         raise ValueError(f"init must be RigidTransforms of the model's {model.num_nodes} nodes")
-    if progress is None:
-        return _fit_jit(params, support, spec, init)
-    if not callable(progress):
-        raise TypeError(f"progress must be callable, got {type(progress).__name__}")
-    if not is_concrete(params, support, init):
-        # Under an enclosing trace the reports come when that program runs, after this
-        # call: the callable itself goes into the program.
-        return _fit_jit(params, support, dataclasses.replace(spec, progress=progress), init)
-    channel = fit_channel(spec)
-    with channel.listening(progress):
-        # Every report has been made once the result is ready.
-        return jax.block_until_ready(
-            _fit_jit(params, support, dataclasses.replace(spec, progress=channel), init)
-        )
+    return run_with_progress(
+        lambda p: _fit_jit(params, support, dataclasses.replace(spec, progress=p), init),
+        progress, lambda: fit_channel(spec), lambda: is_concrete(params, support, init),
+    )  # fmt: skip
 
 
 def fit_channel(spec: _Spec) -> ProgressChannel:

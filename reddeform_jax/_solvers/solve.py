@@ -42,7 +42,13 @@ from .._model.model import ReducedModel, _StaticArray
 from .._terms.cliques import MAX_HANDLE_BLOCK, CliquePairs, handle_groups
 from .._terms.handles import Handles, fitted_start
 from .._weights.binding import bind, support_size
-from .common import AbstractSolver, ProgressChannel, RawResult, SolverOptions
+from .common import (
+    AbstractSolver,
+    ProgressChannel,
+    RawResult,
+    SolverOptions,
+    run_with_progress,
+)
 from .jaxopt_lm import JaxoptLM
 from .linearize_project import LinearizeProject
 from .optimistix_gn import GaussNewton, LevenbergMarquardt
@@ -368,21 +374,13 @@ class PreparedSolve(eqx.Module):
         _check_repeated(self.repeated, targets)
         init = _check_init(init, self.params.model)
         params = eqx.tree_at(lambda p: p.targets, self.params, targets)
-        if progress is None:
-            return _solve_jit(params, self.support, init, self.spec, self.problem)
-        if not callable(progress):
-            raise TypeError(f"progress must be callable, got {type(progress).__name__}")
-        if not is_concrete(params, init) or self.channel is None:
-            # Under an enclosing trace the reports come when that program runs, after this
-            # call: the callable itself goes into the program.
-            spec = dataclasses.replace(self.spec, progress=progress)
-            return _solve_jit(params, self.support, init, spec, self.problem)
-        spec = dataclasses.replace(self.spec, progress=self.channel)
-        with self.channel.listening(progress):
-            # Every report has been made once the result is ready.
-            return jax.block_until_ready(
-                _solve_jit(params, self.support, init, spec, self.problem)
-            )
+        return run_with_progress(
+            lambda p: _solve_jit(
+                params, self.support, init, dataclasses.replace(self.spec, progress=p),
+                self.problem,
+            ),
+            progress, lambda: self.channel, lambda: is_concrete(params, init),
+        )  # fmt: skip
 
 
 def prepare(
