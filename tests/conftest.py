@@ -1,5 +1,15 @@
-import jax
-import pytest
+import os
+
+# The suite's time is mostly XLA compiling small programs once each. With the backend's
+# optimisations off a solve compiles about twice as fast, and runs a little slower, which
+# these small problems never notice; the results agree to rounding. Subprocesses (the
+# command line, the benchmarks) inherit the flags. A user's own XLA_FLAGS come after,
+# so they win.
+FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+os.environ["XLA_FLAGS"] = f"{FAST_COMPILE} {os.environ.get('XLA_FLAGS', '')}".strip()
+
+import jax  # noqa: E402 - after XLA_FLAGS, which the backend reads when it starts
+import pytest  # noqa: E402
 
 # float64 is the reference precision of the suite (docs/design.md §1). Strict promotion
 # makes every implicit mix of dtypes (float32 with float64, bool or int with float) an

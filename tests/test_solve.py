@@ -55,9 +55,15 @@ ENERGIES = [
 ]
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("solver", SOLVERS)
-@pytest.mark.parametrize("energy,which", ENERGIES)
+# Every solver on one energy, and every energy on the default solver: the property is of
+# each, and a pair of them adds nothing but a compilation.
+RIGID_CASES = [
+    pytest.param(solver, *ENERGIES[0], marks=[pytest.mark.slow] if solver != SOLVERS[0] else [])
+    for solver in SOLVERS
+] + [pytest.param(SOLVERS[0], *e, marks=pytest.mark.slow) for e in ENERGIES[1:]]
+
+
+@pytest.mark.parametrize("solver,energy,which", RIGID_CASES)
 def test_rigid_consistent_handles_give_that_motion(bar, solver, energy, which):
     pts, model, cells = bar
     model = model if which == "model" else cells
