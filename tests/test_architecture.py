@@ -101,3 +101,20 @@ def test_no_import_cycles():
     for m in sorted(graph):
         if m not in state:
             visit(m, [])
+
+
+def test_the_package_is_type_checked_while_testing(request):
+    """jaxtyping's hook checks the package's calls: a wrong shape passed from outside a
+    test module (here code whose module is ``a_caller``) is a `TypeCheckError`."""
+    if not request.config.getoption("jaxtyping_packages", None):
+        pytest.skip("run without --jaxtyping-packages")
+    import jax.numpy as jnp
+    import jaxtyping
+
+    from reddeform_jax._geometry import rigid
+
+    call = eval("lambda: skew(jnp.zeros((2, 4)))", {"__name__": "a_caller", "jnp": jnp,
+                                                      "skew": rigid.skew})  # fmt: skip
+    with pytest.raises(jaxtyping.TypeCheckError, match="skew"):
+        call()
+    assert rigid.skew(jnp.zeros((2, 3))).shape == (2, 3, 3)

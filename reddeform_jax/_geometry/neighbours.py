@@ -61,6 +61,7 @@ class _HostSearch:
         self._last = None  # (nodes, points, indices); replaced whole, so reads are atomic
 
     def __call__(self, nodes: ArrayLike, points: ArrayLike) -> np.ndarray:
+        nodes, points = np.asarray(nodes), np.asarray(points)  # the callback's are jax's
         last = self._last
         if (
             last is not None
