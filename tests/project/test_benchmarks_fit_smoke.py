@@ -14,7 +14,7 @@ import pytest
 
 from benchmarks import _common as C, suite_fit
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 pytestmark = pytest.mark.skipif(
     not (C.MESH_DIR / "decimated-knight.off").is_file(),

@@ -9,7 +9,7 @@ import trimesh
 
 from reddeform_jax._io.mesh import load_mesh, save_mesh
 
-SHARED_MESHES = Path(__file__).resolve().parents[1].parent / "shared" / "meshes"
+SHARED_MESHES = Path(__file__).resolve().parents[2].parent / "shared" / "meshes"
 
 
 @pytest.fixture

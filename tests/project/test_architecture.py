@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-PACKAGE = Path(__file__).resolve().parents[1] / "reddeform_jax"
+PACKAGE = Path(__file__).resolve().parents[2] / "reddeform_jax"
 
 # Bottom to top; a module may import its own layer and those listed before it.
 LAYERS = [
