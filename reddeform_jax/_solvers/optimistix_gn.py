@@ -108,10 +108,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         if state.precondition is None:
             return None, state.built_at, None
         turn = jnp.einsum("nab,ncb->nac", rotation, state.built_at)
-        pairs = [p for p in (t.coupled() for t in jac.terms) if p is not None]
-        # cos of the angle of turn_a^T turn_b is (tr(turn_a^T turn_b) - 1) / 2.
-        cos = [(jnp.sum(turn[a] * turn[b], axis=(-2, -1)) - 1.0) / 2.0 for a, b in pairs]
-        stale = jnp.min(jnp.concatenate(cos)) < np.cos(REBUILD_ANGLE)
+        stale = is_stale(jac, turn)
         precision = self.options.linear.inverse_precision
         precondition = jax.lax.cond(
             stale, lambda: _preconditioner_of(jac, precision), lambda: state.precondition
@@ -279,6 +276,16 @@ def _step_result(objective, grad, step, result=optx.RESULTS.successful) -> optx.
     finite = jnp.isfinite(objective) & jnp.all(jnp.isfinite(grad))
     solved = optx.RESULTS.where(jnp.all(jnp.isfinite(step)), result, optx.RESULTS.breakdown)
     return optx.RESULTS.where(finite, solved, optx.RESULTS.nonfinite)
+
+
+def is_stale(jac: BlockJacobian, turn: Float[Array, "n 3 3"]) -> Bool[Array, ""]:
+    """Whether a preconditioner built where every node has since turned by `turn` is
+    stale: some pair of nodes a term couples has turned against each other by more than
+    `REBUILD_ANGLE`."""
+    pairs = [p for p in (t.coupled() for t in jac.terms) if p is not None]
+    # cos of the angle of turn_a^T turn_b is (tr(turn_a^T turn_b) - 1) / 2.
+    cos = [(jnp.sum(turn[a] * turn[b], axis=(-2, -1)) - 1.0) / 2.0 for a, b in pairs]
+    return jnp.min(jnp.concatenate(cos)) < np.cos(REBUILD_ANGLE)
 
 
 def _preconditioner_of(jac: BlockJacobian, precision: str):

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import functools
 import hashlib
 import threading
 from collections.abc import Callable
@@ -29,13 +30,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.custom_batching import custom_vmap
+from jax.experimental import io_callback
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .._energy.abstract import AbstractEnergy
 from .._energy.registry import as_energy
 from .._geometry.rigid import RigidTransforms
 from .._geometry.validate import check_choice, check_points, is_concrete, is_traced
-from .._linear.cg import normal_preconditioner, pcg, rotation_mv
+from .._linear.cg import normal_preconditioner, pcg, rotated_preconditioner, rotation_mv
 from .._linear.jacobian import curvature
 from .._linear.linear_solvers import AbstractLinearSolver, as_linear_solver
 from .._model.model import ReducedModel, _StaticArray
@@ -45,7 +47,7 @@ from .._weights.binding import bind, support_size
 from .common import AbstractSolver, ProgressChannel, RawResult, SolverOptions
 from .jaxopt_lm import JaxoptLM
 from .linearize_project import LinearizeProject
-from .optimistix_gn import GaussNewton, LevenbergMarquardt
+from .optimistix_gn import GaussNewton, LevenbergMarquardt, _preconditioner_of, is_stale
 from .problem import Problem, chart, sum_squares
 from .results import RESULTS, final_result
 
@@ -211,14 +213,16 @@ def _argmin_fwd(perturbed, params, support, init, spec, problem):
 
 @_argmin.def_bwd
 def _argmin_bwd(solution, grad_out, perturbed, params, support, init, spec, problem):
-    del init, problem
+    del init
     ct = grad_out.transforms
     zeros_like = lambda a, g: jnp.zeros_like(a) if g is None else g
     ct = RigidTransforms(
         zeros_like(solution.quat_wxyz, ct.quat_wxyz),
         zeros_like(solution.translation, ct.translation),
     )
-    fixed = _problem(jax.lax.stop_gradient(params), support, spec)
+    # This solve's own problem (`_solve_jit`: prepared, with its targets, no gradients):
+    # building it again here was a second set-up per gradient.
+    fixed = problem
     base = fixed.to_local(solution)
     y0 = jnp.zeros(base.translation.shape[:-1] + (6,), base.translation.dtype)
 
@@ -236,8 +240,8 @@ def _argmin_bwd(solution, grad_out, perturbed, params, support, init, spec, prob
     jac = fixed.jacobian(base)
     s = curvature(jac, fixed.residuals(base))
     hvp = lambda z: 2.0 * (jac.normal_mv(z) + rotation_mv(s, z))
-    gauss_newton = normal_preconditioner(jac, 0.0, spec.linear.inverse_precision)  # H ~ 2 J^T J
-    precondition = lambda r: 0.5 * gauss_newton(r)
+    gauss_newton = _gauss_newton_inverse(fixed, jac, base, spec.linear.inverse_precision)
+    precondition = lambda r: 0.5 * gauss_newton(r)  # H ~ 2 J^T J
     # The true Hessian is positive definite at a strict minimiser; where handles leave a
     # motion free (null space) CG returns the minimum-norm-like solution in the range.
     z = pcg(hvp, y_bar, precondition, rtol=1e-12, max_steps=20 * y0.size).value
@@ -245,6 +249,26 @@ def _argmin_bwd(solution, grad_out, perturbed, params, support, init, spec, prob
     _, pull_theta = jax.vjp(grad_y, params)
     (theta_bar,) = pull_theta(-z)
     return jax.tree_util.tree_map(lambda g, p: g if p else None, theta_bar, perturbed)
+
+
+def _gauss_newton_inverse(problem: Problem, jac, pose: RigidTransforms, precision: str):
+    """An approximate inverse of ``J^T J`` at `pose` (local units) for the gradient's CG:
+    the problem's rest preconditioner turned into `pose` as the forward solve turns it
+    (`rotated_preconditioner`; no factorisation), unless coupled nodes have turned
+    against each other too far for it (`is_stale`), then one built at `pose`; without a
+    rest preconditioner, one built at `pose`.
+
+    Building one per gradient factorised the handle groups and the coarse level every
+    time (armadillo, 300 nodes: two 318-row blocks and a 210-row coarse level, 13-30 ms;
+    under load jaxlib's LAPACK calls also stalled for up to a second)."""
+    if problem.rest_preconditioner is None:
+        return normal_preconditioner(jac, 0.0, precision)
+    turn = pose.rotation_matrix
+    stale = is_stale(jac, turn)
+    precondition = jax.lax.cond(stale, lambda: _preconditioner_of(jac, precision),
+                                lambda: problem.rest_preconditioner)  # fmt: skip
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=turn.dtype), turn.shape)
+    return rotated_preconditioner(precondition, jnp.where(stale, eye, turn))
 
 
 def default_constraint_weight(num_terms: int, num_handles: int) -> float:
@@ -514,7 +538,10 @@ def _prepare(model, sources, energy: AbstractEnergy, solver: AbstractSolver, con
     # The targets are filled in by each solve; nothing prepared depends on them.
     params = _Params(model, sources, sources, weight, energy)
     support = (indices, cliques)
-    problem, support_min = _prepare_jit(params, support, spec)
+    if is_traced(indices):  # a jit-traced model or sources
+        problem, support_min = _prepare_traced(params, support, spec, _Memo())
+    else:
+        problem, support_min = _prepare_jit(params, support, spec)
     if not is_traced(support_min) and not float(support_min) > 0:
         raise ValueError(
             "some handle points (sources) lie outside every node's support; add nodes or "
@@ -578,9 +605,33 @@ def traced_cliques(indices: Int[Array, "L K"], num_nodes: int) -> CliquePairs:
               jax.ShapeDtypeStruct((num, k, k), jnp.int32),
               jax.ShapeDtypeStruct((h_max,), jnp.int32),
               jax.ShapeDtypeStruct((g_max, m), jnp.int32))  # fmt: skip
-    out = jax.pure_callback(host, shapes, jax.lax.stop_gradient(indices),
+    out = jax.pure_callback(_Remembered(host), shapes, jax.lax.stop_gradient(indices),
                             vmap_method="sequential")  # fmt: skip
     return CliquePairs(*out)
+
+
+class _Remembered:
+    """A host function of arrays that answers a repeated query from its memory of the
+    last one (a copy of its inputs and outputs), as the traced neighbour search does: a
+    compiled solve called again with the same traced model and sources skips the host
+    work (the armadillo's cliques: ~30 ms per call). One instance per traced call site;
+    every answer is a fresh array, since XLA may keep the buffers it is handed."""
+
+    def __init__(self, fn: Callable):
+        self.fn = fn
+        self.calls = 0  # how many queries were computed, not remembered
+        self._last = None  # (inputs, outputs), replaced whole
+
+    def __call__(self, *args):
+        last = self._last
+        if last is not None and len(last[0]) == len(args) and all(
+            np.array_equal(a, b) for a, b in zip(last[0], args)
+        ):
+            return tuple(x.copy() for x in last[1])
+        out = tuple(np.asarray(x) for x in self.fn(*args))
+        self.calls += 1
+        self._last = (tuple(np.array(a) for a in args), tuple(x.copy() for x in out))
+        return out
 
 
 def _primal(x):
@@ -650,6 +701,72 @@ def _prepare_jit(params: _Params, support, spec: _Spec):
     if spec.solver.uses_rest_preconditioner and not dense:
         problem = problem.with_rest_preconditioner(spec.linear.inverse_precision)
     return problem, jnp.min(problem.handles.binding.raw_sum)
+
+
+def _prepare_traced(params: _Params, support, spec: _Spec, memo: _Memo):
+    """`_prepare_jit` inside a trace of traced inputs, with the rest preconditioner (its
+    factorisations: the padded handle groups, the coarse level) remembered on the host
+    by the content of what it depends on (`remembered`): the enclosing program, called
+    again with the same model and sources, fetches it instead of factorising again
+    (armadillo, 300 nodes: five 768-row groups, 0.4 s and more per call)."""
+    problem = _problem(params, support, spec)
+    dense = spec.linear.use_dense(params.model.num_nodes)
+    if spec.solver.uses_rest_preconditioner and not dense:
+        precision = spec.linear.inverse_precision
+
+        def rest_of(fixed, key):  # under `jax.vmap`, once per element (a cond each)
+            build = lambda: fixed.with_rest_preconditioner(precision).rest_preconditioner
+            return remembered(build, key, memo)
+
+        key = (params.model, params.sources, params.weight, params.energy, support)
+        key = jax.lax.stop_gradient(eqx.filter(key, eqx.is_array))
+        rest = one_at_a_time(rest_of, jax.lax.stop_gradient(problem), key)
+        problem = eqx.tree_at(lambda p: p.rest_preconditioner, problem, rest,
+                              is_leaf=lambda x: x is None)  # fmt: skip
+    return problem, jnp.min(problem.handles.binding.raw_sum)
+
+
+class _Memo:
+    """The host side of `remembered`: one value and the key it was computed from (copies),
+    replaced whole. One instance per traced call site, never shared; ``stores`` counts
+    the values computed (for tests)."""
+
+    def __init__(self):
+        self.stores = 0
+        self._last = None
+
+    def lookup(self, shapes, *key):
+        last = self._last
+        if last is not None and len(last[0]) == len(key) and all(
+            np.shape(a) == np.shape(b) and np.array_equal(a, b) for a, b in zip(last[0], key)
+        ):
+            return (np.bool_(True), *(x.copy() for x in last[1]))
+        return (np.bool_(False), *(np.zeros(x.shape, x.dtype) for x in shapes))
+
+    def store(self, num_key, *arrays):
+        key, value = arrays[:num_key], arrays[num_key:]
+        self._last = (tuple(np.array(a) for a in key), tuple(np.array(v) for v in value))
+        self.stores += 1
+
+
+def remembered(build: Callable, key, memo: _Memo):
+    """``build()`` (a pytree of arrays, without gradients), computed in the program only
+    when the host `memo` does not hold the value of a key with the content of `key` (a
+    pytree of arrays); a computed value is handed to `memo`. Correct only when the value
+    is a function of `key` alone. On every call, the key goes to the host and the value
+    (or zeros) comes back: worth it for values that are dear to compute."""
+    key = jax.tree_util.tree_leaves(key)
+    shapes, tree = jax.tree_util.tree_flatten(jax.eval_shape(build))
+    out = (jax.ShapeDtypeStruct((), jnp.bool_), *shapes)
+    hit, *stored = jax.pure_callback(functools.partial(memo.lookup, shapes), out, *key,
+                                     vmap_method="sequential")  # fmt: skip
+
+    def compute():
+        leaves = jax.tree_util.tree_leaves(jax.lax.stop_gradient(build()))
+        io_callback(functools.partial(memo.store, len(key)), None, *key, *leaves)
+        return leaves
+
+    return jax.tree_util.tree_unflatten(tree, jax.lax.cond(hit, lambda: stored, compute))
 
 
 def _num_terms(model, energy: AbstractEnergy) -> int:
