@@ -20,7 +20,7 @@ from . import _common as C
 
 TITLE = "Natural calls: deform, energy and solve as users write them, against the tuned call"
 COLUMNS = ["call", "time_median_s", "time_min_s", "time_max_s", "time_runs", "tuned",
-           "tuned_median_s", "ratio_vs_tuned", "compile_s", "max_diff"]
+           "tuned_median_s", "ratio_vs_tuned", "compile_s", "max_diff", "steps"]
 MESH = "armadillo.obj"
 NUM_NODES = 300
 BATCH = 16
@@ -56,6 +56,7 @@ class Case:
     tuned_name: str
     scale: str = "diag"
     repeats: int | None = None  # fewer timed calls than the suite's (slow rows)
+    steps: Callable | None = None  # Newton steps of the call and of its tuned call (solves)
 
 
 def _loss(out):
@@ -282,14 +283,30 @@ def _tuned_solve(f: Fixture) -> Callable:
     return lambda: prepared.solve(nxt(), init=f.start).transforms
 
 
+def _steps(solution: Callable, f: Fixture) -> Callable:
+    """``"natural/tuned"`` Newton steps (the largest over a batch) of ``solution(targets)``
+    and of `prepared.solve` on the first nudged target set."""
+    import numpy as np
+
+    import reddeform_jax as rd
+
+    def count():
+        tuned = rd.prepare(f.model, f.sources).solve(f.nudges[0], init=f.start)
+        return f"{int(np.max(solution(f.nudges[0]).num_steps))}/{int(tuned.num_steps)}"
+
+    return count
+
+
 def _solve_closed(f: Fixture) -> Case:
     import jax
 
     import reddeform_jax as rd
 
+    sol = jax.jit(lambda tg, init: rd.solve(f.model, f.sources, tg, init=init))
     fn = jax.jit(lambda tg, init: rd.solve(f.model, f.sources, tg, init=init).transforms)
     nxt = _cycle(f)
-    return Case(lambda: fn(nxt(), f.start), _tuned_solve(f), "prepare once, prepared.solve")
+    return Case(lambda: fn(nxt(), f.start), _tuned_solve(f), "prepare once, prepared.solve",
+                steps=_steps(lambda tg: sol(tg, f.start), f))
 
 
 def _solve_traced(f: Fixture) -> Case:
@@ -298,11 +315,12 @@ def _solve_traced(f: Fixture) -> Case:
 
     import reddeform_jax as rd
 
+    sol = jax.jit(lambda m, s, tg, init: rd.solve(m, s, tg, init=init))
     fn = jax.jit(lambda m, s, tg, init: rd.solve(m, s, tg, init=init).transforms)
     src, nxt = jnp.asarray(f.sources), _cycle(f)
-    # Seconds per call: 3 timed calls keep the suite within its few minutes.
     return Case(lambda: fn(f.model, src, nxt(), f.start), _tuned_solve(f),
-                "prepare once, prepared.solve", repeats=3)
+                "prepare once, prepared.solve", repeats=7,
+                steps=_steps(lambda tg: sol(f.model, src, tg, f.start), f))
 
 
 def _solve_prepared_traced(f: Fixture) -> Case:
@@ -312,9 +330,11 @@ def _solve_prepared_traced(f: Fixture) -> Case:
 
     prepared = rd.prepare(f.model, f.sources)
     fn = jax.jit(lambda p, tg, init: p.solve(tg, init).transforms)
+    sol = jax.jit(lambda p, tg, init: p.solve(tg, init))
     nxt = _cycle(f)
     return Case(lambda: fn(prepared, nxt(), f.start), _tuned_solve(f),
-                "prepare once, prepared.solve")
+                "prepare once, prepared.solve",
+                steps=_steps(lambda tg: sol(prepared, tg, f.start), f))
 
 
 def _solve_plain(f: Fixture) -> Case:
@@ -322,7 +342,8 @@ def _solve_plain(f: Fixture) -> Case:
 
     nxt = _cycle(f)
     return Case(lambda: rd.solve(f.model, f.sources, nxt(), init=f.start).transforms,
-                _tuned_solve(f), "prepare once, prepared.solve")
+                _tuned_solve(f), "prepare once, prepared.solve",
+                steps=_steps(lambda tg: rd.solve(f.model, f.sources, tg, init=f.start), f))
 
 
 def _solve_batch(f: Fixture):
@@ -352,8 +373,9 @@ def _solve_vmap(f: Fixture) -> Case:
 
     batch, _, tuned = _solve_batch(f)
     fn = jax.jit(jax.vmap(lambda tg: rd.solve(f.model, f.sources, tg, init=f.start).transforms))
+    sol = jax.jit(jax.vmap(lambda tg: rd.solve(f.model, f.sources, tg, init=f.start)))
     return Case(lambda: fn(batch), tuned, f"prepared.solve on each of {SOLVE_BATCH} target sets",
-                repeats=7)
+                repeats=7, steps=_steps(lambda tg: sol(tg[None]), f))
 
 
 def _solve_vmap_prepared(f: Fixture) -> Case:
@@ -497,6 +519,8 @@ def run(ctx: C.Context):
         row = {"call": name, "mesh": mesh, "points": len(fx.points),
                "nodes": fx.model.num_nodes, **C.stats_row("time", t),
                "compile_s": t["first"] - t["median"]}
+        if case.steps is not None:
+            row["steps"] = case.steps()
         if tuned is not None:
             row.update(tuned=case.tuned_name, tuned_median_s=tuned["median"],
                        ratio_vs_tuned=t["median"] / tuned["median"],
@@ -534,5 +558,6 @@ def run(ctx: C.Context):
              "repeated query from memory (the 'new points' row searches every call). The vmapped "
              f"solve rows solve {SOLVE_BATCH} target sets per call; their tuned call solves "
              "the same sets one after another with prepared.solve, so their ratio is per "
-             "update against the tuned per-update time.")
+             "update against the tuned per-update time. steps: Newton steps of the row's solve and of "
+             "prepared.solve on the same update (the largest over a batch).")
     return rows, targets, notes
