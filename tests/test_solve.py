@@ -699,3 +699,73 @@ def test_eager_grad_with_respect_to_the_model_keeps_the_clique_structure(pcg_bar
     assert seen[0][0] is not None and seen[0][1] == tuned.spec.pinned
     np.testing.assert_array_equal(seen[0][0].pairs, tuned.support[1].pairs)
     assert all(np.all(np.isfinite(g)) for g in jax.tree_util.tree_leaves(grads))
+
+
+def _primitives_outside_loops_and_branches(jaxpr) -> dict:
+    """Primitive name -> count over `jaxpr` and its sub-jaxprs, entering neither loops
+    nor the branches of a `cond`."""
+    counts: dict = {}
+
+    def walk(jx):
+        for eqn in jx.eqns:
+            name = eqn.primitive.name
+            counts[name] = counts.get(name, 0) + 1
+            if name in ("while", "cond"):
+                continue
+            for sub in jax.core.jaxprs_in_params(eqn.params):
+                walk(sub)
+
+    walk(jaxpr.jaxpr)
+    return counts
+
+
+def test_the_gradient_of_a_solve_factorises_nothing_and_rebuilds_no_set_up(pcg_bar):
+    # The backward pass used to build its problem again and a preconditioner at the
+    # solution (Cholesky factorisations of the handle groups and the coarse level) per
+    # gradient; it now turns the prepared rest preconditioner into the solution, and
+    # factorises only in the branch taken when coupled nodes turned too far for it.
+    pts, model, src, tg = pcg_bar
+    prepared = rd.prepare(model, src)
+    loss = lambda t: jnp.sum(prepared.solve(t).transforms.translation ** 2)
+    forward = _primitives_outside_loops_and_branches(jax.make_jaxpr(loss)(tg))
+    grad = _primitives_outside_loops_and_branches(jax.make_jaxpr(jax.grad(loss))(tg))
+    for name in ("cholesky", "triangular_solve"):  # the old backward held 3 and 6
+        assert name not in forward and name not in grad
+
+
+@pytest.mark.slow
+def test_a_traced_set_up_remembers_its_host_work_and_factorisations(pcg_bar, monkeypatch):
+    # With the model and sources traced, the set-up runs in the program; called again
+    # with the same content it answers the cliques and the rest preconditioner from host
+    # memory, and takes the steps of the prepared solve.
+    from reddeform_jax._solvers import solve as _solve
+
+    pts, model, src, tg = pcg_bar
+    stores, cliques = [], []
+    store, remembered = _solve._Memo.store, _solve._Remembered.__call__
+
+    def counted_store(self, *a):
+        stores.append(1)
+        return store(self, *a)
+
+    def counted_call(self, *a):
+        before = self.calls
+        out = remembered(self, *a)
+        cliques.append(self.calls - before)
+        return out
+
+    monkeypatch.setattr(_solve._Memo, "store", counted_store)
+    monkeypatch.setattr(_solve._Remembered, "__call__", counted_call)
+    fn = jax.jit(lambda m, s, t: rd.solve(m, s, t))
+    prepared = rd.prepare(model, src)
+    for shift in (0.0, 0.05, 0.0):
+        sol, ref = fn(model, jnp.asarray(src), tg + shift), prepared.solve(tg + shift)
+        assert bool(sol.converged) and int(sol.num_steps) == int(ref.num_steps)
+        moved = rd.deform(model, sol.transforms, pts) - rd.deform(model, ref.transforms, pts)
+        assert float(jnp.max(jnp.abs(moved))) <= 1e-6 * diag(pts)
+    assert len(stores) == 1 and cliques == [1, 0, 0]
+    # Other sources: computed anew, and still right.
+    other = src + 1e-3
+    sol, ref = fn(model, jnp.asarray(other), tg), rd.prepare(model, other).solve(tg)
+    assert len(stores) == 2 and cliques[-1] == 1
+    assert int(sol.num_steps) == int(ref.num_steps)
