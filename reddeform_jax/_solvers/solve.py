@@ -342,10 +342,12 @@ def solve(
     and remembered by content (`reddeform_jax._solvers.solve.SETUP_CACHE`): a repeated call with
     the same model and sources costs about what `PreparedSolve.solve` does, and an
     enclosing program holds only the iterations. With the model or the sources traced
-    (arguments of the enclosing jit), the whole set-up is part of the traced program and
-    runs on every call, and the handles' clique structure (found on the host from concrete
-    indices) is not available: several times slower per call, and more steps. For an
-    interactive loop, `prepare` once and `PreparedSolve.solve` per update is the plainest.
+    (arguments of the enclosing jit), the set-up is part of the traced program and runs on
+    every call: the handles' clique structure is found on the host and padded to static
+    sizes (the same steps, dearer products), and its dearest parts (the host work, the
+    rest preconditioner's factorisations) are remembered on the host by content, so a
+    call with the same model and sources as the last skips them. For an interactive
+    loop, `prepare` once and `PreparedSolve.solve` per update is the plainest.
     """
     prepared = prepare(model, sources, energy, solver, constraint_weight, **options)
     return prepared.solve(targets, init, progress=progress)
@@ -469,7 +471,8 @@ def prepare(
     computed at once, even inside a trace, so an enclosing program holds only the
     iterations, and it is remembered by content in `SETUP_CACHE` (so `solve` called again
     with the same model and sources skips it). With any of them traced, the set-up is
-    part of the traced program.
+    part of the traced program (see `solve`: padded clique structure, the dear parts
+    remembered on the host by content).
 
     ```python
     prepared = rd.prepare(model, sources)
