@@ -85,8 +85,9 @@ def block(results: Path, rel: str = "benchmarks/results") -> str:
         rows = [{"call": r["call"], "time": C.fmt_t(r["time_median_s"]),
                  "tuned call": r.get("tuned", ""), "tuned": C.fmt_t(r.get("tuned_median_s")),
                  "ratio": _ratio(r.get("ratio_vs_tuned"))} for r in docs["natural"]["rows"]]
-        lines += ["**Natural calls** (`deform` and `energy` as users write them, against the "
-                  "tuned call: a pre-computed binding)", "", C.markdown_table(rows)]
+        lines += ["**Natural calls** (`deform`, `energy` and `solve` as users write them, "
+                  "against the tuned call: a pre-computed binding, `prepared.solve`)", "",
+                  C.markdown_table(rows)]
     for png, alt in (("scaling.png", "time vs nodes"), ("libigl.png", "vs libigl"),
                      ("baselines.png", "vs scipy and naive optimistix")):
         if (results / png).is_file():
