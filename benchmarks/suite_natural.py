@@ -558,6 +558,6 @@ def run(ctx: C.Context):
              "repeated query from memory (the 'new points' row searches every call). The vmapped "
              f"solve rows solve {SOLVE_BATCH} target sets per call; their tuned call solves "
              "the same sets one after another with prepared.solve, so their ratio is per "
-             "update against the tuned per-update time. steps: Newton steps of the row's solve and of "
-             "prepared.solve on the same update (the largest over a batch).")
+             "update against the tuned per-update time. steps: Newton steps of the row's "
+             "solve and of prepared.solve on the same update (the largest over a batch).")
     return rows, targets, notes

@@ -32,6 +32,10 @@ class JaxoptLM(AbstractSolver):
         return jaxopt_lm(problem, init, options)
 
 
+#: The largest dense residual Jacobian, in bytes, that `jaxopt_lm` lets jaxopt build.
+MAX_DENSE_JACOBIAN_BYTES = 64 * 2**20
+
+
 def jaxopt_lm(problem: Problem, init: RigidTransforms, options: SolverOptions) -> RawResult:
     """`JaxoptLM`'s run with the options of one run."""
     try:
@@ -44,8 +48,14 @@ def jaxopt_lm(problem: Problem, init: RigidTransforms, options: SolverOptions) -
         res = problem.residuals(chart(init, flat.reshape(n, 6)))
         return jnp.concatenate([r.reshape(-1) for r in jax.tree_util.tree_leaves(res)])
 
+    y0 = jnp.zeros(6 * n, init.translation.dtype)
+    rows = jax.eval_shape(residual, y0).shape[0]
     lm = jaxopt.LevenbergMarquardt(
         residual_fun=residual,
+        # jaxopt builds J^T J either from the dense J (one batched `jacfwd`) or column by
+        # column through jvp and vjp, which was 13x slower per step on a 40-node bar. The
+        # dense J is `(rows, 6n)`: kept where it is small, matrix-free beyond.
+        materialize_jac=rows * 6 * n * y0.dtype.itemsize <= MAX_DENSE_JACOBIAN_BYTES,
         maxiter=options.max_steps,
         tol=options.rtol,
         xtol=options.xtol,
@@ -54,7 +64,6 @@ def jaxopt_lm(problem: Problem, init: RigidTransforms, options: SolverOptions) -
         implicit_diff=False,
         jit=True,
     )
-    y0 = jnp.zeros(6 * n, init.translation.dtype)
     with jax.numpy_dtype_promotion("standard"):  # jaxopt mixes int and float internally
         out = lm.run(y0)
     steps = out.state.iter_num
