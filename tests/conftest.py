@@ -58,9 +58,21 @@ def pytest_addoption(parser):
     )  # fmt: skip
 
 
+# The folders whose files take longest, first: `--dist loadfile` hands each file whole to
+# the next free worker, and a long file handed out last runs alone at the end.
+LONGEST_FIRST = ("solvers", "project", "linear", "terms", "energy")
+
+
+def _order(item) -> int:
+    folder = item.path.parent.name
+    return LONGEST_FIRST.index(folder) if folder in LONGEST_FIRST else len(LONGEST_FIRST)
+
+
 def pytest_collection_modifyitems(config, items):
-    """Tests marked `slow` run only with ``--run-slow``: the default run is the developer's
-    loop (a few minutes on two cores), `.ci/run` runs everything."""
+    """The longest folders first (`LONGEST_FIRST`). Tests marked `slow` run only with
+    ``--run-slow``: the default run is the developer's loop (a few minutes on two cores),
+    `.ci/run` runs everything."""
+    items.sort(key=_order)  # stable: each file keeps its own order
     if config.getoption("--run-slow"):
         return
     skip = pytest.mark.skip(reason="slow: run with --run-slow (as CI does)")

@@ -356,7 +356,8 @@ def solve(
     loop, `prepare` once and `PreparedSolve.solve` per update is the plainest.
     """
     prepared = prepare(model, sources, energy, solver, constraint_weight, **options)
-    return prepared.solve(targets, init, progress=progress)
+    # The caller's `init`, checked here as at every entry point.
+    return prepared.solve(targets, _check_init(init, model), progress=progress)
 
 
 class PreparedSolve(eqx.Module):
@@ -653,7 +654,7 @@ def _spans_plane(sources) -> bool:
     return len(spread) > 1 and bool(spread[1] > 1e-6 * spread[0])
 
 
-def _repeated_sources(sources) -> np.ndarray | None:
+def _repeated_sources(sources) -> _StaticArray | None:
     """``(2, R)`` pairs (row, earlier row) of `sources` that are the same point, or None
     (also for traced sources, which cannot be compared)."""
     if is_traced(sources):
@@ -681,7 +682,8 @@ def _check_repeated(repeated, targets) -> None:
         )
 
 
-def _check_init(init: RigidTransforms | None, model: ReducedModel) -> RigidTransforms:
+def _check_init(init: object, model: ReducedModel) -> RigidTransforms:
+    """`init` (whatever the caller passed) as the model's transforms, identity for None."""
     if init is None:
         return RigidTransforms.identity(model.num_nodes, model.nodes.dtype)
     if not isinstance(init, RigidTransforms):
