@@ -37,6 +37,7 @@ GOOD = {"handles": [
 ]}
 
 
+@pytest.mark.slow
 def test_demo_writes_both_files(tmp_path, capsys):
     assert cli.main(["demo", "--out", str(tmp_path / "demo")]) == 0
     out = capsys.readouterr().out

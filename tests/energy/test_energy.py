@@ -361,6 +361,7 @@ def test_derivatives(weight, kind, method):
     assert abs(float(an - fd)) <= 1e-6 * (1 + abs(float(fd)))
 
 
+@pytest.mark.slow
 def test_shape_aware_gradients_finite_with_empty_terms():
     """A point set covering half the shape leaves some pairs without material: their terms
     vanish, and gradients stay finite (no sqrt(0) NaN)."""

@@ -179,6 +179,7 @@ def bar():
     return lifted_bar(16, weight=rd.Gaussian(cutoff=None))
 
 
+@pytest.mark.slow
 def test_an_energy_defined_outside_the_package(bar):
     model, sources, targets = bar
     T = _transforms(model.num_nodes, 3)

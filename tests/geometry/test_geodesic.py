@@ -66,6 +66,7 @@ def _fork_lift(distance, num_nodes):
 
 
 @pytest.mark.parametrize("distance", ["geodesic", "euclidean"])
+@pytest.mark.slow
 def test_fork_other_tine_stays_only_with_geodesic_distance(distance):
     lifted, other = _fork_lift(distance, 60)
     np.testing.assert_allclose(lifted, 0.5, atol=5e-3)

@@ -188,6 +188,7 @@ def test_chart_left_jacobian_inverse(phi):
     assert np.all(np.isfinite(np.asarray(grad)))
 
 
+@pytest.mark.slow
 def test_handle_block_preconditioner_absorbs_stiff_handles(setup):
     """With a stiff constraint the exact handle block keeps PCG short; block Jacobi alone
     needs many more iterations for the same tolerance."""

@@ -132,6 +132,7 @@ def test_farthest_point_clusters(setup):
     assert Clusters.size_for(5, 256) == 1
 
 
+@pytest.mark.slow
 def test_coarse_level_is_the_galerkin_projection(setup):
     """`CoarseLevel.jacobian` gives ``P^T J^T J P`` for the rigid-cluster prolongation
     ``P`` (materialised here by autodiff of `prolong`), `restrict` is ``P^T`` and

@@ -51,6 +51,7 @@ def test_float32_solve_matches_float64():
     assert np.abs(np.asarray(f32["points"]) - ref).max() <= 1e-2 * diag
 
 
+@pytest.mark.slow
 def test_float32_far_from_the_origin_is_as_accurate_as_its_coordinates():
     # The blend is written about the node centroid, so a shape at 1e6 deforms to within
     # about an ulp of its coordinates (0.0625 there) instead of several.

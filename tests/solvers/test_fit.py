@@ -33,6 +33,7 @@ def _error(result, truth):
     return float(np.mean(np.linalg.norm(np.asarray(result.points) - truth, axis=1)))
 
 
+@pytest.mark.slow
 def test_fit_recovers_a_bend(bar):
     model, pts, truth, scan, normals = bar
     result = rd.fit(model, pts, scan, target_normals=normals)
@@ -190,6 +191,7 @@ def test_cli_fit_writes_the_fitted_mesh_and_picture(tmp_path, bar, capsys):
     assert "round 1:" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_a_warm_fit_and_a_new_progress_callable_compile_nothing(bar):
     """A second fit of the same shapes compiles nothing; called directly, a fit reports
     through a channel compiled in, not the callable: a fresh ``lambda`` per call compiles

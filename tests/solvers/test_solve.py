@@ -448,8 +448,9 @@ def coarse_bar():
     return pts, ends, targets
 
 
-# The dense path, and PCG with a coarse level (slow).
-@pytest.mark.parametrize("num_nodes", [20, pytest.param(80, marks=pytest.mark.slow)])
+# The dense path (20 nodes), and PCG with a coarse level (80).
+@pytest.mark.slow
+@pytest.mark.parametrize("num_nodes", [20, 80])
 @pytest.mark.parametrize("drag", ["pin_and_drag", "drag_one", "translate_one"])
 def test_one_or_two_handle_points_converge(coarse_bar, num_nodes, drag):
     # One handle point leaves the rotations about it free, two the rotation about their
@@ -474,6 +475,7 @@ def test_one_or_two_handle_points_converge(coarse_bar, num_nodes, drag):
         assert float(sol.energy) < 1e-12
 
 
+@pytest.mark.slow
 def test_free_motions_are_removed_from_a_step():
     from reddeform_jax._solvers.problem import without_free_motions
 
@@ -512,6 +514,7 @@ def test_handles_spanning_a_plane_pin_every_rigid_motion():
     assert rd.prepare(model, pts[np.concatenate([left, right])]).problem.pinned
 
 
+@pytest.mark.slow
 def test_a_single_node_is_one_rigid_transform(coarse_bar):
     pts, ends, targets = coarse_bar
     model = rd.ReducedModel.from_points(pts, 1)
@@ -584,15 +587,16 @@ def pcg_bar():
     return pts, model, src, tg
 
 
-def _primitives_outside_loops(jaxpr) -> dict:
-    """Primitive name -> count over `jaxpr` and its sub-jaxprs, not entering loops."""
+def _primitives_outside_loops(jaxpr, skip=("while",)) -> dict:
+    """Primitive name -> count over `jaxpr` and its sub-jaxprs, not entering the
+    primitives named in `skip` (loops; add ``"cond"`` to leave out branches too)."""
     counts: dict = {}
 
     def walk(jx):
         for eqn in jx.eqns:
             name = eqn.primitive.name
             counts[name] = counts.get(name, 0) + 1
-            if name == "while":
+            if name in skip:
                 continue
             for sub in jax.core.jaxprs_in_params(eqn.params):
                 walk(sub)
@@ -601,6 +605,7 @@ def _primitives_outside_loops(jaxpr) -> dict:
     return counts
 
 
+@pytest.mark.slow
 def test_jit_closing_over_model_and_sources_holds_only_the_iterations(pcg_bar):
     # Under a trace, numpy sources used to become tracers: the set-up (search, energy
     # moments, Gram blocks, rest preconditioner) was staged into the user's program and
@@ -641,6 +646,7 @@ def test_check_points_keeps_concrete_input_concrete_inside_a_trace():
     assert not is_traced(seen[0])
 
 
+@pytest.mark.slow
 def test_a_plain_solve_reuses_the_set_up_of_the_same_content(pcg_bar, monkeypatch):
     from reddeform_jax._solvers import solve as _solve
 
@@ -669,6 +675,7 @@ def test_a_plain_solve_reuses_the_set_up_of_the_same_content(pcg_bar, monkeypatc
     assert len(builds) == 4 and len(cache) == 2
 
 
+@pytest.mark.slow
 def test_vmap_and_value_and_grad_through_a_natural_solve(pcg_bar):
     pts, model, src, tg = pcg_bar
     batch = jnp.stack([tg, tg + 0.05, tg - 0.05])
@@ -689,6 +696,7 @@ def test_vmap_and_value_and_grad_through_a_natural_solve(pcg_bar):
     np.testing.assert_allclose(grad, ref_grad, rtol=1e-6, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_eager_grad_with_respect_to_the_model_keeps_the_clique_structure(pcg_bar):
     # Under eager autodiff the model's values are known: the (piecewise constant) indices
     # and the handles' clique structure come from them, the rest stays differentiable.
@@ -707,24 +715,6 @@ def test_eager_grad_with_respect_to_the_model_keeps_the_clique_structure(pcg_bar
     assert all(np.all(np.isfinite(g)) for g in jax.tree_util.tree_leaves(grads))
 
 
-def _primitives_outside_loops_and_branches(jaxpr) -> dict:
-    """Primitive name -> count over `jaxpr` and its sub-jaxprs, entering neither loops
-    nor the branches of a `cond`."""
-    counts: dict = {}
-
-    def walk(jx):
-        for eqn in jx.eqns:
-            name = eqn.primitive.name
-            counts[name] = counts.get(name, 0) + 1
-            if name in ("while", "cond"):
-                continue
-            for sub in jax.core.jaxprs_in_params(eqn.params):
-                walk(sub)
-
-    walk(jaxpr.jaxpr)
-    return counts
-
-
 def test_the_gradient_of_a_solve_factorises_nothing_and_rebuilds_no_set_up(pcg_bar):
     # The backward pass used to build its problem again and a preconditioner at the
     # solution (Cholesky factorisations of the handle groups and the coarse level) per
@@ -733,8 +723,8 @@ def test_the_gradient_of_a_solve_factorises_nothing_and_rebuilds_no_set_up(pcg_b
     pts, model, src, tg = pcg_bar
     prepared = rd.prepare(model, src)
     loss = lambda t: jnp.sum(prepared.solve(t).transforms.translation ** 2)
-    forward = _primitives_outside_loops_and_branches(jax.make_jaxpr(loss)(tg))
-    grad = _primitives_outside_loops_and_branches(jax.make_jaxpr(jax.grad(loss))(tg))
+    outside = lambda f: _primitives_outside_loops(jax.make_jaxpr(f)(tg), ("while", "cond"))
+    forward, grad = outside(loss), outside(jax.grad(loss))
     for name in ("cholesky", "triangular_solve"):  # the old backward held 3 and 6
         assert name not in forward and name not in grad
 

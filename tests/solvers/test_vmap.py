@@ -87,6 +87,7 @@ def _check_vmapped_solve(pts, model, prepared, tg):
         assert float(jnp.max(jnp.abs(moved - ref))) <= 1e-9 * scale
 
 
+@pytest.mark.slow
 def test_vmapped_dense_solve_is_a_loop_of_solves():
     """A small model (dense Cholesky steps; its vmap once stalled at 30 nodes, a batch
     of 5)."""

@@ -96,6 +96,7 @@ class Triweight(rd.AbstractWeightFamily):
         return width / 3.0  # the weight's standard deviation per axis is h / 3
 
 
+@pytest.mark.slow
 def test_a_family_defined_outside_the_package_runs_end_to_end():
     pts = _cloud(300)
     model = rd.ReducedModel.from_points(pts, num_nodes=24, weight=Triweight(), seed=1)
@@ -282,6 +283,7 @@ def test_new_points_beyond_the_budget_warn_outside_jit_and_are_a_value_inside():
 # --- the energy of the tapered Gaussian ---------------------------------------------------
 
 
+@pytest.mark.slow
 def test_tapered_gaussian_closed_forms_are_of_the_untapered_weights():
     """``method="analytic"`` integrates the untapered Gaussians (exactly the energy of
     ``Gaussian(cutoff=None)``), ``method="quadrature"`` the tapered weights the blend uses,
