@@ -1,10 +1,10 @@
 import os
 
 # The suite's time is mostly XLA compiling small programs once each. With the backend's
-# optimisations off a solve compiles about twice as fast, and runs a little slower, which
-# these small problems never notice; the results agree to rounding. Subprocesses (the
-# command line, the benchmarks) inherit the flags. A user's own XLA_FLAGS come after,
-# so they win.
+# optimisations off a solve compiles about twice as fast and runs somewhat slower: a set
+# of solve tests went from 94 s to 65 s, one that runs 200-step solves from 106 s to
+# 116 s. The results agree to rounding. Subprocesses (the command line, the benchmarks)
+# inherit the flags. A user's own XLA_FLAGS come after, so they win.
 FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 os.environ["XLA_FLAGS"] = f"{FAST_COMPILE} {os.environ.get('XLA_FLAGS', '')}".strip()
 
