@@ -457,69 +457,126 @@ def quadrature_rule(weight: str, method: str, vertices, faces):
     return rd.PointSet(v, weights if weights.sum() > 0 else None)
 
 
-def _deform(model, transforms, points):
-    """`reddeform_jax.deform` of ``points`` as one compiled program (one cache entry,
-    where the same computation dispatched op by op compiles a program per primitive);
-    the points are bound outside, by the model's own neighbour search."""
-    import jax
-    import numpy as np
+def _solve_function(model, points, sources, **options):
+    """`reddeform_jax.solve` and the deformation of ``points`` as one function of the
+    targets `(L, 3)`, returning a dict of arrays: the body of a command's stored program
+    (without a per-iteration callback, which a stored program cannot hold)."""
+    import jax.numpy as jnp
 
     import reddeform_jax as rd
+    from ._solvers.results import result_code
 
-    binding = model.bind(points)
-    return np.asarray(jax.jit(rd.deform)(model, transforms, points, binding))
+    binding = model.bind(points)  # by the model's own neighbour search, outside the trace
+
+    def solve_and_deform(targets):
+        sol = rd.solve(model, sources, targets, **options)
+        return {
+            "deformed": rd.deform(model, sol.transforms, points, binding=binding),
+            "converged": jnp.all(sol.converged), "steps": jnp.max(sol.num_steps),
+            "max_handle_error": sol.max_handle_error, "energy": sol.energy,
+            "deformation": sol.energy_terms["deformation"],
+            "constraint": sol.energy_terms["constraint"], "result": result_code(sol.result),
+        }  # fmt: skip
+
+    return solve_and_deform
 
 
 @dataclasses.dataclass(frozen=True)
 class _Solved:
-    solution: object
     converged: bool
     steps: int
     handle_error: float
-    deformed: object  # (N, 3) numpy, or None when the solve did not converge
+    energy: float
+    terms: dict  # the energy's "deformation" and "constraint" parts
+    result: object  # `reddeform_jax.RESULTS`
+    deformed: object  # (N, 3) numpy
     compiled: _CompileWatch
+    seconds: float  # the solve phase's time, compiling included
+    facts: dict  # the program's (`reddeform_jax._app.programs.Program.facts`)
 
 
-def _solve_and_deform(quiet, cache, label, model, points, sources, targets, **options):
-    """`reddeform_jax.solve` (without a per-iteration callback: a program with a host
-    callback is never written to the compilation cache) and, when it converged, the
-    deformed ``points``; one progress line."""
+def _program_store(cache: Path | None):
+    """The command's stored programs, beside JAX's cache (none when the cache is off)."""
+    from ._app.programs import ProgramStore
+
+    return None if cache is None else ProgramStore(cache / "programs")
+
+
+def _solve_and_deform(quiet, cache, targets, stored, build):
+    """Run a command's solve program on ``targets``, with one progress line: the
+    ``stored`` `Program`, else the one ``build()`` returns (``(function, facts)``, from
+    `_solve_function`), stored for the next run; ``stored`` is a ``(store, key, program)``
+    triple (``store`` None when the cache is off, ``program`` None when not stored)."""
     import numpy as np
 
-    import reddeform_jax as rd
+    from ._app.programs import build as build_program
+    from ._solvers.results import result_of_code
 
-    with _phase(quiet, cache, f"solve: {label}") as report:
-        sol = rd.solve(model, sources, targets, **options)
-        converged = bool(np.all(np.asarray(sol.converged)))
-        steps = int(np.max(np.asarray(sol.num_steps)))
-        err = float(sol.max_handle_error)
-        after = _deform(model, sol.transforms, points) if converged else None
+    store, key, program = stored
+    facts = program.facts if program is not None else None
+    if program is None:
+        fn, facts = build()
+    start = time.perf_counter()
+    with _phase(quiet, cache, f"solve: {facts['label']}") as report:
+        if program is None:
+            program = build_program(fn, (targets,), facts, store, key)
+        out = program.run(np.asarray(targets, np.float64))
+        converged = bool(out["converged"])
+        steps = int(out["steps"])
         report.append(f"{'converged' if converged else 'NOT converged'} in {steps} steps")
-    return _Solved(sol, converged, steps, err, after, report.watch)
+    return _Solved(converged, steps, float(out["max_handle_error"]), float(out["energy"]),
+                   {k: float(out[k]) for k in ("deformation", "constraint")},
+                   result_of_code(out["result"]), out["deformed"], report.watch,
+                   time.perf_counter() - start, facts)  # fmt: skip
+
+
+def _stored_program(cache, *parts):
+    """``(store, key, program)`` for `_solve_and_deform`: the program stored under the
+    key of ``parts``, or None."""
+    store = _program_store(cache)
+    if store is None:
+        return None, None, None
+    key = store.key(*parts)
+    return store, key, store.load(key)
 
 
 def _not_converged(solved: _Solved) -> int:
     import reddeform_jax as rd
 
-    result = getattr(solved.solution, "result", None)
-    reason = f": {rd.RESULTS[result]}" if result is not None else ""
+    reason = rd.RESULTS[solved.result]
     print(f"reddeform: error: the solve did not converge after {solved.steps} steps "
-          f"(max handle error {solved.handle_error:.3g}){reason}; nothing written",
-          file=sys.stderr)
+          f"(max handle error {solved.handle_error:.3g})" + (f": {reason}" if reason else "")
+          + "; nothing written", file=sys.stderr)  # fmt: skip
     return EXIT_NOT_CONVERGED
 
 
 def _build_model(quiet, cache, points, **kwargs):
+    """The model of ``points`` (`ReducedModel.from_mesh` when ``faces`` are given, else
+    `from_points`), in a progress phase; returns it and the warnings it raised (shown
+    after the phase's line, one line each)."""
     import reddeform_jax as rd
 
-    with warnings.catch_warnings():
-        # Shown once per run, however the caller filters warnings (one line, see main).
-        warnings.simplefilter("always", rd.DisconnectedGraphWarning)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", rd.DisconnectedGraphWarning)  # however filtered
         with _phase(quiet, cache, "model") as report:
             build = rd.ReducedModel.from_mesh if "faces" in kwargs else rd.ReducedModel.from_points
             model = build(points, **kwargs)
-            report.append(f"{model.num_nodes} {model.weight} nodes, {model.num_pairs} pairs")
-    return model
+            report.append(_model_line(model))
+    for w in caught:
+        _show_warning(w.message, w.category, w.filename, w.lineno)
+    return model, [_one_line(w.message) for w in caught]
+
+
+def _model_line(model) -> str:
+    return f"{model.num_nodes} {model.weight} nodes, {model.num_pairs} pairs"
+
+
+def _stored_model_line(quiet: bool, facts: dict) -> None:
+    """The model phase's line when the model comes with a stored program, and the warnings
+    its building raised."""
+    _say(quiet, f"model ... {facts['model']}, 0.0 s (kept with the stored solve program)")
+    for text in facts.get("warnings", []):
+        _warn(text)
 
 
 # ----------------------------------------------------------------------------------------
@@ -546,33 +603,41 @@ def demo(out_dir="out", *, quiet: bool = False, cache: Path | None = None) -> in
         png = _check_output(out / "before_after.png", ("png",), "--out")
         from ._app.demo import bar_scene
 
-        with _phase(quiet, cache, "model") as report:
-            scene = bar_scene()
-            report.append(f"{scene.model.num_nodes} gaussian nodes, bar of "
-                          f"{len(scene.mesh.vertices)} vertices")
-        model, mesh = scene.model, scene.mesh
-        rest = np.asarray(mesh.vertices)
-        solve_start = time.perf_counter()
-        solved = _solve_and_deform(quiet, cache, "generalized energy, gauss_newton", model,
-                                   rest, scene.sources, scene.targets)
-        solve_time = time.perf_counter() - solve_start
+        scene = bar_scene()
+        stored = _stored_program(cache, "demo")
+        if stored[2] is not None:
+            _stored_model_line(quiet, stored[2].facts)
+
+        def build():
+            # The model is built only for a program that is not stored.
+            with _phase(quiet, cache, "model") as report:
+                model = scene.model
+                report.append(line := f"{model.num_nodes} gaussian nodes, bar of "
+                                       f"{len(scene.mesh.vertices)} vertices")  # fmt: skip
+            facts = {"label": "generalized energy, gauss_newton", "model": line,
+                     "num_nodes": model.num_nodes, "num_pairs": model.num_pairs,
+                     "k_support": model.k_support}  # fmt: skip
+            rest = np.asarray(scene.mesh.vertices)
+            return _solve_function(model, rest, scene.sources), facts
+
+        solved = _solve_and_deform(quiet, cache, scene.targets, stored, build)
         if not solved.converged:
             _remove_folders(created)
             return _not_converged(solved)
-        sol, after = solved.solution, solved.deformed
+        after, mesh, facts = solved.deformed, scene.mesh, solved.facts
+        rest = np.asarray(mesh.vertices)
         diag = float(np.linalg.norm(np.ptp(rest, axis=0)))
         summary = "\n".join([
-            f"bar: {len(rest)} vertices, {len(mesh.faces)} faces; model: {model.num_nodes} "
-            f"Gaussian nodes, {model.num_pairs} pairs, K = {model.k_support}",
+            f"bar: {len(rest)} vertices, {len(mesh.faces)} faces; model: {facts['num_nodes']} "
+            f"Gaussian nodes, {facts['num_pairs']} pairs, K = {facts['k_support']}",
             f"handles: {len(scene.handle_indices)} vertices at the two ends; the right end "
             f"is bent {np.degrees(scene.bend):.0f} deg and twisted "
             f"{np.degrees(scene.twist):.0f} deg",
-            f"solve: gauss_newton, {solved.steps} iterations, converged, {solve_time:.2f} s "
+            f"solve: gauss_newton, {solved.steps} iterations, converged, {solved.seconds:.2f} s "
             + (f"(of which {solved.compiled.fresh_seconds:.2f} s compiling)"
                if solved.compiled.fresh else "(compiled programs from the cache)"),
-            f"energy: {float(sol.energy):.4g} (deformation "
-            f"{float(sol.energy_terms['deformation']):.4g} + constraint "
-            f"{float(sol.energy_terms['constraint']):.4g})",
+            f"energy: {solved.energy:.4g} (deformation {solved.terms['deformation']:.4g} "
+            f"+ constraint {solved.terms['constraint']:.4g})",
             f"max handle error: {solved.handle_error:.3g} "
             f"({solved.handle_error / diag:.3%} of the bounding-box diagonal)",
         ])
@@ -638,15 +703,26 @@ def deform_command(args, *, cache: Path | None = None) -> int:
         num_nodes = args.nodes
     # Cells are a voxel grid, with no geodesic form.
     distance = args.distance or ("euclidean" if args.weight == "cells" else "geodesic")
-    model = _build_model(args.quiet, cache, rest, num_nodes=num_nodes, weight=args.weight,
-                         faces=mesh.faces, distance=distance)
-    energy = args.energy or default_energy(args.weight)
-    method = args.method or pick_method(model, energy)
-    solved = _solve_and_deform(
-        args.quiet, cache, f"{energy} energy ({method}), {args.solver}", model, rest,
-        rest[indices], targets, energy=energy, solver=args.solver, method=method,
-        quadrature=quadrature_rule(args.weight, method, rest, mesh.faces),
-    )
+    settings = {"nodes": num_nodes, "weight": args.weight, "distance": distance,
+                "energy": args.energy, "method": args.method, "solver": args.solver}
+    stored = _stored_program(cache, "deform", rest, mesh.faces, indices, settings)
+    if stored[2] is not None:
+        _stored_model_line(args.quiet, stored[2].facts)
+
+    def build():
+        # The model is built only for a program that is not stored.
+        model, seen = _build_model(args.quiet, cache, rest, num_nodes=num_nodes,
+                                   weight=args.weight, faces=mesh.faces, distance=distance)
+        energy = args.energy or default_energy(args.weight)
+        method = args.method or pick_method(model, energy)
+        fn = _solve_function(model, rest, rest[indices], energy=energy, solver=args.solver,
+                             method=method,
+                             quadrature=quadrature_rule(args.weight, method, rest, mesh.faces))
+        facts = {"label": f"{energy} energy ({method}), {args.solver}",
+                 "model": _model_line(model), "num_nodes": model.num_nodes, "warnings": seen}
+        return fn, facts
+
+    solved = _solve_and_deform(args.quiet, cache, targets, stored, build)
     if not solved.converged:
         return _not_converged(solved)
     after = solved.deformed
@@ -655,8 +731,8 @@ def deform_command(args, *, cache: Path | None = None) -> int:
         return EXIT_NOT_CONVERGED
     err = solved.handle_error
     diag = float(np.linalg.norm(np.ptp(rest, axis=0)))
-    summary = (f"{model.num_nodes} nodes, {len(indices)} handle vertices, {solved.steps} "
-               f"steps, energy {float(solved.solution.energy):.4g}, max handle error "
+    summary = (f"{solved.facts['num_nodes']} nodes, {len(indices)} handle vertices, "
+               f"{solved.steps} steps, energy {solved.energy:.4g}, max handle error "
                f"{err:.3g} ({err / diag:.2g} of the bounding-box diagonal)")
     files = [(out, _mesh_bytes(after, mesh.faces, out))]
     if png is not None:

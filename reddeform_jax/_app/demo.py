@@ -8,6 +8,7 @@ then solves for the node transforms with `rd.solve`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 import trimesh
@@ -20,18 +21,25 @@ class BarScene:
     """A bar along x with handles at both ends.
 
     - `mesh`: the rest-pose bar.
-    - `model`: its reduced model.
+    - `num_nodes`: the size of its reduced model, `model` (built on first use: a command
+      whose solve program is stored never needs it).
     - `handle_indices`: `(L,)` vertex indices: the left end (held fixed) then the right end.
     - `targets`: `(L, 3)` where the handle vertices must go (the exact bend-and-twist map).
     - `bend`, `twist`: total angles in radians.
     """
 
     mesh: trimesh.Trimesh
-    model: ReducedModel
+    num_nodes: int
     handle_indices: np.ndarray
     targets: np.ndarray
     bend: float
     twist: float
+
+    @functools.cached_property
+    def model(self) -> ReducedModel:
+        """The bar's reduced model: `ReducedModel.from_points` of its vertices."""
+        v = np.asarray(self.mesh.vertices)
+        return ReducedModel.from_points(v, num_nodes=self.num_nodes, k_neighbors=8)
 
     @property
     def sources(self) -> np.ndarray:
@@ -93,6 +101,5 @@ def bar_scene(
     right = np.flatnonzero(v[:, 0] >= x0 + (1 - end_fraction) * length)
     handles = np.concatenate([left, right])
     targets, _ = bend_twist(v[handles], length, x0, bend, twist)
-    model = ReducedModel.from_points(v, num_nodes=num_nodes, k_neighbors=8)
-    return BarScene(mesh, model, handles, targets, float(bend), float(twist))
+    return BarScene(mesh, num_nodes, handles, targets, float(bend), float(twist))
 

@@ -69,7 +69,7 @@ def fit_command(args, *, cache, cli) -> int:
              f"{len(scan)} points (normals from {scan.normals_from})"
              + (f"; landmarks: {len(landmarks[0])}" if landmarks else ""))  # fmt: skip
     num_nodes = args.nodes or min(200, len(np.unique(rest, axis=0)))
-    model = cli._build_model(args.quiet, cache, rest, num_nodes=num_nodes, faces=mesh.faces)
+    model, _ = cli._build_model(args.quiet, cache, rest, num_nodes=num_nodes, faces=mesh.faces)
     robust = None if args.robust == "none" else args.robust
     with cli._phase(args.quiet, cache, f"fit: {args.data}, robust {args.robust}") as report:
         result = rd.fit(

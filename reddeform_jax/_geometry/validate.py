@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import concurrent.futures
+from collections.abc import Callable
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,6 +18,36 @@ def is_concrete(*trees) -> bool:
     """No leaf of any argument is a tracer: checked on the arguments as given, before any
     jnp op (inside a trace a jnp op turns even a constant into a tracer)."""
     return not any(is_traced(x) for x in jax.tree_util.tree_leaves(trees))
+
+
+def in_a_staging_trace() -> bool:
+    """Whether the caller runs inside a trace that stages operations out (`jax.jit`,
+    `jax.vmap` of traced values, `jax.eval_shape`...): a new constant array is a tracer
+    there and concrete everywhere else (eagerly, and under eager `jax.grad`)."""
+    return is_traced(jnp.zeros((), jnp.int32))
+
+
+def outside_traces(fn: Callable, *args):
+    """``fn(*args)`` evaluated as if called at the top level, also from inside a caller's
+    trace, for set-up whose inputs are concrete and whose result must be: it then returns
+    concrete arrays, and the `jax.jit` programs it calls compile whole.
+
+    Inside a staging trace it runs on a worker thread, where JAX's trace state and its
+    configuration contexts (both per thread) start clean; the caller's precision
+    (`jax.enable_x64`) is carried over. `jax.ensure_compile_time_eval` would also give
+    concrete results, but it evaluates every operation with constant operands one by one,
+    also inside the traces of the programs ``fn`` calls: a model's solve set-up then
+    compiled about 150 one-operation programs besides its own."""
+    if not in_a_staging_trace():
+        return fn(*args)
+    x64 = bool(jax.config.jax_enable_x64)
+
+    def clean():
+        with jax.enable_x64(x64):
+            return fn(*args)
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
+        return pool.submit(clean).result()
 
 
 def check_points(x, name: str, *, allow_empty: bool = False, dtype=None) -> jax.Array:

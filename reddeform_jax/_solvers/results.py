@@ -11,6 +11,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 import optimistix as optx
+from jaxtyping import Array, Int
 
 
 class RESULTS(eqx.Enumeration):
@@ -57,3 +58,14 @@ def final_result(solver: RESULTS, finite, supported) -> RESULTS:
     answer, then the solver's code. `finite`, `supported`: scalar booleans."""
     out = RESULTS.where(jnp.asarray(finite), solver, RESULTS.nonfinite)
     return RESULTS.where(jnp.asarray(supported), out, RESULTS.handles_outside_support)
+
+
+def result_code(result: RESULTS) -> Int[Array, "*batch"]:
+    """`result` as its integer code, for a boundary that carries only arrays (the outputs
+    of a stored program); `result_of_code` is its inverse."""
+    return jnp.asarray(result._value)
+
+
+def result_of_code(code) -> RESULTS:
+    """The result whose integer code is ``code`` (from `result_code`)."""
+    return eqx.tree_at(lambda r: r._value, RESULTS.successful, jnp.asarray(code, jnp.int32))

@@ -36,7 +36,8 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from .._energy.abstract import AbstractEnergy
 from .._energy.registry import as_energy
 from .._geometry.rigid import RigidTransforms
-from .._geometry.validate import check_choice, check_points, is_concrete, is_traced
+from .._geometry.validate import (check_choice, check_points, is_concrete, is_traced,
+                                  outside_traces)
 from .._linear.cg import normal_preconditioner, pcg, rotated_preconditioner, rotation_mv
 from .._linear.jacobian import curvature
 from .._linear.linear_solvers import AbstractLinearSolver, as_linear_solver
@@ -491,8 +492,7 @@ def prepare(
     found = SETUP_CACHE.get(key)
     if found is not None:
         return found
-    with jax.ensure_compile_time_eval():  # concrete in, concrete out, also inside a trace
-        prepared = _prepare(*args)
+    prepared = outside_traces(_prepare, *args)  # concrete in, concrete out
     SETUP_CACHE.put(key, prepared)
     return prepared
 

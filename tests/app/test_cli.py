@@ -202,6 +202,7 @@ def _fake_solve(converged):
         return types.SimpleNamespace(
             transforms=transforms, converged=np.array(converged), num_steps=np.array(7),
             energy=np.array(0.5), max_handle_error=np.array(0.25), result=result,
+            energy_terms={"deformation": np.array(0.25), "constraint": np.array(0.25)},
         )
     return solve
 
