@@ -472,6 +472,57 @@ def test_progress_is_one_line_per_phase(tmp_path, mesh_path, capsys, monkeypatch
     assert "converged in 7 steps" in phases[1]
 
 
+def _refuse(*args, **kwargs):
+    raise AssertionError("a stored program's run built its model or traced its solve")
+
+
+def test_a_repeated_run_builds_no_model_and_traces_no_solve(tmp_path, mesh_path, capsys,
+                                                            monkeypatch):
+    """A second run with the same mesh, handle vertices and settings runs the stored
+    program: neither the model nor the solve is built again (both would fail here), and
+    new targets for the same vertices are solved by the same program."""
+    cache = tmp_path / "cache"
+    h = _handles(tmp_path, GOOD)
+
+    def run(out, handles=h):
+        args = cli._parser().parse_args(["deform", str(mesh_path), "--handles", str(handles),
+                                         "--nodes", "10", "--out", str(out)])
+        assert cli.deform_command(args, cache=cache) == 0
+        return capsys.readouterr().out, np.asarray(trimesh.load(out, process=False).vertices)
+
+    first, a = run(tmp_path / "a.obj")
+    monkeypatch.setattr(rd, "solve", _refuse)
+    monkeypatch.setattr(rd.ReducedModel, "from_mesh", _refuse)
+    second, b = run(tmp_path / "b.obj")
+    assert "kept with the stored solve program" in second and "kept" not in first
+    assert first.splitlines()[2].split(" ...")[0] == second.splitlines()[2].split(" ...")[0]
+    np.testing.assert_array_equal(a, b)
+    higher = json.loads(json.dumps(GOOD))  # the same vertices, lifted by 0.1 instead of 0.2
+    higher["handles"][0]["transform"][2][3] = 0.1
+    _, c = run(tmp_path / "c.obj", _handles(tmp_path, higher, "h2.json"))
+    rest = np.asarray(trimesh.load(mesh_path, process=False).vertices)
+    np.testing.assert_allclose(c[[0, 1, 2], 2] - rest[[0, 1, 2], 2], 0.1, atol=0.02)
+    assert len(list((cache / "programs").iterdir())) == 1
+
+
+def test_a_stored_program_repeats_the_warnings_of_its_model(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(rd, "solve", _fake_solve(True), raising=False)
+    a = trimesh.creation.icosphere(subdivisions=1)
+    b = a.copy()
+    b.apply_translation([100.0, 0, 0])
+    path = tmp_path / "two.obj"
+    trimesh.util.concatenate([a, b]).export(path)
+    h = _handles(tmp_path, {"handles": [{"vertices": [0], "targets": [[0, 0, 1]]},
+                                        {"vertices": [50], "targets": [[100, 0, 1]]}]})
+    args = cli._parser().parse_args(["deform", str(path), "--handles", str(h), "--out",
+                                     str(tmp_path / "o.obj"), "--nodes", "20", "--quiet"])
+    for _ in range(2):
+        assert cli.deform_command(args, cache=tmp_path / "cache") == 0
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and "the energy graph has 2 connected" in lines[0], lines
+        monkeypatch.setattr(rd.ReducedModel, "from_mesh", _refuse)
+
+
 def test_help_documents_the_cache_and_exit_statuses(capsys):
     assert cli.main(["--help"]) == 0
     text = capsys.readouterr().out
@@ -567,10 +618,12 @@ def test_a_second_run_compiles_nothing_new(tmp_path):
         assert p.returncode == 0, err
         outputs.append(out)
         entries.append(sorted(f.name for f in cache.iterdir()))
-    assert len(entries[0]) > 2 and any("solve" in e for e in entries[0])
+    assert len(entries[0]) > 2 and "programs" in entries[0]
     assert entries[1] == entries[0]  # nothing new written by the second run
+    assert len(list((cache / "programs").iterdir())) == 1
     assert "now cached" in outputs[0]
     assert "compiling" not in outputs[1] and "loaded from the cache" in outputs[1]
+    assert "kept with the stored solve program" in outputs[1]
 
 
 def test_no_cache_flag_writes_no_cache(tmp_path, mesh_path, capsys, monkeypatch):

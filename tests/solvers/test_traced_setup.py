@@ -56,3 +56,33 @@ def test_solve_with_traced_model_and_sources_takes_the_concrete_steps():
     ref = rd.deform(model, concrete.transforms, pts, binding=binding)
     scale = float(np.linalg.norm(pts.max(0) - pts.min(0)))
     assert float(jnp.max(jnp.abs(moved - ref))) <= 1e-9 * scale
+
+
+def test_a_set_up_inside_a_callers_trace_compiles_whole_programs():
+    """`prepare` of a concrete model inside a caller's `jax.jit` (here through `rd.solve`)
+    runs outside that trace: it compiles its own program whole (under
+    `jax.ensure_compile_time_eval`, every operation on constants inside it compiled on its
+    own: 159 programs for this model, against 7), and the solve it gives is the concrete
+    one's."""
+    from benchmarks._common import CompileCounter
+
+    _, model, src, tg = turned_bar(num_nodes=81)
+    with CompileCounter() as compiled:
+        traced = jax.jit(lambda t: rd.solve(model, src, t).energy).trace(
+            jax.ShapeDtypeStruct(tg.shape, tg.dtype))
+    assert compiled.count <= 15, compiled.count
+    np.testing.assert_allclose(float(traced.lower().compile()(tg)),
+                               float(rd.solve(model, src, tg).energy), rtol=1e-10)
+
+
+@pytest.mark.parametrize("x64", [False, True])
+def test_set_up_outside_traces_keeps_the_callers_precision(x64):
+    from reddeform_jax._geometry.validate import outside_traces
+
+    def dtype_inside(_):
+        return outside_traces(lambda: jnp.zeros(()) + 1.0).dtype
+
+    with jax.enable_x64(x64):
+        seen = []
+        jax.jit(lambda x: seen.append(dtype_inside(x)) or x)(1.0)
+    assert seen == [jnp.float64 if x64 else jnp.float32]
