@@ -10,7 +10,8 @@ import time
 import traceback
 from pathlib import Path
 
-SUITES = ("libigl", "scipy", "naive", "solvers", "scaling", "gradients", "natural", "fit")
+SUITES = ("libigl", "scipy", "naive", "solvers", "scaling", "gradients", "natural", "fit",
+          "cli")
 
 
 def _parse(argv):
