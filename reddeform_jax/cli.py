@@ -464,6 +464,7 @@ def _solve_function(model, points, sources, **options):
     import jax.numpy as jnp
 
     import reddeform_jax as rd
+
     from ._solvers.results import result_code
 
     binding = model.bind(points)  # by the model's own neighbour search, outside the trace

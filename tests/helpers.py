@@ -21,14 +21,21 @@ def box_points(extents, subdivisions: int) -> np.ndarray:
     return np.asarray(mesh.vertices)
 
 
-def lifted_bar(num_nodes: int = 20, weight=None):
-    """A 4 x 1 x 1 box at edge 0.5, its end caps as handles and the right one lifted by 1
-    along z: ``(model, sources (L, 3), targets (L, 3))``. With 20 nodes its solves take the
-    dense linear path. `weight` defaults to the model's default family."""
-    pts = np.asarray(trimesh.creation.box(extents=(4, 1, 1)).subdivide_to_size(0.5).vertices)
+def lifted_bar_points(edge: float = 0.5):
+    """The vertices of a 4 x 1 x 1 box subdivided to `edge`, its end caps' rows and their
+    targets, the right cap lifted by 1 along z: ``(points (N, 3), ends (L,), targets (L, 3))``."""
+    pts = np.asarray(trimesh.creation.box(extents=(4, 1, 1)).subdivide_to_size(edge).vertices)
     ends = np.flatnonzero(np.abs(pts[:, 0]) > 1.99)
     targets = pts[ends].copy()
     targets[pts[ends, 0] > 0, 2] += 1.0
+    return pts, ends, targets
+
+
+def lifted_bar(num_nodes: int = 20, weight=None):
+    """`lifted_bar_points` at edge 0.5 as a model with its handles: ``(model, sources (L, 3),
+    targets (L, 3))``. With 20 nodes its solves take the dense linear path. `weight`
+    defaults to the model's default family."""
+    pts, ends, targets = lifted_bar_points()
     extra = {} if weight is None else {"weight": weight}
     model = rd.ReducedModel.from_points(pts, num_nodes, **extra)
     return model, pts[ends], targets

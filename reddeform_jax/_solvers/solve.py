@@ -36,8 +36,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from .._energy.abstract import AbstractEnergy
 from .._energy.registry import as_energy
 from .._geometry.rigid import RigidTransforms
-from .._geometry.validate import (check_choice, check_points, is_concrete, is_traced,
-                                  outside_traces)
+from .._geometry.validate import check_choice, check_points, is_concrete, is_traced, outside_traces
 from .._linear.cg import normal_preconditioner, pcg, rotated_preconditioner, rotation_mv
 from .._linear.jacobian import curvature
 from .._linear.linear_solvers import AbstractLinearSolver, as_linear_solver

@@ -7,6 +7,7 @@ import textwrap
 
 import numpy as np
 import pytest
+from helpers import lifted_bar_points
 
 import reddeform_jax as rd
 from reddeform_jax._app.demo import bar_scene
@@ -55,12 +56,8 @@ def test_float32_solve_matches_float64():
 def test_float32_far_from_the_origin_is_as_accurate_as_its_coordinates():
     # The blend is written about the node centroid, so a shape at 1e6 deforms to within
     # about an ulp of its coordinates (0.0625 there) instead of several.
-    import trimesh
 
-    pts = np.asarray(trimesh.creation.box(extents=(4, 1, 1)).subdivide_to_size(0.5).vertices)
-    ends = np.flatnonzero(np.abs(pts[:, 0]) > 1.99)
-    targets = pts[ends].copy()
-    targets[pts[ends, 0] > 0, 2] += 1.0
+    pts, ends, targets = lifted_bar_points()
     near = rd.ReducedModel.from_points(pts.astype(np.float32), 20)
     ref = rd.deform(near, rd.solve(near, pts[ends], targets).transforms, pts.astype(np.float32))
     offset = np.array([1e6, -1e6, 1e6])

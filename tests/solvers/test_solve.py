@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import trimesh
+from helpers import lifted_bar_points
 
 import reddeform_jax as rd
 
@@ -440,12 +441,7 @@ def test_prepared_solve_under_jit_compiles_once_and_differentiates(smooth):
 
 @pytest.fixture(scope="module")
 def coarse_bar():
-    """The 4 x 1 x 1 box at edge 0.5, its end-cap vertices and a lift of the right cap."""
-    pts = np.asarray(trimesh.creation.box(extents=(4, 1, 1)).subdivide_to_size(0.5).vertices)
-    ends = np.flatnonzero(np.abs(pts[:, 0]) > 1.99)
-    targets = pts[ends].copy()
-    targets[pts[ends, 0] > 0, 2] += 1.0
-    return pts, ends, targets
+    return lifted_bar_points()
 
 
 # The dense path (20 nodes), and PCG with a coarse level (80).

@@ -6,8 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import trimesh
-from helpers import lifted_bar
+from helpers import lifted_bar, lifted_bar_points
 
 import reddeform_jax as rd
 from reddeform_jax.internal import as_linear_solver, as_solver
@@ -82,10 +81,7 @@ def test_both_forms_give_identical_solutions(bar, name, keywords, obj):
 @pytest.mark.slow
 def test_both_forms_give_identical_solutions_on_the_cg_path():
     """80 nodes, PCG with a coarse level and the exact Hessian."""
-    pts = np.asarray(trimesh.creation.box(extents=(4, 1, 1)).subdivide_to_size(0.25).vertices)
-    ends = np.flatnonzero(np.abs(pts[:, 0]) > 1.99)
-    targets = pts[ends].copy()
-    targets[pts[ends, 0] > 0, 2] += 1.0
+    pts, ends, targets = lifted_bar_points(0.25)
     model = rd.ReducedModel.from_points(pts, 80)
     old = rd.solve(model, pts[ends], targets, linear_solver="cg", cg_rtol=1e-4, max_steps=40)
     new = rd.solve(model, pts[ends], targets, solver=rd.GaussNewton(max_steps=40),
