@@ -97,7 +97,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
             eye = jnp.broadcast_to(jnp.eye(3, dtype=rotation.dtype), rotation.shape)
             return self.problem.rest_preconditioner, eye
         precision = self.options.linear.inverse_precision
-        return _zeros(eqx.filter_eval_shape(_preconditioner_of, jac, precision)), rotation
+        return _zeros(eqx.filter_eval_shape(preconditioner_of, jac, precision)), rotation
 
     def _refresh(self, jac, rotation, state):
         """The preconditioner at node rotations `rotation`: the last one built, turned
@@ -111,7 +111,7 @@ class StructuredNewtonDescent(optx.AbstractDescent):
         stale = is_stale(jac, turn)
         precision = self.options.linear.inverse_precision
         precondition = jax.lax.cond(
-            stale, lambda: _preconditioner_of(jac, precision), lambda: state.precondition
+            stale, lambda: preconditioner_of(jac, precision), lambda: state.precondition
         )
         built_at = jnp.where(stale, rotation, state.built_at)
         turn = jnp.where(stale, jnp.eye(3, dtype=turn.dtype), turn)
@@ -288,7 +288,7 @@ def is_stale(jac: BlockJacobian, turn: Float[Array, "n 3 3"]) -> Bool[Array, ""]
     return jnp.min(jnp.concatenate(cos)) < np.cos(REBUILD_ANGLE)
 
 
-def _preconditioner_of(jac: BlockJacobian, precision: str):
+def preconditioner_of(jac: BlockJacobian, precision: str):
     """The undamped steps' PCG preconditioner: of ``J^T J`` with its regularisation."""
     return normal_preconditioner(jac, jac.regularisation(), precision)
 

@@ -53,7 +53,7 @@ from .common import (
 )
 from .jaxopt_lm import JaxoptLM
 from .linearize_project import LinearizeProject
-from .optimistix_gn import GaussNewton, LevenbergMarquardt, _preconditioner_of, is_stale
+from .optimistix_gn import GaussNewton, LevenbergMarquardt, preconditioner_of, is_stale
 from .problem import Problem, chart, sum_squares
 from .results import RESULTS, final_result
 
@@ -271,7 +271,7 @@ def _gauss_newton_inverse(problem: Problem, jac, pose: RigidTransforms, precisio
         return normal_preconditioner(jac, 0.0, precision)
     turn = pose.rotation_matrix
     stale = is_stale(jac, turn)
-    precondition = jax.lax.cond(stale, lambda: _preconditioner_of(jac, precision),
+    precondition = jax.lax.cond(stale, lambda: preconditioner_of(jac, precision),
                                 lambda: problem.rest_preconditioner)  # fmt: skip
     eye = jnp.broadcast_to(jnp.eye(3, dtype=turn.dtype), turn.shape)
     return rotated_preconditioner(precondition, jnp.where(stale, eye, turn))
