@@ -53,7 +53,7 @@ from .common import (
 )
 from .jaxopt_lm import JaxoptLM
 from .linearize_project import LinearizeProject
-from .optimistix_gn import GaussNewton, LevenbergMarquardt, preconditioner_of, is_stale
+from .optimistix_gn import GaussNewton, LevenbergMarquardt, is_stale, preconditioner_of
 from .problem import Problem, chart, sum_squares
 from .results import RESULTS, final_result
 
