@@ -38,7 +38,8 @@ def is_concrete(*xs) -> bool:
 def host_nearest(nodes: np.ndarray, points: np.ndarray, k: int) -> np.ndarray:
     """KD-tree query on the host: `(n, 3)`, `(N, 3)` -> `(N, k)` int32, nearest first."""
     tree = scipy.spatial.cKDTree(np.asarray(nodes, dtype=np.float64))
-    _, idx = tree.query(np.asarray(points, dtype=np.float64), k=k)
+    # Every core: the query is per point (43k points, 300 nodes, 2 cores: 1.4x faster).
+    _, idx = tree.query(np.asarray(points, dtype=np.float64), k=k, workers=-1)
     return np.asarray(idx, dtype=np.int32).reshape(len(points), k)
 
 
