@@ -4,6 +4,8 @@ Each returns plain numpy or jax arrays and a `ReducedModel`; a test file wraps t
 needs in a fixture of the scope it wants.
 """
 
+import types
+
 import jax.numpy as jnp
 import numpy as np
 import trimesh
@@ -80,3 +82,23 @@ def random_pose(num_nodes: int, scale: float, rng: np.random.Generator) -> rd.Ri
     """Node transforms ``exp(xi)`` of identity, ``xi`` normal of scale `scale`, `(n, 6)`."""
     xi = jnp.asarray(rng.normal(size=(num_nodes, 6)) * scale)
     return rd.RigidTransforms.identity(num_nodes).retract_exp(xi)
+
+
+def stand_in_solve(converged: bool = True, seen: dict | None = None):
+    """A stand-in for `rd.solve` (for `monkeypatch.setattr(rd, "solve", ...)`): identity
+    transforms after 7 steps, with every field the command line reads. The model it was
+    called with goes to ``seen["model"]``."""
+
+    def solve(model, sources, targets, energy="generalized", solver="gauss_newton", **kw):
+        assert sources.shape == targets.shape and sources.shape[1] == 3
+        if seen is not None:
+            seen["model"] = model
+        result = rd.RESULTS.successful if converged else rd.RESULTS.max_steps_reached
+        return types.SimpleNamespace(
+            transforms=rd.RigidTransforms.identity(model.num_nodes),
+            converged=np.array(converged), num_steps=np.array(7), energy=np.array(0.5),
+            max_handle_error=np.array(0.25), result=result,
+            energy_terms={"deformation": np.array(0.25), "constraint": np.array(0.25)},
+        )
+
+    return solve

@@ -6,12 +6,12 @@ import signal
 import subprocess
 import sys
 import time
-import types
 from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
+from helpers import stand_in_solve
 
 import reddeform_jax as rd
 from reddeform_jax import cli
@@ -194,21 +194,8 @@ def test_subprocess_bad_json_exits_2_without_traceback(tmp_path, mesh_path):
     assert out.read_text() == "precious"
 
 
-def _fake_solve(converged):
-    def solve(model, sources, targets, energy="generalized", solver="gauss_newton", **kw):
-        assert sources.shape == targets.shape and sources.shape[1] == 3
-        transforms = rd.RigidTransforms.identity(model.num_nodes)
-        result = rd.RESULTS.successful if converged else rd.RESULTS.max_steps_reached
-        return types.SimpleNamespace(
-            transforms=transforms, converged=np.array(converged), num_steps=np.array(7),
-            energy=np.array(0.5), max_handle_error=np.array(0.25), result=result,
-            energy_terms={"deformation": np.array(0.25), "constraint": np.array(0.25)},
-        )
-    return solve
-
-
 def test_not_converged_exits_3_and_writes_nothing(tmp_path, mesh_path, capsys, monkeypatch):
-    monkeypatch.setattr(rd, "solve", _fake_solve(False), raising=False)
+    monkeypatch.setattr(rd, "solve", stand_in_solve(False), raising=False)
     h = _handles(tmp_path, GOOD)
     out = tmp_path / "out.obj"
     out.write_text("precious")
@@ -222,7 +209,7 @@ def test_not_converged_exits_3_and_writes_nothing(tmp_path, mesh_path, capsys, m
 
 def test_deform_wiring_with_a_stand_in_solver(tmp_path, mesh_path, capsys, monkeypatch):
     """The CLI around the solve (load, parse, deform, write) with a stand-in solve."""
-    monkeypatch.setattr(rd, "solve", _fake_solve(True), raising=False)
+    monkeypatch.setattr(rd, "solve", stand_in_solve(True), raising=False)
     h = _handles(tmp_path, GOOD)
     out = tmp_path / "out.ply"
     code = cli.main(["deform", str(mesh_path), "--handles", str(h), "--out", str(out),
@@ -284,7 +271,7 @@ def test_unwritable_png_is_refused_before_any_work(tmp_path, mesh_path, capsys, 
 def test_a_failed_second_write_leaves_no_first_file(tmp_path, mesh_path, capsys, monkeypatch):
     """The OBJ is committed only with the PNG: a failure on the way to the PNG undoes it,
     and an existing OBJ comes back unchanged."""
-    monkeypatch.setattr(rd, "solve", _fake_solve(True), raising=False)
+    monkeypatch.setattr(rd, "solve", stand_in_solve(True), raising=False)
     real_replace = cli.os.replace
 
     def replace(src, dst):
@@ -328,7 +315,7 @@ def test_commit_outputs_is_all_or_nothing_on_an_interrupt(tmp_path, monkeypatch)
 
 @pytest.mark.parametrize("spelling", ["same", "dot", "symlink", "hardlink"])
 def test_out_must_not_be_the_input_mesh(tmp_path, mesh_path, capsys, monkeypatch, spelling):
-    monkeypatch.setattr(rd, "solve", _fake_solve(True), raising=False)
+    monkeypatch.setattr(rd, "solve", stand_in_solve(True), raising=False)
     monkeypatch.chdir(tmp_path)
     obj = tmp_path / "x.obj"
     trimesh.load(mesh_path, process=False).export(obj)
@@ -349,7 +336,7 @@ def test_out_must_not_be_the_input_mesh(tmp_path, mesh_path, capsys, monkeypatch
 
 
 def test_png_must_not_be_the_out_file(tmp_path, mesh_path, capsys, monkeypatch):
-    monkeypatch.setattr(rd, "solve", _fake_solve(True), raising=False)
+    monkeypatch.setattr(rd, "solve", stand_in_solve(True), raising=False)
     picture = tmp_path / "p.png"
     picture.write_bytes(b"precious")
     (tmp_path / "out.obj").symlink_to(picture)
@@ -389,7 +376,7 @@ def _checking_solve(seen):
         jax.eval_shape(lambda m: rd.energy_moments(m, kind=energy, method=method,
                                                    quadrature=quadrature), model)
         seen[model.weight] = (energy, method, quadrature)
-        return _fake_solve(True)(model, sources, targets)
+        return stand_in_solve(True)(model, sources, targets)
 
     return solve
 
@@ -443,7 +430,7 @@ def test_every_weight_solves_by_default(tmp_path, capsys):
 
 
 def test_disconnected_graph_warning_is_one_line(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(rd, "solve", _fake_solve(True), raising=False)
+    monkeypatch.setattr(rd, "solve", stand_in_solve(True), raising=False)
     a = trimesh.creation.icosphere(subdivisions=1)
     b = a.copy()
     b.apply_translation([100.0, 0, 0])
@@ -461,7 +448,7 @@ def test_disconnected_graph_warning_is_one_line(tmp_path, capsys, monkeypatch):
 
 
 def test_progress_is_one_line_per_phase(tmp_path, mesh_path, capsys, monkeypatch):
-    monkeypatch.setattr(rd, "solve", _fake_solve(True), raising=False)
+    monkeypatch.setattr(rd, "solve", stand_in_solve(True), raising=False)
     code = cli.main(_good_run(tmp_path, mesh_path, "--out", str(tmp_path / "o.obj"), "--png",
                               str(tmp_path / "p.png")))
     out = capsys.readouterr().out.splitlines()
@@ -506,7 +493,7 @@ def test_a_repeated_run_builds_no_model_and_traces_no_solve(tmp_path, mesh_path,
 
 
 def test_a_stored_program_repeats_the_warnings_of_its_model(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(rd, "solve", _fake_solve(True), raising=False)
+    monkeypatch.setattr(rd, "solve", stand_in_solve(True), raising=False)
     a = trimesh.creation.icosphere(subdivisions=1)
     b = a.copy()
     b.apply_translation([100.0, 0, 0])
@@ -627,7 +614,7 @@ def test_a_second_run_compiles_nothing_new(tmp_path):
 
 
 def test_no_cache_flag_writes_no_cache(tmp_path, mesh_path, capsys, monkeypatch):
-    monkeypatch.setattr(rd, "solve", _fake_solve(True), raising=False)
+    monkeypatch.setattr(rd, "solve", stand_in_solve(True), raising=False)
     monkeypatch.setenv("REDDEFORM_CACHE_DIR", str(tmp_path / "cache"))
     assert cli.main(_good_run(tmp_path, mesh_path, "--out", str(tmp_path / "o.obj"),
                               "--no-cache", "--quiet")) == 0

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import trimesh
+from helpers import stand_in_solve
 
 import reddeform_jax as rd
 from reddeform_jax._geometry import geodesic as _geodesic
@@ -316,21 +317,11 @@ def test_unused_vertices_are_reported_and_bound():
 def test_cli_deform_builds_a_geodesic_model_by_default(tmp_path, capsys, monkeypatch, extra,
                                                         distance):
     import json
-    import types
 
     from reddeform_jax import cli
 
     seen = {}
-
-    def solve(model, sources, targets, **kw):
-        seen["model"] = model
-        return types.SimpleNamespace(
-            transforms=rd.RigidTransforms.identity(model.num_nodes),
-            converged=np.array(True), num_steps=np.array(1), energy=np.array(0.0),
-            max_handle_error=np.array(0.0),
-        )
-
-    monkeypatch.setattr(rd, "solve", solve, raising=False)
+    monkeypatch.setattr(rd, "solve", stand_in_solve(seen=seen), raising=False)
     v, f = tuning_fork()
     path = tmp_path / "fork.obj"
     trimesh.Trimesh(v, f, process=False).export(path)
