@@ -503,24 +503,43 @@ def _program_store(cache: Path | None):
     return None if cache is None else ProgramStore(cache / "programs")
 
 
-def _solve_and_deform(quiet, cache, targets, stored, build):
-    """Run a command's solve program on ``targets``, with one progress line: the
-    ``stored`` `Program`, else the one ``build()`` returns (``(function, facts)``, from
-    `_solve_function`), stored for the next run; ``stored`` is a ``(store, key, program)``
-    triple (``store`` None when the cache is off, ``program`` None when not stored)."""
+@dataclasses.dataclass(frozen=True)
+class _Stored:
+    """Where a command's solve program is stored (`store` None when the cache is off),
+    under which `key`, and the `program` found there (None when none is)."""
+
+    store: object = None  # `reddeform_jax._app.programs.ProgramStore`
+    key: str | None = None
+    program: object = None  # `reddeform_jax._app.programs.Program`
+
+
+def _stored_program(cache, *parts) -> _Stored:
+    """The stored solve program of a command built from ``parts``, if there is one."""
+    store = _program_store(cache)
+    if store is None:
+        return _Stored()
+    key = store.key(*parts)
+    return _Stored(store, key, store.load(key))
+
+
+def _solve_and_deform(quiet, cache, targets, stored: _Stored, build):
+    """Run a command's solve program on ``targets``, with one progress line: the stored
+    one, else the one ``build()`` returns (``(function, facts)``, from `_solve_function`),
+    stored for the next run."""
     import numpy as np
 
     from ._app.programs import build as build_program
     from ._solvers.results import result_of_code
 
-    store, key, program = stored
-    facts = program.facts if program is not None else None
+    program = stored.program
     if program is None:
         fn, facts = build()
+    else:
+        facts = program.facts
     start = time.perf_counter()
     with _phase(quiet, cache, f"solve: {facts['label']}") as report:
         if program is None:
-            program = build_program(fn, (targets,), facts, store, key)
+            program = build_program(fn, (targets,), facts, stored.store, stored.key)
         out = program.run(np.asarray(targets, np.float64))
         converged = bool(out["converged"])
         steps = int(out["steps"])
@@ -529,16 +548,6 @@ def _solve_and_deform(quiet, cache, targets, stored, build):
                    {k: float(out[k]) for k in ("deformation", "constraint")},
                    result_of_code(out["result"]), out["deformed"], report.watch,
                    time.perf_counter() - start, facts)  # fmt: skip
-
-
-def _stored_program(cache, *parts):
-    """``(store, key, program)`` for `_solve_and_deform`: the program stored under the
-    key of ``parts``, or None."""
-    store = _program_store(cache)
-    if store is None:
-        return None, None, None
-    key = store.key(*parts)
-    return store, key, store.load(key)
 
 
 def _not_converged(solved: _Solved) -> int:
@@ -606,8 +615,8 @@ def demo(out_dir="out", *, quiet: bool = False, cache: Path | None = None) -> in
 
         scene = bar_scene()
         stored = _stored_program(cache, "demo")
-        if stored[2] is not None:
-            _stored_model_line(quiet, stored[2].facts)
+        if stored.program is not None:
+            _stored_model_line(quiet, stored.program.facts)
 
         def build():
             # The model is built only for a program that is not stored.
@@ -707,8 +716,8 @@ def deform_command(args, *, cache: Path | None = None) -> int:
     settings = {"nodes": num_nodes, "weight": args.weight, "distance": distance,
                 "energy": args.energy, "method": args.method, "solver": args.solver}
     stored = _stored_program(cache, "deform", rest, mesh.faces, indices, settings)
-    if stored[2] is not None:
-        _stored_model_line(args.quiet, stored[2].facts)
+    if stored.program is not None:
+        _stored_model_line(args.quiet, stored.program.facts)
 
     def build():
         # The model is built only for a program that is not stored.
