@@ -8,7 +8,9 @@ least-squares problems ``sum w_i r_i^2 / 2`` with the weights held fixed per rou
     w(r) = rho'(r) / r,
 
 which is the weight whose least-squares gradient ``w r`` equals ``rho'(r)`` at the current
-residual. Every kernel here has ``rho(r) = r^2 / 2 + O(r^4)``, so ``w(0) = 1`` and a
+residual. The Hessian of ``sum rho(r_i)`` has ``rho''(r)`` where the reweighted problem has
+``w(r)`` (`AbstractRobustKernel.second`): an exact gradient through a robust fit needs both
+(design.md §9). Every kernel here has ``rho(r) = r^2 / 2 + O(r^4)``, so ``w(0) = 1`` and a
 kernel with a large scale is plain least squares. The weights are written in closed form
 (no division by ``r``), so they are finite at ``r = 0`` and under autodiff.
 
@@ -23,6 +25,19 @@ scalar (a point-to-plane distance); every kernel is even in ``r``.
 | `Welsch` | ``c^2/2 (1 - exp(-(r/c)^2))`` | ``exp(-(r/c)^2)`` | bounded |
 | `GemanMcClure` | ``c^2/2 r^2 / (c^2 + r^2)`` | ``c^4 / (c^2 + r^2)^2`` | bounded |
 | `Tukey` | ``c^2/6 (1 - (1 - u)^3)``, ``u = min(1, (r/c)^2)`` | ``(1 - u)^2`` | constant |
+
+Their second derivatives, with ``u = (r/c)^2``:
+
+| kernel | ``rho''(r)`` | negative for |
+| --- | --- | --- |
+| `Quadratic` | ``1`` | never |
+| `Huber` | ``1`` for ``|r| <= c``, else ``0`` | never |
+| `Welsch` | ``(1 - 2u) exp(-u)`` | ``|r| > c / sqrt 2`` |
+| `GemanMcClure` | ``(1 - 3u) / (1 + u)^3`` | ``|r| > c / sqrt 3`` |
+| `Tukey` | ``(1 - u)(1 - 5u)`` for ``u < 1``, else ``0`` | ``c / sqrt 5 < |r| < c`` |
+
+Where ``rho'' < 0`` the robust objective curves down, so its Hessian need not be positive
+definite.
 
 The bounded kernels are not convex: started far from the answer they can lock onto a wrong
 basin. The usual remedy is to anneal the scale, large first (nearly least squares), then
@@ -85,6 +100,10 @@ class AbstractRobustKernel(eqx.Module):
         """The IRLS weight ``rho'(r) / r`` per residual, shape of ``r``; ``1`` at ``r = 0``."""
         raise NotImplementedError
 
+    def second(self, r: Float[Array, "..."]) -> Float[Array, "..."]:
+        """``rho''(r)`` per residual, shape of ``r``; ``1`` at ``r = 0``."""
+        raise NotImplementedError
+
     def with_scale(self, scale: ArrayLike) -> AbstractRobustKernel:
         """The same kernel with another scale (traced scales are fine)."""
         return type(self)(scale)
@@ -101,6 +120,9 @@ class Quadratic(AbstractRobustKernel):
         r = jnp.asarray(r)
         return jnp.ones_like(r, dtype=jnp.result_type(r.dtype, self.scale.dtype))
 
+    def second(self, r):
+        return self.weight(r)
+
 
 class Huber(AbstractRobustKernel):
     """Quadratic up to ``|r| = c``, linear beyond: convex, the gentlest robust kernel."""
@@ -116,6 +138,10 @@ class Huber(AbstractRobustKernel):
         # c / max(a, c): equal to min(1, c / a) and never a division by zero.
         return c / jnp.maximum(a, c)
 
+    def second(self, r):
+        r, c = jnp.asarray(r), self.scale
+        return jnp.where(jnp.abs(r) <= c, 1.0, 0.0).astype(jnp.result_type(r.dtype, c.dtype))
+
 
 class Welsch(AbstractRobustKernel):
     """Welsch (Leclerc): a Gaussian weight; bounded ``rho``, residuals beyond about ``3 c``
@@ -130,6 +156,11 @@ class Welsch(AbstractRobustKernel):
         r, c = jnp.asarray(r), self.scale
         return jnp.exp(-((r / c) ** 2))
 
+    def second(self, r):
+        r, c = jnp.asarray(r), self.scale
+        u = (r / c) ** 2
+        return (1.0 - 2.0 * u) * jnp.exp(-u)
+
 
 class GemanMcClure(AbstractRobustKernel):
     """Geman-McClure: bounded ``rho`` with a weight that decays as ``(c / r)^4``."""
@@ -141,6 +172,10 @@ class GemanMcClure(AbstractRobustKernel):
     def weight(self, r):
         r, c = jnp.asarray(r), self.scale
         return c**4 / (c**2 + r**2) ** 2
+
+    def second(self, r):
+        r, c = jnp.asarray(r), self.scale
+        return c**4 * (c**2 - 3.0 * r**2) / (c**2 + r**2) ** 3
 
 
 class Tukey(AbstractRobustKernel):
@@ -157,6 +192,11 @@ class Tukey(AbstractRobustKernel):
         r, c = jnp.asarray(r), self.scale
         u = jnp.minimum((r / c) ** 2, 1.0)
         return (1.0 - u) ** 2
+
+    def second(self, r):
+        r, c = jnp.asarray(r), self.scale
+        u = jnp.minimum((r / c) ** 2, 1.0)
+        return (1.0 - u) * (1.0 - 5.0 * u)
 
 
 #: Kernels by name, the names a caller may pass as strings.

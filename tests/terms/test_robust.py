@@ -39,6 +39,21 @@ def test_weight_is_derivative_over_residual(kernel, scale):
 
 
 @pytest.mark.parametrize("kernel", ALL, ids=lambda k: k.__name__)
+@pytest.mark.parametrize("scale", [0.3, 3.0])
+def test_second_derivative_against_autodiff(kernel, scale):
+    """``rho''`` in closed form against autodiff's, and the sign the fit's Hessian check
+    relies on: negative somewhere for the bounded kernels, never for Huber."""
+    k = kernel(scale)
+    r = _residuals()
+    r = r[np.abs(np.abs(r) - scale) > 1e-6]  # Huber's and Tukey's kinks
+    d2 = jax.vmap(jax.grad(jax.grad(k.rho)))(jnp.asarray(r))
+    np.testing.assert_allclose(np.asarray(k.second(r)), np.asarray(d2), rtol=1e-10, atol=1e-12)
+    assert float(k.second(0.0)) == 1.0
+    negative = bool(np.any(np.asarray(k.second(r)) < 0))
+    assert negative == (kernel in (Welsch, GemanMcClure, Tukey))
+
+
+@pytest.mark.parametrize("kernel", ALL, ids=lambda k: k.__name__)
 def test_limits_at_zero(kernel):
     k = kernel(0.5)
     assert float(k.weight(0.0)) == 1.0
