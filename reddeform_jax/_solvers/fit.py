@@ -59,8 +59,9 @@ from .problem import Problem, chart, sum_squares
 DATA_TERMS = ("point_to_plane", "point_to_point", "symmetric")
 
 #: `FitResult.result` codes.
-CONVERGED, MAX_ITERATIONS, NO_CORRESPONDENCES, NOT_FINITE = 0, 1, 2, 3
-RESULT_NAMES = ("converged", "max_iterations", "no_correspondences", "not_finite")
+CONVERGED, MAX_ITERATIONS, NO_CORRESPONDENCES, NOT_FINITE, INDEFINITE = 0, 1, 2, 3, 4
+RESULT_NAMES = ("converged", "max_iterations", "no_correspondences", "not_finite",
+                "indefinite_hessian")  # fmt: skip
 
 _SCALE_FLOOR = 2e-3  # of the source diagonal: no adaptive kernel scale below it
 
@@ -325,23 +326,150 @@ def _loop(params: _Params, support: _Support, spec: _Spec, init: RigidTransforms
 
 
 class _Builder(eqx.Module):
-    """The final round's problem as a function of the parameters (for `_fit_argmin`)."""
+    """The final round's problem as a function of the parameters (for `_fit_argmin`), with
+    what a robust fit's last stage holds fixed: the pairs that passed the gates and the
+    kernel's final scale (world units)."""
 
     support: _Support
     pairs: _Pairs
     spec: _Spec
+    valid: Bool[Array, " N"]
+    scale: Float[Array, ""]
 
     def __call__(self, params: _Params) -> Problem:
         return _problem(params, self.support, self.pairs, self.spec)
 
+    def unit(self) -> _Builder:
+        """The same with the data weights 1 on the kept pairs, 0 elsewhere: the problem
+        whose data residuals `_robust_objective` passes through the kernel."""
+        weights = self.valid.astype(self.pairs.weights.dtype)
+        return eqx.tree_at(lambda b: b.pairs.weights, self, weights)
+
+
+def _sizes(e: Float[Array, "N m"]):
+    """Per pair of a data term's residuals ``e``: its size (signed for ``m = 1``, else the
+    length, with a zero derivative at zero) `(N,)` and the unit direction `(N, m)` it is
+    measured along (1 for ``m = 1``, whose sign cancels in ``u u^T``)."""
+    if e.shape[-1] == 1:
+        return e[:, 0], jnp.ones_like(e)
+    sq = jnp.sum(e * e, axis=-1)
+    pos = sq > 0
+    size = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+    return size, e / jnp.where(pos, size, 1.0)[:, None]
+
+
+def _robust_objective(unit: Problem, kind: str, scale, t: RigidTransforms) -> Float[Array, ""]:
+    """The robust objective ``G`` in `unit`'s normalised units at pose `t`: every term's
+    sum of squares, but the data term's (term 1, its weights 1 on the kept pairs) as
+    ``2 lambda sum_i rho(r_i)``, ``r_i`` its residual's size over ``sqrt(lambda)``; `scale`
+    the kernel's, in the same units. With the weights ``w(r_i)`` held fixed its gradient is
+    that of the reweighted least-squares problem."""
+    res = unit.residuals(t)
+    data = unit.terms[1]
+    size, _ = _sizes(res[1])
+    lam = data.weight
+    kernel = robust_kernel(kind, 1.0)
+    rho = scale**2 * kernel.rho(size / (jnp.sqrt(lam) * scale))
+    rest = sum(jnp.sum(r**2) for i, r in enumerate(res) if i != 1)
+    return rest + 2.0 * lam * jnp.sum(data.point_weights * rho)
+
+
+def _robust_hessian(unit: Problem, kind: str, scale, t: RigidTransforms):
+    """The exact Hessian of `_robust_objective` at `t`, as a product ``z -> H z`` on
+    `(n, 6)` increments, with a PCG preconditioner and the IRLS weights at `t` `(N,)`.
+
+    ``H`` is the reweighted problem's exact Hessian (``w = rho'/r`` on each pair:
+    ``2 (J^T W J + curvature)``) plus ``2 sum_i (rho''(r_i) - w_i) J_i^T u_i u_i^T J_i``,
+    ``J_i`` the data residual's Jacobian and ``u_i`` its direction (`_sizes`): the two
+    differ only in how a pair's size changes along its own direction. The extra term's
+    products are a jvp and a transposed jvp of the data residuals."""
+    data = unit.terms[1]
+    e = data.residuals(unit.nodes, t)
+    size, direction = _sizes(e)
+    kernel = robust_kernel(kind, 1.0)
+    x = size / (jnp.sqrt(data.weight) * scale)
+    kept = data.point_weights
+    weights = kept * kernel.weight(x)
+    coefficient = kept * (kernel.second(x) - kernel.weight(x))
+    weighted = unit.with_term(1, eqx.tree_at(lambda d: d.point_weights, data, weights))
+    jac = weighted.jacobian(t)
+    s = curvature(jac, weighted.residuals(t))
+    y0 = jnp.zeros(t.translation.shape[:-1] + (6,), t.translation.dtype)
+    _, jvp = jax.linearize(lambda y: data.residuals(unit.nodes, chart(t, y)), y0)
+    vjp = jax.linear_transpose(jvp, y0)
+
+    def hvp(z):
+        along = jnp.sum(direction * jvp(z), axis=-1, keepdims=True)
+        (extra,) = vjp(coefficient[:, None] * along * direction)
+        return 2.0 * (jac.normal_mv(z) + rotation_mv(s, z) + extra)
+
+    gauss = normal_preconditioner(jac)
+    return hvp, lambda r: 0.5 * gauss(r), weights
+
+
+_NEWTON_STEPS = 20  # a robust fit's last stage: Newton steps on G at most
+
+
+class _Newton(eqx.Module):
+    t: RigidTransforms
+    k: Int[Array, ""]
+    size: Float[Array, ""]  # max |x| of the last Newton step proposed
+    indefinite: Bool[Array, ""]  # its PCG met non-positive curvature
+    stuck: Bool[Array, ""]  # no fraction of it lowered G
+
+
+def _robust_newton(unit: Problem, spec: _Spec, scale, t: RigidTransforms):
+    """Newton's method on `_robust_objective` from `t` (normalised units), with the exact
+    Hessian of `_robust_hessian` and a backtracking of the step (1, 1/2, 1/4, 1/8: the
+    first that does not raise ``G``). Returns the pose, whether it is stationary (the
+    last step under the final solve's `xtol`, or too small to change ``G`` at round-off),
+    whether the Hessian there looked indefinite to PCG, and the IRLS weights there. A last
+    step of ``s`` leaves about ``s^2`` to go where Newton converges quadratically, so a
+    pose whose last step was at most ``1e3 xtol`` counts as stationary."""
+    objective = lambda t: _robust_objective(unit, spec.robust, scale, t)
+    y0 = jnp.zeros(t.translation.shape[:-1] + (6,), t.translation.dtype)
+    fractions = 0.5 ** jnp.arange(4, dtype=y0.dtype)
+
+    def body(n: _Newton) -> _Newton:
+        g = jax.grad(lambda y: objective(chart(n.t, y)))(y0)
+        hvp, precondition, _ = _robust_hessian(unit, spec.robust, scale, n.t)
+        cg = pcg(hvp, -g, precondition, rtol=1e-10, max_steps=20 * y0.size)
+        x = cg.value
+        values = jax.vmap(lambda a: objective(chart(n.t, a * x)))(fractions)
+        ok = values <= objective(n.t)
+        a = jnp.where(jnp.any(ok), fractions[jnp.argmax(ok)], 0.0)
+        return _Newton(chart(n.t, a * x), n.k + 1, jnp.max(jnp.abs(x)), cg.indefinite,
+                       ~jnp.any(ok))  # fmt: skip
+
+    xtol = spec.final_options.xtol
+    cond = lambda n: (n.k < _NEWTON_STEPS) & (n.size > xtol) & ~n.stuck
+    inf, false = jnp.asarray(jnp.inf, y0.dtype), jnp.asarray(False)
+    last = jax.lax.while_loop(cond, body, _Newton(t, jnp.asarray(0), inf, false, false))
+    stationary = last.size <= 1e3 * xtol
+    _, _, weights = _robust_hessian(unit, spec.robust, scale, last.t)
+    return last.t, stationary, last.indefinite, weights
+
 
 @eqx.filter_custom_vjp
 def _fit_argmin(params: _Params, builder: _Builder, init: RigidTransforms):
-    """The minimiser (world units) of ``builder(params)`` from `init`, with its implicit
-    gradient w.r.t. `params` (the pairs and weights in `builder` held fixed)."""
+    """The fit's answer (world units) from `init` with the pairs in `builder` held fixed,
+    with its implicit gradient w.r.t. `params`: the minimiser of ``builder(params)``
+    (least squares), or for a robust kernel a stationary point of the robust objective at
+    the kernel's final scale (`_robust_newton`, from that minimiser). Returns it, whether
+    it was met, the steps, whether the robust Hessian looked indefinite there, and the
+    data weights there `(N,)`."""
+    spec = builder.spec
     problem = builder(params)
-    raw = gauss_newton(problem, problem.to_local(init), builder.spec.final_options)
-    return problem.to_world(raw.transforms), raw.converged, raw.num_steps
+    raw = gauss_newton(problem, problem.to_local(init), spec.final_options)
+    if spec.robust is None:
+        false = jnp.asarray(False)
+        return problem.to_world(raw.transforms), raw.converged, raw.num_steps, false, \
+            builder.pairs.weights
+    unit = builder.unit()(params)
+    t, stationary, indefinite, weights = _robust_newton(
+        unit, spec, builder.scale / unit.scale, raw.transforms
+    )
+    return unit.to_world(t), stationary, raw.num_steps, indefinite, weights
 
 
 @_fit_argmin.def_fwd
@@ -358,22 +486,40 @@ def _fit_argmin_bwd(solution, grad_out, perturbed, params, builder, init):
     zeros_like = lambda a, g: jnp.zeros_like(a) if g is None else g
     ct = RigidTransforms(zeros_like(solution.quat_wxyz, ct.quat_wxyz),
                          zeros_like(solution.translation, ct.translation))  # fmt: skip
-    fixed = builder(jax.lax.stop_gradient(params))
+    robust = builder.spec.robust is not None
+    of = builder.unit() if robust else builder
+    fixed = of(jax.lax.stop_gradient(params))
     base = fixed.to_local(solution)
     y0 = jnp.zeros(base.translation.shape[:-1] + (6,), base.translation.dtype)
     _, pull = jax.vjp(lambda y: fixed.to_world(chart(base, y)), y0)
     (y_bar,) = pull(ct)
 
-    def grad_y(p: _Params):
-        problem = builder(p)
-        return jax.grad(lambda y: sum_squares(problem.residuals(chart(base, y))))(y0)
+    if robust:
+        # The stationarity of the robust objective G (design.md §9): its exact Hessian has
+        # rho'' where the reweighted problem has w, and so has the cross term, which
+        # autodiff takes from G itself. The normalisation carries no gradient.
+        scale = builder.scale / fixed.scale
+        hvp, precondition, _ = _robust_hessian(fixed, builder.spec.robust, scale, base)
 
-    # The exact Hessian 2 (J^T J + blockdiag(0, S)), as in `solve`'s implicit gradient.
-    jac = fixed.jacobian(base)
-    s = curvature(jac, fixed.residuals(base))
-    hvp = lambda z: 2.0 * (jac.normal_mv(z) + rotation_mv(s, z))
-    gauss = normal_preconditioner(jac)
-    z = pcg(hvp, y_bar, lambda r: 0.5 * gauss(r), rtol=1e-12, max_steps=20 * y0.size).value
+        def grad_y(p: _Params):
+            unit = of(p)
+            f = lambda y: _robust_objective(unit, builder.spec.robust, scale, chart(base, y))
+            return jax.grad(f)(y0)
+    else:
+
+        def grad_y(p: _Params):
+            problem = builder(p)
+            return jax.grad(lambda y: sum_squares(problem.residuals(chart(base, y))))(y0)
+
+        # The exact Hessian 2 (J^T J + blockdiag(0, S)), as in `solve`'s implicit gradient.
+        jac = fixed.jacobian(base)
+        s = curvature(jac, fixed.residuals(base))
+        hvp = lambda z: 2.0 * (jac.normal_mv(z) + rotation_mv(s, z))
+        gauss = normal_preconditioner(jac)
+        precondition = lambda r: 0.5 * gauss(r)
+    # An indefinite robust Hessian stops PCG at its first direction of non-positive
+    # curvature; the forward pass has then reported it in the fit's result.
+    z = pcg(hvp, y_bar, precondition, rtol=1e-12, max_steps=20 * y0.size).value
     _, pull_theta = jax.vjp(grad_y, params)
     (theta_bar,) = pull_theta(-z)
     return jax.tree_util.tree_map(lambda g, p: g if p else None, theta_bar, perturbed)
@@ -385,9 +531,11 @@ def _fit_jit(params: _Params, support: _Support, spec: _Spec, init: RigidTransfo
     t0 = jax.lax.stop_gradient(last.t)
     k = jnp.asarray(spec.max_iterations)  # the final scale
     stopped = jax.lax.stop_gradient(params)
-    pairs, _, (corr, _, valid) = _associate(stopped, support, spec, binding, t0, k, diagonal)
-    pairs = jax.lax.stop_gradient(pairs)
-    t, solved, _ = _fit_argmin(params, _Builder(support, pairs, spec), t0)
+    pairs, scale, (corr, _, valid) = _associate(stopped, support, spec, binding, t0, k,
+                                                diagonal)  # fmt: skip
+    pairs, scale = jax.lax.stop_gradient((pairs, scale))
+    builder = _Builder(support, pairs, spec, valid, scale)
+    t, solved, _, indefinite, weights = _fit_argmin(params, builder, t0)
     model = params.model
     binding = _bindings(params, support)
     points = blend(model.nodes, t, params.sources, binding)
@@ -395,10 +543,11 @@ def _fit_jit(params: _Params, support: _Support, spec: _Spec, init: RigidTransfo
     result = jnp.where(
         ~finite, NOT_FINITE,
         jnp.where(~jnp.any(valid), NO_CORRESPONDENCES,
-                  jnp.where(last.done & solved, CONVERGED, MAX_ITERATIONS)),
+                  jnp.where(indefinite, INDEFINITE,
+                            jnp.where(last.done & solved, CONVERGED, MAX_ITERATIONS))),
     )  # fmt: skip
     return FitResult(t, points, result.astype(jnp.int32), last.k, valid, pairs.partners,
-                     pairs.weights, last.report)  # fmt: skip
+                     jax.lax.stop_gradient(weights), last.report)  # fmt: skip
 
 
 def fit(
