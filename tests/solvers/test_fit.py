@@ -136,6 +136,59 @@ def test_gradients_match_central_differences(bar):
         np.testing.assert_allclose(float(jnp.sum(g * d)), fd, rtol=1e-3, atol=1e-6)
 
 
+@pytest.fixture(scope="module")
+def noisy_bar():
+    """A smaller bent bar (16 nodes, 600 scan points) whose scan has noise along its
+    normals (0.01) and every 20th point 0.1 off the surface: residuals on every side of
+    a kernel's scale of 0.03."""
+    mesh = trimesh.creation.box(extents=[4.0, 1.0, 1.0]).subdivide().subdivide()
+    pts = np.asarray(mesh.vertices)
+    model = rd.ReducedModel.from_points(pts, num_nodes=16, seed=0)
+    x = pts[:, 0]
+    h = np.flatnonzero((x < -1.9) | (x > 1.9))
+    goal = pts[h].copy()
+    goal[x[h] > 1.9, 1] += 0.5
+    truth = np.asarray(rd.deform(model, rd.solve(model, pts[h], goal).transforms, pts))
+    bent = trimesh.Trimesh(truth, mesh.faces, process=False)
+    scan, face = trimesh.sample.sample_surface(bent, 600, seed=0)
+    normals = np.asarray(bent.face_normals[face])
+    off = 0.01 * np.random.default_rng(0).normal(size=(len(scan), 1))
+    off[::20] += 0.1
+    return model, pts, np.asarray(scan) + off * normals, normals
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kernel", ["huber", "welsch"])
+def test_robust_gradients_match_central_differences(noisy_bar, kernel):
+    """With a robust kernel at a given scale the fit's answer is a stationary point of the
+    robust objective, and its gradient (rho'' in the Hessian and the cross term) matches
+    central differences of the whole fit; differentiating the last reweighted problem
+    with its weights held as data was off by 5-300% here."""
+    model, pts, scan, normals = noisy_bar
+    rng = np.random.default_rng(1)
+    weights = jnp.asarray(rng.normal(size=pts.shape))
+    kw = {"max_angle": None, "max_distance": 10.0, "robust": kernel, "robust_scale": 0.03}
+
+    def fitted(tp, tn, sigma):
+        return rd.fit(eqx_replace(model, sigma), pts, tp, target_normals=tn, **kw)
+
+    args = (jnp.asarray(scan), jnp.asarray(normals), model.sigma)
+    result = fitted(*args)
+    # Huber's rounds keep trading a few pairs here (out of rounds): the last stage, at the
+    # last pairs, is what is differentiated either way.
+    assert RESULT_NAMES[int(result.result)] in ("converged", "max_iterations")
+    assert 0.02 < float(jnp.mean(result.weights < 0.5)) < 0.2  # the kernel matters here
+    grads = jax.grad(lambda *a: jnp.sum(weights * fitted(*a).points), argnums=(0, 1, 2))(*args)
+    eps = 1e-5
+    for i, g in enumerate(grads):
+        d = jnp.asarray(rng.normal(size=args[i].shape))
+        up, dn = (fitted(*[a + s * eps * d if j == i else a for j, a in enumerate(args)])
+                  for s in (1, -1))  # fmt: skip
+        np.testing.assert_array_equal(np.asarray(up.partners), np.asarray(dn.partners))
+        fd = float(jnp.sum(weights * (up.points - dn.points))) / (2 * eps)
+        np.testing.assert_allclose(float(jnp.sum(g * d)), fd, rtol=1e-4)
+
+
 def eqx_replace(model, sigma):
     import equinox as eqx
 
@@ -214,3 +267,53 @@ def test_a_warm_fit_and_a_new_progress_callable_compile_nothing(bar):
     assert set(second[0][1]) == set(result.report)
     with pytest.raises(TypeError, match="progress"):
         rd.fit(model, pts, scan, progress=3, **kw)
+
+
+@pytest.mark.parametrize("projected", [True, False], ids=["plane", "point"])
+def test_robust_hessian_is_the_autodiff_hessian(projected):
+    """The robust objective's Hessian as the fit forms it (the reweighted problem's exact
+    Hessian and the ``rho'' - w`` correction along each pair's direction) against
+    autodiff's Hessian of the objective under the exponential update, at a pose whose
+    residuals straddle Welsch's inflection; there it is indefinite, and PCG says so."""
+    from helpers import scattered_handles
+
+    from reddeform_jax._linear.cg import pcg
+    from reddeform_jax._solvers.fit import _robust_hessian, _robust_objective
+    from reddeform_jax._solvers.problem import Problem, chart
+    from reddeform_jax._terms.pairs import PairTerm
+    from reddeform_jax._terms.points import PointTerm
+
+    model, sources, targets, binding, pose = scattered_handles(6, 40, spread=0.3)
+    rng = np.random.default_rng(2)
+    kept = jnp.asarray(rng.uniform(size=40) > 0.1, jnp.float64)
+    projector = None
+    if projected:
+        n = rng.normal(size=(40, 3))
+        projector = jnp.asarray(n / np.linalg.norm(n, axis=1, keepdims=True))[:, None, :]
+    data = PointTerm(sources, targets, binding, jnp.asarray(50.0), None, kept, projector)
+    unit = Problem.of_terms(model.nodes, (PairTerm(rd.energy_moments(model)), data), 0,
+                            model.sigma)  # fmt: skip
+    t = unit.to_local(pose)
+    e = unit.terms[1].residuals(unit.nodes, t)
+    sizes = np.linalg.norm(np.asarray(e), axis=1)[np.asarray(kept) > 0] / np.sqrt(50.0)
+    scale = float(np.median(sizes))  # half the pairs beyond the scale: rho'' < 0 there
+    num = 6 * model.num_nodes
+    f = lambda y: _robust_objective(unit, "welsch", scale, chart(t, y.reshape(-1, 6)))
+    hess = np.asarray(jax.jit(jax.hessian(f))(jnp.zeros(num)))
+
+    @jax.jit
+    def columns(eye):
+        hvp, _, _ = _robust_hessian(unit, "welsch", scale, t)
+        return jax.vmap(hvp)(eye.reshape(num, -1, 6)).reshape(num, num)
+
+    columns = columns(jnp.eye(num))
+    np.testing.assert_allclose(np.asarray(columns), hess, atol=1e-9 * np.abs(hess).max())
+    assert np.linalg.eigvalsh(hess).min() < 0
+    b = jnp.asarray(rng.normal(size=(model.num_nodes, 6)))
+
+    @jax.jit
+    def indefinite(b):
+        hvp, precondition, _ = _robust_hessian(unit, "welsch", scale, t)
+        return pcg(hvp, b, precondition, rtol=1e-12, max_steps=20 * num).indefinite
+
+    assert bool(indefinite(b))
