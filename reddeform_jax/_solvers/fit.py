@@ -21,10 +21,12 @@ A fit alternates, for at most ``max_iterations`` rounds:
 It stops when under ``correspondence_tol`` of the pairs changed and the nodes moved by
 under ``xtol`` of the node diagonal in a round, once the robust scale is at its final
 value. One last solve at the last correspondences and weights, to convergence, gives the
-result; its gradient is implicit (`_fit_argmin`): the correspondences and robust weights
-are held at their final values and the transforms are the minimiser of that weighted
-least-squares problem, so ``theta_bar = -(d grad_y E / d theta)^T H^{-1} y_bar`` with the
-exact Hessian, as in `reddeform_jax._solvers.solve`.
+result; with a robust kernel Newton steps on the robust objective (its exact Hessian has
+``rho''``) go on from there to a stationary point of it (`_robust_newton`). The gradient is
+implicit (`_fit_argmin`): the correspondences and the kernel's final scale are held at
+their final values and the transforms solve the stationarity condition, so
+``theta_bar = -(d grad_y E / d theta)^T H^{-1} y_bar`` with the exact Hessian, as in
+`reddeform_jax._solvers.solve` (design.md §9).
 """
 
 from __future__ import annotations
@@ -73,12 +75,16 @@ class FitResult(eqx.Module):
     - `transforms`: the fitted `RigidTransforms` `(n,)` (differentiable, see `fit`).
     - `points`: `(N, 3)` the fitted source points ``D(u_i)``.
     - `result`: int code, `RESULT_NAMES[result]`: 0 converged (correspondences and
-      transforms settled and the last solve met its tolerance), 1 out of rounds, 2 no
-      valid correspondence in the last round, 3 a non-finite result.
+      transforms settled and the last solve met its tolerance), 1 out of rounds (or the
+      last solve short of its tolerance), 2 no valid correspondence in the last round, 3 a
+      non-finite result, 4 ``indefinite_hessian``: with a bounded robust kernel, the
+      robust objective's Hessian showed non-positive curvature at the answer (a saddle,
+      not known to be a minimiser; its gradient is not to be trusted).
     - `converged`: ``result == 0``.
     - `num_iterations`: rounds taken.
     - `valid`: `(N,)` bool, the source points that had a partner in the last round;
-      `partners` `(N,)` int, their target points; `weights` `(N,)` their robust weights.
+      `partners` `(N,)` int, their target points; `weights` `(N,)` their robust weights
+      at the answer (not differentiated).
     - `report`: per round (arrays `(max_iterations,)`, NaN past `num_iterations`):
       ``"valid"`` (fraction of source points with a partner), ``"distance"`` (mean
       distance to the partner, world units), ``"residual"`` (RMS data residual),
@@ -462,9 +468,8 @@ def _fit_argmin(params: _Params, builder: _Builder, init: RigidTransforms):
     problem = builder(params)
     raw = gauss_newton(problem, problem.to_local(init), spec.final_options)
     if spec.robust is None:
-        false = jnp.asarray(False)
-        return problem.to_world(raw.transforms), raw.converged, raw.num_steps, false, \
-            builder.pairs.weights
+        t, weights = problem.to_world(raw.transforms), builder.pairs.weights
+        return t, raw.converged, raw.num_steps, jnp.asarray(False), weights
     unit = builder.unit()(params)
     t, stationary, indefinite, weights = _robust_newton(
         unit, spec, builder.scale / unit.scale, raw.transforms
@@ -591,8 +596,8 @@ def fit(
     - `robust`: None (least squares) or a kernel name (``"huber"``, ``"welsch"``,
       ``"tukey"``, ``"geman_mcclure"``), run as IRLS; `robust_scale` its final scale in
       world units (default: adaptive, 2.5 MAD of each round's residuals, at least 0.2% of
-      the sources' diagonal). The scale is annealed geometrically from `max_distance`
-      over `anneal_rounds`.
+      the sources' diagonal; exact gradients need a given scale, see below). The scale is
+      annealed geometrically from `max_distance` over `anneal_rounds`.
     - `landmarks`: None or ``(indices, targets)``: `(K,)` rows of `source_points` and
       their `(K, 3)` target positions; `landmark_weight` their share relative to the data.
     - `energy`: the deformation energy, an object or its name (as for `reddeform_jax.solve`);
@@ -616,9 +621,12 @@ def fit(
 
     **Gradients** (reverse mode) w.r.t. `target_points`, `target_normals`, the landmarks'
     targets, `source_points` and the model's `nodes` and `sigma`: by implicit
-    differentiation of the last solve, whose correspondences and robust weights are held
-    at their final values (the indices are piecewise constant; the weights are treated as
-    given, as IRLS does in each round). Works under `jax.jit` (a traced scan needs
+    differentiation of the last solve, whose correspondences are held at their final
+    values (the indices are piecewise constant). With a robust kernel the answer is a
+    stationary point of the robust objective at the kernel's final scale, and the gradient
+    is exact for it (``rho''`` in the Hessian) **when `robust_scale` is given**: the
+    adaptive default scale (2.5 MAD of the last residuals) is held fixed as data, so with it
+    the gradient leaves out how the median moves. Works under `jax.jit` (a traced scan needs
     `target_normals`, and the rounds are a `lax.while_loop` up to `max_iterations`).
     Bad input (empty or non-finite points, normals of the wrong shape, landmarks out of
     range or of the wrong shape, unknown options) raises `ValueError`.

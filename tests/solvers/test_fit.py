@@ -163,7 +163,7 @@ def test_robust_gradients_match_central_differences(noisy_bar, kernel):
     """With a robust kernel at a given scale the fit's answer is a stationary point of the
     robust objective, and its gradient (rho'' in the Hessian and the cross term) matches
     central differences of the whole fit; differentiating the last reweighted problem
-    with its weights held as data was off by 5-300% here."""
+    with its weights held as data was off by 3-340% here."""
     model, pts, scan, normals = noisy_bar
     rng = np.random.default_rng(1)
     weights = jnp.asarray(rng.normal(size=pts.shape))
