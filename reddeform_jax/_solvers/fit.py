@@ -410,7 +410,7 @@ def _robust_hessian(unit: Problem, kind: str, scale, t: RigidTransforms):
         return 2.0 * (jac.normal_mv(z) + rotation_mv(s, z) + extra)
 
     gauss = normal_preconditioner(jac)
-    return hvp, lambda r: 0.5 * gauss(r), weights
+    return hvp, lambda r: 0.5 * gauss(r), weights, jac
 
 
 _NEWTON_STEPS = 20  # a robust fit's last stage: Newton steps on G at most
@@ -422,52 +422,70 @@ class _Newton(eqx.Module):
     size: Float[Array, ""]  # max |x| of the last Newton step proposed
     indefinite: Bool[Array, ""]  # its PCG met non-positive curvature
     stuck: Bool[Array, ""]  # no fraction of it lowered G
+    g0: Float[Array, ""]  # |grad G| at the start
 
 
 def _robust_newton(unit: Problem, spec: _Spec, scale, t: RigidTransforms):
     """Newton's method on `_robust_objective` from `t` (normalised units), with the exact
-    Hessian of `_robust_hessian` and a backtracking of the step (1, 1/2, 1/4, 1/8: the
-    first that does not raise ``G``). Returns the pose, whether it is stationary (the
-    last step under the final solve's `xtol`, or too small to change ``G`` at round-off),
-    whether the Hessian there looked indefinite to PCG, and the IRLS weights there. A last
-    step of ``s`` leaves about ``s^2`` to go where Newton converges quadratically, so a
-    pose whose last step was at most ``1e3 xtol`` counts as stationary."""
+    Hessian of `_robust_hessian`, a forcing term ``min(1e-2, |g| / |g_0|)`` for its PCG
+    (at least 1e-10) and a backtracking of the step (1, 1/2, 1/4, 1/8: the first that does
+    not raise ``G``). Where PCG meets non-positive curvature the step is the reweighted
+    problem's Gauss-Newton step instead (an IRLS step, which descends ``G`` for every
+    kernel here). Returns the pose, whether it is stationary, whether the Hessian there
+    looked indefinite to PCG, and the IRLS weights there. A last step of ``s`` leaves about
+    ``s^2`` to go where Newton converges quadratically, so a pose whose last step was at
+    most ``1e3 xtol`` counts as stationary."""
     objective = lambda t: _robust_objective(unit, spec.robust, scale, t)
     y0 = jnp.zeros(t.translation.shape[:-1] + (6,), t.translation.dtype)
     fractions = 0.5 ** jnp.arange(4, dtype=y0.dtype)
+    max_steps = 20 * y0.size
 
     def body(n: _Newton) -> _Newton:
         g = jax.grad(lambda y: objective(chart(n.t, y)))(y0)
-        hvp, precondition, _ = _robust_hessian(unit, spec.robust, scale, n.t)
-        cg = pcg(hvp, -g, precondition, rtol=1e-10, max_steps=20 * y0.size)
-        x = cg.value
+        size = jnp.sqrt(jnp.sum(g * g))
+        g0 = jnp.where(n.k == 0, size, n.g0)
+        rtol = jnp.clip(size / jnp.maximum(g0, jnp.finfo(y0.dtype).tiny), 1e-10, 1e-2)
+        hvp, precondition, _, jac = _robust_hessian(unit, spec.robust, scale, n.t)
+        cg = pcg(hvp, -g, precondition, rtol=rtol, max_steps=max_steps)
+        gauss = lambda: pcg(lambda z: 2.0 * jac.normal_mv(z), -g, precondition, rtol=rtol,
+                            max_steps=max_steps).value  # fmt: skip
+        x = jax.lax.cond(cg.indefinite, gauss, lambda: cg.value)
         values = jax.vmap(lambda a: objective(chart(n.t, a * x)))(fractions)
         ok = values <= objective(n.t)
         a = jnp.where(jnp.any(ok), fractions[jnp.argmax(ok)], 0.0)
         return _Newton(chart(n.t, a * x), n.k + 1, jnp.max(jnp.abs(x)), cg.indefinite,
-                       ~jnp.any(ok))  # fmt: skip
+                       ~jnp.any(ok), g0)  # fmt: skip
 
     xtol = spec.final_options.xtol
     cond = lambda n: (n.k < _NEWTON_STEPS) & (n.size > xtol) & ~n.stuck
     inf, false = jnp.asarray(jnp.inf, y0.dtype), jnp.asarray(False)
-    last = jax.lax.while_loop(cond, body, _Newton(t, jnp.asarray(0), inf, false, false))
+    start = _Newton(t, jnp.asarray(0), inf, false, false, inf)
+    last = jax.lax.while_loop(cond, body, start)
     stationary = last.size <= 1e3 * xtol
-    _, _, weights = _robust_hessian(unit, spec.robust, scale, last.t)
+    _, _, weights, _ = _robust_hessian(unit, spec.robust, scale, last.t)
     return last.t, stationary, last.indefinite, weights
+
+
+def _exact_robust(spec: _Spec) -> bool:
+    """Whether the fit's last stage is the robust objective's (a kernel at a given scale):
+    with the adaptive scale the scale moves with the answer, so the gradient is not exact
+    either way, and the reweighted minimiser is kept (design.md §9)."""
+    return spec.robust is not None and not spec.adaptive_scale
 
 
 @eqx.filter_custom_vjp
 def _fit_argmin(params: _Params, builder: _Builder, init: RigidTransforms):
     """The fit's answer (world units) from `init` with the pairs in `builder` held fixed,
     with its implicit gradient w.r.t. `params`: the minimiser of ``builder(params)``
-    (least squares), or for a robust kernel a stationary point of the robust objective at
-    the kernel's final scale (`_robust_newton`, from that minimiser). Returns it, whether
+    (least squares, or a kernel at the adaptive scale with the weights held), or for a
+    kernel at a given scale a stationary point of the robust objective (`_robust_newton`,
+    from that minimiser). Returns it, whether
     it was met, the steps, whether the robust Hessian looked indefinite there, and the
     data weights there `(N,)`."""
     spec = builder.spec
     problem = builder(params)
     raw = gauss_newton(problem, problem.to_local(init), spec.final_options)
-    if spec.robust is None:
+    if not _exact_robust(spec):
         t, weights = problem.to_world(raw.transforms), builder.pairs.weights
         return t, raw.converged, raw.num_steps, jnp.asarray(False), weights
     unit = builder.unit()(params)
@@ -491,7 +509,7 @@ def _fit_argmin_bwd(solution, grad_out, perturbed, params, builder, init):
     zeros_like = lambda a, g: jnp.zeros_like(a) if g is None else g
     ct = RigidTransforms(zeros_like(solution.quat_wxyz, ct.quat_wxyz),
                          zeros_like(solution.translation, ct.translation))  # fmt: skip
-    robust = builder.spec.robust is not None
+    robust = _exact_robust(builder.spec)
     of = builder.unit() if robust else builder
     fixed = of(jax.lax.stop_gradient(params))
     base = fixed.to_local(solution)
@@ -504,7 +522,7 @@ def _fit_argmin_bwd(solution, grad_out, perturbed, params, builder, init):
         # rho'' where the reweighted problem has w, and so has the cross term, which
         # autodiff takes from G itself. The normalisation carries no gradient.
         scale = builder.scale / fixed.scale
-        hvp, precondition, _ = _robust_hessian(fixed, builder.spec.robust, scale, base)
+        hvp, precondition, _, _ = _robust_hessian(fixed, builder.spec.robust, scale, base)
 
         def grad_y(p: _Params):
             unit = of(p)

@@ -303,7 +303,7 @@ def test_robust_hessian_is_the_autodiff_hessian(projected):
 
     @jax.jit
     def columns(eye):
-        hvp, _, _ = _robust_hessian(unit, "welsch", scale, t)
+        hvp, _, _, _ = _robust_hessian(unit, "welsch", scale, t)
         return jax.vmap(hvp)(eye.reshape(num, -1, 6)).reshape(num, num)
 
     columns = columns(jnp.eye(num))
@@ -313,7 +313,7 @@ def test_robust_hessian_is_the_autodiff_hessian(projected):
 
     @jax.jit
     def indefinite(b):
-        hvp, precondition, _ = _robust_hessian(unit, "welsch", scale, t)
+        hvp, precondition, _, _ = _robust_hessian(unit, "welsch", scale, t)
         return pcg(hvp, b, precondition, rtol=1e-12, max_steps=20 * num).indefinite
 
     assert bool(indefinite(b))
