@@ -21,10 +21,11 @@ A fit alternates, for at most ``max_iterations`` rounds:
 It stops when under ``correspondence_tol`` of the pairs changed and the nodes moved by
 under ``xtol`` of the node diagonal in a round, once the robust scale is at its final
 value. One last solve at the last correspondences and weights, to convergence, gives the
-result; with a robust kernel Newton steps on the robust objective (its exact Hessian has
-``rho''``) go on from there to a stationary point of it (`_robust_newton`). The gradient is
-implicit (`_fit_argmin`): the correspondences and the kernel's final scale are held at
-their final values and the transforms solve the stationarity condition, so
+result; with a robust kernel at a given scale Newton steps on the robust objective (its
+exact Hessian has ``rho''``) go on from there to a stationary point of it
+(`_robust_newton`). The gradient is implicit (`_fit_argmin`): the correspondences and the
+kernel's final scale are held at their final values (with the adaptive scale, the robust
+weights too) and the transforms solve the stationarity condition, so
 ``theta_bar = -(d grad_y E / d theta)^T H^{-1} y_bar`` with the exact Hessian, as in
 `reddeform_jax._solvers.solve` (design.md §9).
 """
@@ -614,7 +615,7 @@ def fit(
     - `robust`: None (least squares) or a kernel name (``"huber"``, ``"welsch"``,
       ``"tukey"``, ``"geman_mcclure"``), run as IRLS; `robust_scale` its final scale in
       world units (default: adaptive, 2.5 MAD of each round's residuals, at least 0.2% of
-      the sources' diagonal; exact gradients need a given scale, see below). The scale is
+      the sources' diagonal; exact gradients need a given scale, see **Gradients**). The scale is
       annealed geometrically from `max_distance` over `anneal_rounds`.
     - `landmarks`: None or ``(indices, targets)``: `(K,)` rows of `source_points` and
       their `(K, 3)` target positions; `landmark_weight` their share relative to the data.
@@ -640,11 +641,12 @@ def fit(
     **Gradients** (reverse mode) w.r.t. `target_points`, `target_normals`, the landmarks'
     targets, `source_points` and the model's `nodes` and `sigma`: by implicit
     differentiation of the last solve, whose correspondences are held at their final
-    values (the indices are piecewise constant). With a robust kernel the answer is a
-    stationary point of the robust objective at the kernel's final scale, and the gradient
-    is exact for it (``rho''`` in the Hessian) **when `robust_scale` is given**: the
-    adaptive default scale (2.5 MAD of the last residuals) is held fixed as data, so with it
-    the gradient leaves out how the median moves. Works under `jax.jit` (a traced scan needs
+    values (the indices are piecewise constant). With a robust kernel **at a given
+    `robust_scale`** the answer is a stationary point of the robust objective and the
+    gradient is exact for it (``rho''`` in the Hessian); a Hessian found indefinite there
+    is the result ``indefinite_hessian``. With the adaptive default scale the answer is
+    the last reweighted least-squares minimiser and its gradient holds the robust weights
+    and the scale as data: an approximation (design.md §9). Works under `jax.jit` (a traced scan needs
     `target_normals`, and the rounds are a `lax.while_loop` up to `max_iterations`).
     Bad input (empty or non-finite points, normals of the wrong shape, landmarks out of
     range or of the wrong shape, unknown options) raises `ValueError`.
