@@ -646,8 +646,9 @@ def fit(
     gradient is exact for it (``rho''`` in the Hessian); a Hessian found indefinite there
     is the result ``indefinite_hessian``. With the adaptive default scale the answer is
     the last reweighted least-squares minimiser and its gradient holds the robust weights
-    and the scale as data: an approximation (design.md §9). Works under `jax.jit` (a traced scan needs
-    `target_normals`, and the rounds are a `lax.while_loop` up to `max_iterations`).
+    and the scale as data: an approximation (design.md §9). Works under `jax.jit` (a
+    traced scan needs `target_normals`, and the rounds are a `lax.while_loop` up to
+    `max_iterations`).
     Bad input (empty or non-finite points, normals of the wrong shape, landmarks out of
     range or of the wrong shape, unknown options) raises `ValueError`.
     """
