@@ -4,11 +4,13 @@
 ``python -m benchmarks.fit_before_after [REPEATS] [--sumner]``: the fit suite's three
 scenes (the bunny, 150 nodes, Welsch with its adaptive scale, as `suite_fit.rd_fit`) and
 the issue's size (10k scan points of the posed bunny, 300 nodes). "before" traces the fit
-with the routes it had: a point term's dense ``J^T J`` (the coarse level's) added block by
-block into place, and rounds that try the exact Hessian; "after" with today's. Both are
-compiled first, then timed in turns (``REPEATS`` each, default 5), so that a shared
-machine's load falls on both alike. With ``--sumner`` one call of
-`trimesh.registration.nricp_sumner` per scene, for the ratio of the issue's target.
+with the route it had: a PCG preconditioner built anew in every round; "after" with
+today's, one rest preconditioner for every round (design.md §9). (The earlier speed-ups this
+script measured, a point term's dense ``J^T J`` formed by a product and rounds of
+Gauss-Newton steps, are in the history of this file.) Both are compiled first, then timed
+in turns (``REPEATS`` each, default 5), so that a shared machine's load falls on both
+alike. With ``--sumner`` one call of `trimesh.registration.nricp_sumner` per scene, for
+the ratio of the issue's target.
 """
 
 from __future__ import annotations
@@ -28,8 +30,7 @@ def main(argv=None) -> int:
     import reddeform_jax as rd
     from reddeform_jax._io.scan import face_normals_at_vertices
     from reddeform_jax._solvers import fit as F
-    from reddeform_jax._terms.points import PointJacobian
-    from reddeform_jax._terms.term import AbstractTermJacobian
+    from reddeform_jax._solvers.problem import Problem
 
     from . import _common as C, suite_fit as S
 
@@ -43,7 +44,7 @@ def main(argv=None) -> int:
     pts, nrm = S.scan_surface(s0.truth, s0.faces, 10000, 0.0025 * s0.diagonal, seed=0)
     big = dataclasses.replace(s0, name=f"{s0.name}, 10k points", target_points=pts,
                               target_normals=nrm)  # fmt: skip
-    today = PointJacobian.dense_normal
+    today = Problem.with_rest_preconditioner
     for scene, nodes in [(sc, S.FIT_NODES) for sc in scenes] + [(big, 300)]:
         model = rd.ReducedModel.from_points(scene.vertices, num_nodes=nodes, seed=0)
         landmarks = None
@@ -59,8 +60,8 @@ def main(argv=None) -> int:
         finally:
             F._fit_jit = compiled
         params, support, after, init = captured["args"]
-        rounds = dataclasses.replace(after.round_options, exact_hessian=True)
-        before = dataclasses.replace(after, round_options=rounds)
+        # Another static configuration (so another trace) that stops the same way.
+        before = dataclasses.replace(after, correspondence_tol=after.correspondence_tol + 1e-12)
 
         def run(spec):
             t = time.perf_counter()
@@ -68,11 +69,11 @@ def main(argv=None) -> int:
             jax.block_until_ready(out.points)
             return time.perf_counter() - t, out
 
-        PointJacobian.dense_normal = AbstractTermJacobian.dense_normal
+        Problem.with_rest_preconditioner = lambda self, precision="single": self
         try:
-            _, old = run(before)  # traced (and compiled) with the old route
+            _, old = run(before)  # traced (and compiled) with no shared preconditioner
         finally:
-            PointJacobian.dense_normal = today
+            Problem.with_rest_preconditioner = today
         _, new = run(after)
         times = {"before": [], "after": []}
         for _ in range(repeats):
