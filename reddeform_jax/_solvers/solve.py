@@ -36,7 +36,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from .._energy.abstract import AbstractEnergy
 from .._energy.registry import as_energy
 from .._geometry.rigid import RigidTransforms
-from .._geometry.validate import check_choice, check_points, is_concrete, is_traced
+from .._geometry.validate import check_choice, check_points, is_concrete, is_traced, outside_traces
 from .._linear.cg import normal_preconditioner, pcg, rotated_preconditioner, rotation_mv
 from .._linear.jacobian import curvature
 from .._linear.linear_solvers import AbstractLinearSolver, as_linear_solver
@@ -53,7 +53,7 @@ from .common import (
 )
 from .jaxopt_lm import JaxoptLM
 from .linearize_project import LinearizeProject
-from .optimistix_gn import GaussNewton, LevenbergMarquardt, _preconditioner_of, is_stale
+from .optimistix_gn import GaussNewton, LevenbergMarquardt, is_stale, preconditioner_of
 from .problem import Problem, chart, sum_squares
 from .results import RESULTS, final_result
 
@@ -271,7 +271,7 @@ def _gauss_newton_inverse(problem: Problem, jac, pose: RigidTransforms, precisio
         return normal_preconditioner(jac, 0.0, precision)
     turn = pose.rotation_matrix
     stale = is_stale(jac, turn)
-    precondition = jax.lax.cond(stale, lambda: _preconditioner_of(jac, precision),
+    precondition = jax.lax.cond(stale, lambda: preconditioner_of(jac, precision),
                                 lambda: problem.rest_preconditioner)  # fmt: skip
     eye = jnp.broadcast_to(jnp.eye(3, dtype=turn.dtype), turn.shape)
     return rotated_preconditioner(precondition, jnp.where(stale, eye, turn))
@@ -491,8 +491,7 @@ def prepare(
     found = SETUP_CACHE.get(key)
     if found is not None:
         return found
-    with jax.ensure_compile_time_eval():  # concrete in, concrete out, also inside a trace
-        prepared = _prepare(*args)
+    prepared = outside_traces(_prepare, *args)  # concrete in, concrete out
     SETUP_CACHE.put(key, prepared)
     return prepared
 
