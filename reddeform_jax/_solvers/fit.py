@@ -312,9 +312,8 @@ def _loop(params: _Params, support: _Support, spec: _Spec, init: RigidTransforms
     # pairs and weights (the solver turns it into each pose and rebuilds it where coupled
     # nodes have turned apart): later rounds change the pairs, weights and energy weight
     # by little per node, and a preconditioner needs only to be near. Built per round
-    # (its blocks and coarse level inverted) it cost a quarter to a third of the warm fit
-    # (bunny, 150 nodes: 1.00 -> 0.77 s, 1.94 -> 1.29 s, 2.00 -> 1.92 s on the suite's
-    # scenes, the same errors).
+    # (its blocks and coarse level inverted) it cost up to a fifth of a warm fit at 150
+    # nodes and nearly half at 300 (design.md §9).
     linear = spec.round_options.linear
     rest = None
     if not linear.use_dense(params.model.num_nodes):
