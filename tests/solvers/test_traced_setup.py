@@ -62,17 +62,15 @@ def test_a_set_up_inside_a_callers_trace_compiles_whole_programs():
     """`prepare` of a concrete model inside a caller's `jax.jit` (here through `rd.solve`)
     runs outside that trace: it compiles its own program whole (under
     `jax.ensure_compile_time_eval`, every operation on constants inside it compiled on its
-    own: 159 programs for this model, against 7), and the solve it gives is the concrete
-    one's."""
+    own: 159 programs for this model, against 7). That the compiled solve then gives the
+    concrete answer is checked by `test_solve.py`'s tests of a jit closing over a model."""
     from benchmarks._common import CompileCounter
 
     _, model, src, tg = turned_bar(num_nodes=81)
     with CompileCounter() as compiled:
-        traced = jax.jit(lambda t: rd.solve(model, src, t).energy).trace(
+        jax.jit(lambda t: rd.solve(model, src, t).energy).trace(
             jax.ShapeDtypeStruct(tg.shape, tg.dtype))
     assert compiled.count <= 15, compiled.count
-    np.testing.assert_allclose(float(traced.lower().compile()(tg)),
-                               float(rd.solve(model, src, tg).energy), rtol=1e-10)
 
 
 @pytest.mark.parametrize("x64", [False, True])
