@@ -463,6 +463,7 @@ def _refuse(*args, **kwargs):
     raise AssertionError("a stored program's run built its model or traced its solve")
 
 
+@pytest.mark.slow
 def test_a_repeated_run_builds_no_model_and_traces_no_solve(tmp_path, mesh_path, capsys,
                                                             monkeypatch):
     """A second run with the same mesh, handle vertices and settings runs the stored
@@ -634,7 +635,7 @@ def _fit_files(tmp_path, shift=0.0):
 
 
 @pytest.mark.parametrize("shift, rounds, reason", [
-    (0.0, 1, "max_iterations"),
+    pytest.param(0.0, 1, "max_iterations", marks=pytest.mark.slow),
     pytest.param(50.0, 3, "no_correspondences", marks=pytest.mark.slow),
 ])
 def test_fit_that_does_not_converge_exits_3_and_writes_nothing(tmp_path, capsys, shift,

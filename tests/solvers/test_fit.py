@@ -270,6 +270,7 @@ def test_a_warm_fit_and_a_new_progress_callable_compile_nothing(bar):
 
 
 @pytest.mark.parametrize("projected", [True, False], ids=["plane", "point"])
+@pytest.mark.slow
 def test_robust_hessian_is_the_autodiff_hessian(projected):
     """The robust objective's Hessian as the fit forms it (the reweighted problem's exact
     Hessian and the ``rho'' - w`` correction along each pair's direction) against

@@ -357,6 +357,7 @@ def test_jit_does_not_retrace_for_new_targets(smooth):
         jax.block_until_ready(solve_for(targets + shift))
 
 
+@pytest.mark.slow
 def test_vmap_over_targets_equals_single_solves(smooth):
     _, model, sources, targets, _ = smooth
     batch = jnp.stack([targets, targets + 0.1, targets - jnp.array([0.0, 0.2, 0.1])])
@@ -418,6 +419,7 @@ def test_prepared_solve_equals_solve(smooth, linear_solver):
         prepared.solve(targets[:-1])
 
 
+@pytest.mark.slow
 def test_prepared_solve_under_jit_compiles_once_and_differentiates(smooth):
     pts, model, sources, targets, goal = smooth
     prepared = rd.prepare(
@@ -523,6 +525,7 @@ def test_a_single_node_is_one_rigid_transform(coarse_bar):
         assert bool(lifted.converged) and np.isfinite(float(lifted.energy)), solver
 
 
+@pytest.mark.slow
 def test_mixed_dtypes_take_the_models(coarse_bar):
     pts, ends, targets = coarse_bar
     model = rd.ReducedModel.from_points(pts.astype(np.float32), 20)

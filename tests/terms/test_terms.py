@@ -122,6 +122,7 @@ def test_curvature_of_a_sum_with_point_terms_is_the_autodiff_hessian(setup, kind
     np.testing.assert_allclose(mine, hess, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_weighted_clique_route_gives_the_gradient_and_curvature(setup):
     """Weighted points with clique pairs take the Gram route (`PointTerm.prepared`): its
     normal products, gradient and curvature sums equal those summed over the points and
@@ -164,6 +165,7 @@ def test_motion_gram_is_what_the_jacobian_sees_of_global_motions(setup, kind):
     np.testing.assert_allclose(np.asarray(gram), seen @ seen.T, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_coarse_level_of_a_matrix_free_term(setup):
     """The coarse Jacobian of a sum with a matrix-free (projected) term is the Galerkin
     projection ``P^T J^T J P``."""

@@ -65,6 +65,7 @@ def test_wendland_closed_form_against_radial_integral():
     np.testing.assert_allclose(np.asarray(d.cov[0]), var * np.eye(3), rtol=1e-12, atol=1e-15)
 
 
+@pytest.mark.slow
 def test_monte_carlo_error_shrinks_like_inverse_sqrt_n():
     """RMS error over 8 seeds at N = 100 .. 6400: the fitted log-log slope is -1/2 +- 0.2."""
     model = _model("gaussian", n=8)
@@ -135,6 +136,7 @@ def test_point_set_matches_direct_sum():
         assert abs(float(node.mass[q]) - m) <= 1e-12 * max(m, 1.0)
 
 
+@pytest.mark.slow
 def test_safe_cholesky_point_mass_and_singular():
     # One point: zero covariance, zero factor, finite gradient.
     pts = jnp.array([[[0.3, 0.1, -0.2]]])
