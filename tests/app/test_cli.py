@@ -429,8 +429,9 @@ def test_every_weight_solves_by_default(tmp_path, capsys):
 # Warnings, progress
 
 
-def test_disconnected_graph_warning_is_one_line(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(rd, "solve", stand_in_solve(True), raising=False)
+def _two_spheres(tmp_path):
+    """Two icospheres 100 apart in one mesh file (an energy graph in two pieces) and a
+    handle file with one vertex on each."""
     a = trimesh.creation.icosphere(subdivisions=1)
     b = a.copy()
     b.apply_translation([100.0, 0, 0])
@@ -438,6 +439,12 @@ def test_disconnected_graph_warning_is_one_line(tmp_path, capsys, monkeypatch):
     trimesh.util.concatenate([a, b]).export(path)
     h = _handles(tmp_path, {"handles": [{"vertices": [0], "targets": [[0, 0, 1]]},
                                         {"vertices": [50], "targets": [[100, 0, 1]]}]})
+    return path, h
+
+
+def test_disconnected_graph_warning_is_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(rd, "solve", stand_in_solve(True), raising=False)
+    path, h = _two_spheres(tmp_path)
     code = cli.main(["deform", str(path), "--handles", str(h), "--out", str(tmp_path / "o.obj"),
                      "--nodes", "20"])
     captured = capsys.readouterr()
@@ -495,13 +502,7 @@ def test_a_repeated_run_builds_no_model_and_traces_no_solve(tmp_path, mesh_path,
 
 def test_a_stored_program_repeats_the_warnings_of_its_model(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(rd, "solve", stand_in_solve(True), raising=False)
-    a = trimesh.creation.icosphere(subdivisions=1)
-    b = a.copy()
-    b.apply_translation([100.0, 0, 0])
-    path = tmp_path / "two.obj"
-    trimesh.util.concatenate([a, b]).export(path)
-    h = _handles(tmp_path, {"handles": [{"vertices": [0], "targets": [[0, 0, 1]]},
-                                        {"vertices": [50], "targets": [[100, 0, 1]]}]})
+    path, h = _two_spheres(tmp_path)
     args = cli._parser().parse_args(["deform", str(path), "--handles", str(h), "--out",
                                      str(tmp_path / "o.obj"), "--nodes", "20", "--quiet"])
     for _ in range(2):

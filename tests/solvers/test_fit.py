@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import trimesh
+from helpers import bent_bar_scan
 
 import reddeform_jax as rd
 from reddeform_jax._solvers.fit import CONVERGED, RESULT_NAMES
@@ -15,18 +15,7 @@ from reddeform_jax._solvers.fit import CONVERGED, RESULT_NAMES
 def bar():
     """A 4 x 1 x 1 bar on 24 nodes, its vertices bent by a solve (the truth: the model can
     reach it exactly), and a scan of the bent surface with its face normals."""
-    mesh = trimesh.creation.box(extents=[4.0, 1.0, 1.0]).subdivide().subdivide().subdivide()
-    pts = np.asarray(mesh.vertices)
-    model = rd.ReducedModel.from_points(pts, num_nodes=24, seed=0)
-    x = pts[:, 0]
-    h = np.flatnonzero((x < -1.9) | (x > 1.9))
-    goal = pts[h].copy()
-    goal[x[h] > 1.9, 1] += 0.5
-    truth = np.asarray(rd.deform(model, rd.solve(model, pts[h], goal).transforms, pts))
-    bent = trimesh.Trimesh(truth, mesh.faces, process=False)
-    scan, face = trimesh.sample.sample_surface(bent, 2000, seed=0)
-    normals = np.asarray(bent.face_normals[face])
-    return model, pts, truth, np.asarray(scan), normals
+    return bent_bar_scan(3, 24, 2000)
 
 
 def _error(result, truth):
@@ -141,17 +130,7 @@ def noisy_bar():
     """A smaller bent bar (16 nodes, 600 scan points) whose scan has noise along its
     normals (0.01) and every 20th point 0.1 off the surface: residuals on every side of
     a kernel's scale of 0.03."""
-    mesh = trimesh.creation.box(extents=[4.0, 1.0, 1.0]).subdivide().subdivide()
-    pts = np.asarray(mesh.vertices)
-    model = rd.ReducedModel.from_points(pts, num_nodes=16, seed=0)
-    x = pts[:, 0]
-    h = np.flatnonzero((x < -1.9) | (x > 1.9))
-    goal = pts[h].copy()
-    goal[x[h] > 1.9, 1] += 0.5
-    truth = np.asarray(rd.deform(model, rd.solve(model, pts[h], goal).transforms, pts))
-    bent = trimesh.Trimesh(truth, mesh.faces, process=False)
-    scan, face = trimesh.sample.sample_surface(bent, 600, seed=0)
-    normals = np.asarray(bent.face_normals[face])
+    model, pts, _, scan, normals = bent_bar_scan(2, 16, 600)
     off = 0.01 * np.random.default_rng(0).normal(size=(len(scan), 1))
     off[::20] += 0.1
     return model, pts, np.asarray(scan) + off * normals, normals
