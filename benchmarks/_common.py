@@ -411,6 +411,40 @@ def volume_points(num: int, length: float = 8.0, seed: int = 0) -> np.ndarray:
     return g + rng.uniform(-1e-3, 1e-3, g.shape)
 
 
+def bent_bar_scan(subdivisions: int, num_nodes: int, num_scan: int):
+    """A 4 x 1 x 1 box subdivided `subdivisions` times, a model on `num_nodes` nodes, its
+    vertices bent by a solve (the right end up by 0.5 along y: the model reaches it
+    exactly) and `num_scan` points sampled on the bent surface with their face normals:
+    ``(model, points (N, 3), truth (N, 3), scan (S, 3), normals (S, 3))``."""
+    import trimesh
+
+    import reddeform_jax as rd
+
+    mesh = trimesh.creation.box(extents=[4.0, 1.0, 1.0])
+    for _ in range(subdivisions):
+        mesh = mesh.subdivide()
+    pts = np.asarray(mesh.vertices)
+    model = rd.ReducedModel.from_points(pts, num_nodes=num_nodes, seed=0)
+    x = pts[:, 0]
+    h = np.flatnonzero((x < -1.9) | (x > 1.9))
+    goal = pts[h].copy()
+    goal[x[h] > 1.9, 1] += 0.5
+    truth = np.asarray(rd.deform(model, rd.solve(model, pts[h], goal).transforms, pts))
+    bent = trimesh.Trimesh(truth, mesh.faces, process=False)
+    scan, face = trimesh.sample.sample_surface(bent, num_scan, seed=0)
+    return model, pts, truth, np.asarray(scan), np.asarray(bent.face_normals[face])
+
+
+def with_noise_and_outliers(scan: np.ndarray, normals: np.ndarray, noise: float = 0.01,
+                            every: int = 20, offset: float = 0.1, seed: int = 0) -> np.ndarray:
+    """`scan` (S, 3) moved along its `normals` by Gaussian noise of deviation `noise`, and
+    every `every`-th point by `offset` more: residuals on both sides of a robust kernel's
+    scale."""
+    off = noise * np.random.default_rng(seed).normal(size=(len(scan), 1))
+    off[::every] += offset
+    return np.asarray(scan) + off * normals
+
+
 # ---------------------------------------------------------------------------------------
 # Quality metrics (shared by both sides: numpy / scipy / igl.cotmatrix)
 # ---------------------------------------------------------------------------------------

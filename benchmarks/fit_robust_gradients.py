@@ -26,26 +26,16 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     jax.config.update("jax_enable_x64", True)
-    import trimesh
-
     import reddeform_jax as rd
 
     kernels = argv or ["huber", "welsch", "tukey"]
-    mesh = trimesh.creation.box(extents=[4.0, 1.0, 1.0]).subdivide().subdivide()
-    pts = np.asarray(mesh.vertices)
-    model = rd.ReducedModel.from_points(pts, num_nodes=16, seed=0)
-    x = pts[:, 0]
-    h = np.flatnonzero((x < -1.9) | (x > 1.9))
-    goal = pts[h].copy()
-    goal[x[h] > 1.9, 1] += 0.5
-    truth = np.asarray(rd.deform(model, rd.solve(model, pts[h], goal).transforms, pts))
-    bent = trimesh.Trimesh(truth, mesh.faces, process=False)
-    scan, face = trimesh.sample.sample_surface(bent, 600, seed=0)
-    normals = np.asarray(bent.face_normals[face])
+    # Run as a file, this folder is first on the path: the scene comes from this
+    # checkout's benchmarks, the package from PYTHONPATH's.
+    from _common import bent_bar_scan, with_noise_and_outliers
+
+    model, pts, _, scan, normals = bent_bar_scan(2, 16, 600)
+    scan = with_noise_and_outliers(scan, normals)
     rng = np.random.default_rng(0)
-    off = 0.01 * rng.normal(size=(len(scan), 1))
-    off[::20] += 0.1
-    scan = np.asarray(scan) + off * normals
     w = jnp.asarray(rng.normal(size=pts.shape))
     for kernel in kernels:
         kw = {"max_angle": None, "max_distance": 10.0, "robust": kernel, "robust_scale": 0.03}

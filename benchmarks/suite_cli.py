@@ -55,6 +55,23 @@ def _handles(vertices: np.ndarray, path: Path) -> None:
     ]}))  # fmt: skip
 
 
+def _readme_bar(folder: Path) -> int:
+    """The README's example from scratch: a 4 x 1 x 1 box subdivided to edges of 0.2, the
+    left end cap held and the right one lifted by 1; returns its number of vertices."""
+    import trimesh
+
+    bar = trimesh.creation.box(extents=(4, 1, 1)).subdivide_to_size(0.2)
+    bar.export(folder / "bar.obj")
+    x = np.asarray(bar.vertices)[:, 0]
+    lift = np.eye(4)
+    lift[2, 3] = 1.0
+    (folder / "bar_handles.json").write_text(json.dumps({"handles": [
+        {"vertices": np.flatnonzero(x < -1.99).tolist(), "transform": np.eye(4).tolist()},
+        {"vertices": np.flatnonzero(x > 1.99).tolist(), "transform": lift.tolist()},
+    ]}))  # fmt: skip
+    return len(x)
+
+
 def run(ctx: C.Context):
     scene = C.mesh_scene("bunny.off") if not ctx.quick else None
     if scene is None:
@@ -80,19 +97,25 @@ def run(ctx: C.Context):
         rows.append({"command": "python -c 'import reddeform_jax.cli'", "mesh": "",
                      "vertices": 0, "run": "start-up", **C.stats_row("time", start_up),
                      "less_start_up_s": 0.0})  # fmt: skip
+        bar_vertices = _readme_bar(tmp)
+        # name -> (mesh, vertices, arguments)
         commands = {
-            "deform": ["-m", "reddeform_jax", "deform", str(mesh), "--handles",
-                       str(tmp / "handles.json"), "--out", str(tmp / "out.obj"), "--quiet"],
-            "demo": ["-m", "reddeform_jax", "demo", "--out", str(tmp / "demo"), "--quiet"],
+            "deform": (scene.name, len(scene.vertices), [
+                "-m", "reddeform_jax", "deform", str(mesh), "--handles",
+                str(tmp / "handles.json"), "--out", str(tmp / "out.obj"), "--quiet"]),
+            "deform --png": ("the README's bar", bar_vertices, [
+                "-m", "reddeform_jax", "deform", str(tmp / "bar.obj"), "--handles",
+                str(tmp / "bar_handles.json"), "--out", str(tmp / "bar_lifted.obj"),
+                "--png", str(tmp / "bar_lifted.png"), "--quiet"]),
+            "demo": ("the demo's bar", demo_vertices, [
+                "-m", "reddeform_jax", "demo", "--out", str(tmp / "demo"), "--quiet"]),
         }  # fmt: skip
-        for name, args in commands.items():
-            run_env = dict(env, REDDEFORM_CACHE_DIR=str(tmp / f"cache-{name}"))
+        for i, (name, (label, size, args)) in enumerate(commands.items()):
+            run_env = dict(env, REDDEFORM_CACHE_DIR=str(tmp / f"cache-{i}"))
             ctx.advance(f"{name} cold")
             cold = _stats([_seconds(args, run_env)])
             ctx.advance(f"{name} repeated")
             again = _stats([_seconds(args, run_env) for _ in range(repeats)])
-            label = scene.name if name == "deform" else "the demo's bar"
-            size = len(scene.vertices) if name == "deform" else demo_vertices
             for kind, t in (("cold", cold), ("repeated", again)):
                 rows.append({"command": f"reddeform {name}", "mesh": label, "vertices": size,
                              "run": kind, **C.stats_row("time", t),
@@ -106,8 +129,9 @@ def run(ctx: C.Context):
                 again["median"] - start_up["median"] <= 3.0))  # fmt: skip
             ctx.log(f"  {name}: cold {cold['median']:.1f} s, repeated {again['median']:.1f} s "
                     f"(start-up {start_up['median']:.1f} s)")
-    notes = (f"Mesh {scene.name}; handles at both ends of its longest axis (5% each), one "
-             "raised by 10% of the length. Each command's cold run is its first in a fresh "
+    notes = (f"`deform`: mesh {scene.name}, handles at both ends of its longest axis (5% "
+             "each), one raised by 10% of the length. `deform --png`: the README's example "
+             "from scratch, its picture included. Each command's cold run is its first in a fresh "
              "cache folder; its repeated runs reuse that folder. Times are whole processes, "
              "as a shell sees them.")
     return rows, targets, notes

@@ -15,6 +15,7 @@ from ._geometry.rigid import (
     quat_wxyz_to_matrix as quat_wxyz_to_matrix,
     skew as skew,
 )
+from ._geometry.static import StaticArray as StaticArray
 from ._io.scan import Scan as Scan, as_scan as as_scan, load_scan as load_scan
 from ._linear.cg import (
     LinearSolverConfig as LinearSolverConfig,

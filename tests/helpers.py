@@ -102,23 +102,3 @@ def stand_in_solve(converged: bool = True, seen: dict | None = None):
         )
 
     return solve
-
-
-def bent_bar_scan(subdivisions: int, num_nodes: int, num_scan: int):
-    """A 4 x 1 x 1 box subdivided `subdivisions` times, a model on `num_nodes` nodes, its
-    vertices bent by a solve (the right end up by 0.5 along y: the model reaches it
-    exactly) and `num_scan` points sampled on the bent surface with their face normals:
-    ``(model, points (N, 3), truth (N, 3), scan (S, 3), normals (S, 3))``."""
-    mesh = trimesh.creation.box(extents=[4.0, 1.0, 1.0])
-    for _ in range(subdivisions):
-        mesh = mesh.subdivide()
-    pts = np.asarray(mesh.vertices)
-    model = rd.ReducedModel.from_points(pts, num_nodes=num_nodes, seed=0)
-    x = pts[:, 0]
-    h = np.flatnonzero((x < -1.9) | (x > 1.9))
-    goal = pts[h].copy()
-    goal[x[h] > 1.9, 1] += 0.5
-    truth = np.asarray(rd.deform(model, rd.solve(model, pts[h], goal).transforms, pts))
-    bent = trimesh.Trimesh(truth, mesh.faces, process=False)
-    scan, face = trimesh.sample.sample_surface(bent, num_scan, seed=0)
-    return model, pts, truth, np.asarray(scan), np.asarray(bent.face_normals[face])

@@ -36,6 +36,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._geometry.rigid import RigidTransforms
+from .._geometry.static import StaticArray
 from .._weights.box import face_weight
 from .._weights.density import Density, PairMoments, pair_residuals
 from .._weights.quadrature import AbstractQuadrature
@@ -204,13 +205,19 @@ class AbstractEnergy(eqx.Module):
         and factors, over `neighbors` (`(P, 2)` int numpy pairs; `None`: `model.pairs`).
         Cost O(P) (times points per term for quadrature); nothing is n x n."""
         energy = self.for_model(model)
-        pairs = neighbor_pairs(model, neighbors)
-        coefficient = energy.pair_coefficient(model, pairs[:, 0], pairs[:, 1])
-        return energy.pair_moments(model, pairs, coefficient)
+        return _moments(energy, model, StaticArray(neighbor_pairs(model, neighbors)))
 
     def residuals(self, model, transforms: RigidTransforms, neighbors=None):
         """Residuals `(T, 12)` whose squared sum is the energy at `transforms`."""
         return pair_residuals(self.moments(model, neighbors), model.nodes, transforms)
+
+
+# One program wherever it is called: called eagerly, its array operations would each
+# compile a program of their own (36 for the Gaussian generalised energy).
+@eqx.filter_jit
+def _moments(energy: AbstractEnergy, model, pairs: StaticArray) -> PairMoments:
+    p = pairs.array
+    return energy.pair_moments(model, p, energy.pair_coefficient(model, p[:, 0], p[:, 1]))
 
 
 def both_orientations(pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

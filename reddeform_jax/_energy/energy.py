@@ -42,6 +42,7 @@ import scipy.spatial
 from jaxtyping import Array, Float
 
 from .._geometry.rigid import RigidTransforms
+from .._geometry.static import StaticArray
 from .._weights.density import PairMoments, pair_residuals
 from .._weights.quadrature import AbstractQuadrature
 from .abstract import (
@@ -147,27 +148,13 @@ def energy(
     _check_transforms(model, transforms)
     e = as_energy(kind, method=method, pair_weight=pair_weight, quadrature=quadrature,
                   botsch_form=botsch_form)  # fmt: skip
-    key = _Static(neighbor_pairs(model, neighbors)) if neighbors is not None else None
+    key = StaticArray(neighbor_pairs(model, neighbors)) if neighbors is not None else None
     return _energy_jit(model, transforms, e, key)
-
-
-class _Static:
-    """A numpy array as hashable static jit data."""
-
-    def __init__(self, a):
-        self.a = np.array(a)
-        self._h = hash((self.a.shape, self.a.tobytes()))
-
-    def __hash__(self):
-        return self._h
-
-    def __eq__(self, other):
-        return isinstance(other, _Static) and np.array_equal(self.a, other.a)
 
 
 @eqx.filter_jit
 def _energy_jit(model, transforms, energy: AbstractEnergy, neighbors):
-    nb = None if neighbors is None else neighbors.a
+    nb = None if neighbors is None else neighbors.array
     return jnp.sum(energy.residuals(model, transforms, nb) ** 2)
 
 

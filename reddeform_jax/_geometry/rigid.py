@@ -121,9 +121,9 @@ class RigidTransforms(eqx.Module):
         """The rest pose for ``num_nodes`` nodes."""
         if not isinstance(num_nodes, (int, np.integer)) or num_nodes <= 0:
             raise ValueError(f"num_nodes must be a positive integer, got {num_nodes!r}")
-        dtype = dtype or jnp.zeros(()).dtype
-        quat = jnp.zeros((num_nodes, 4), dtype).at[:, 0].set(1.0)
-        return cls(quat, jnp.zeros((num_nodes, 3), dtype))
+        dtype = dtype or jnp.result_type(float)
+        one = jnp.asarray(np.array([1.0, 0.0, 0.0, 0.0], dtype))
+        return cls(jnp.broadcast_to(one, (num_nodes, 4)), jnp.zeros((num_nodes, 3), dtype))
 
     @classmethod
     def from_matrices(

@@ -13,6 +13,7 @@ from jaxtyping import Array, Float
 
 from .._geometry import geodesic as _geodesic, graph as _graph, sampling as _sampling
 from .._geometry.neighbours import nearest_nodes
+from .._geometry.static import StaticArray
 from .._geometry.validate import check_choice, check_points, check_positive_int, is_traced
 from .._weights.binding import Binding, bind, has_ball_support, needed_support, support_size
 from .._weights.family import AbstractWeightFamily
@@ -59,28 +60,6 @@ def _check_resolution(points: np.ndarray, dtype, stacklevel: int = 3) -> None:
         )
 
 
-class _StaticArray:
-    """A read-only numpy array usable as static pytree data (hashed once, by content)."""
-
-    __slots__ = ("array", "_hash")
-
-    def __init__(self, array: np.ndarray):
-        self.array = np.array(array, copy=True)
-        self.array.setflags(write=False)
-        self._hash = hash((self.array.shape, self.array.tobytes()))
-
-    def __hash__(self):
-        return self._hash
-
-    def __eq__(self, other):
-        return isinstance(other, _StaticArray) and (
-            other is self or (self._hash == other._hash and np.array_equal(self.array, other.array))
-        )
-
-    def __repr__(self):
-        return f"pairs{self.array.shape}"
-
-
 class _Surface:
     """What a geodesic model binds through: the surface's distinct vertices `(V, 3)` and
     each one's nodes `(V, k)`, nearest along the surface first (static, hashed once).
@@ -93,8 +72,8 @@ class _Surface:
     __slots__ = ("vertices", "support", "_hash")
 
     def __init__(self, vertices: np.ndarray, support: np.ndarray):
-        self.vertices = _StaticArray(vertices)
-        self.support = _StaticArray(support.astype(np.int32))
+        self.vertices = StaticArray(vertices)
+        self.support = StaticArray(support.astype(np.int32))
         self._hash = hash((self.vertices, self.support))
 
     def __hash__(self):
@@ -133,7 +112,7 @@ class ReducedModel(eqx.Module):
 
     nodes: Float[Array, "n 3"]
     sigma: Float[Array, " n"]
-    _pairs: _StaticArray = eqx.field(static=True)
+    _pairs: StaticArray = eqx.field(static=True)
     family: AbstractWeightFamily = eqx.field(static=True, converter=resolve_family)
     k_support: int = eqx.field(static=True)
     k_neighbors: int = eqx.field(static=True)
@@ -448,7 +427,7 @@ class ReducedModel(eqx.Module):
         model = cls(
             jnp.asarray(nodes, dtype=dtype),
             jnp.asarray(widths, dtype=dtype),
-            _StaticArray(pairs),
+            StaticArray(pairs),
             family,
             int(k_support),
             int(k_neighbors),

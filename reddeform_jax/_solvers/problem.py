@@ -69,17 +69,7 @@ class Problem(eqx.Module):
         clusters of the preconditioner's coarse level (0: none). `sigma` `(n,)`: the node
         widths, whose largest is the length scale of a model whose nodes span no length (a
         single node). `pinned`: see the field."""
-        # The normalisation does not change the minimiser, so it carries no gradient.
-        centre = jax.lax.stop_gradient(jnp.mean(nodes, axis=0))
-        extent = jax.lax.stop_gradient(jnp.max(nodes, axis=0) - jnp.min(nodes, axis=0))
-        scale = jnp.linalg.norm(extent)
-        if sigma is not None:
-            scale = jnp.where(scale > 0, scale, jax.lax.stop_gradient(jnp.max(sigma)))
-        scale = jnp.maximum(scale, jnp.finfo(nodes.dtype).tiny)
-        nodes = (nodes - centre) / scale
-        terms = tuple(t.normalised(centre, scale).prepared(nodes) for t in terms)
-        clusters = Clusters.farthest_point(nodes, num_clusters) if num_clusters else None
-        return cls(terms, nodes, centre, scale, clusters, pinned=pinned)
+        return _normalised_problem(cls, nodes, terms, num_clusters, sigma, pinned)
 
     @property
     def moments(self) -> PairMoments:
@@ -108,11 +98,8 @@ class Problem(eqx.Module):
         projectors, never on their targets: `with_targets` keeps it, new weights or
         projectors (a robust reweighting) call for a new one. `precision`: of its stored
         inverses (`reddeform_jax.CG.inverse_precision`)."""
-        n = self.nodes.shape[0]
-        jac = self.jacobian(RigidTransforms.identity(n, self.nodes.dtype))
         return eqx.tree_at(
-            lambda p: p.rest_preconditioner, self,
-            normal_preconditioner(jac, jac.regularisation(), precision),
+            lambda p: p.rest_preconditioner, self, _rest_preconditioner(self, precision),
             is_leaf=lambda x: x is None,
         )
 
@@ -165,6 +152,31 @@ class Problem(eqx.Module):
         energy = sum(jnp.sum(r**2) for term, r in zip(self.terms, res, strict=True)
                      if term.regularises)  # fmt: skip
         return energy, sum_squares(res)
+
+
+# The set-up runs as one program wherever it is called. Called eagerly (a test, an advanced
+# user), its few hundred array operations would otherwise each compile a program of their
+# own, the first time their shapes are seen: 12 s and 16 s for the two on a bar of 24 nodes.
+@eqx.filter_jit
+def _normalised_problem(cls, nodes, terms, num_clusters, sigma, pinned) -> Problem:
+    # The normalisation does not change the minimiser, so it carries no gradient.
+    centre = jax.lax.stop_gradient(jnp.mean(nodes, axis=0))
+    extent = jax.lax.stop_gradient(jnp.max(nodes, axis=0) - jnp.min(nodes, axis=0))
+    scale = jnp.linalg.norm(extent)
+    if sigma is not None:
+        scale = jnp.where(scale > 0, scale, jax.lax.stop_gradient(jnp.max(sigma)))
+    scale = jnp.maximum(scale, jnp.finfo(nodes.dtype).tiny)
+    nodes = (nodes - centre) / scale
+    terms = tuple(t.normalised(centre, scale).prepared(nodes) for t in terms)
+    clusters = Clusters.farthest_point(nodes, num_clusters) if num_clusters else None
+    return cls(terms, nodes, centre, scale, clusters, pinned=pinned)
+
+
+@eqx.filter_jit
+def _rest_preconditioner(problem: Problem, precision: str):
+    n = problem.nodes.shape[0]
+    jac = problem.jacobian(RigidTransforms.identity(n, problem.nodes.dtype))
+    return normal_preconditioner(jac, jac.regularisation(), precision)
 
 
 def without_free_motions(

@@ -36,11 +36,12 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from .._energy.abstract import AbstractEnergy
 from .._energy.registry import as_energy
 from .._geometry.rigid import RigidTransforms
+from .._geometry.static import StaticArray
 from .._geometry.validate import check_choice, check_points, is_concrete, is_traced, outside_traces
 from .._linear.cg import normal_preconditioner, pcg, rotated_preconditioner, rotation_mv
 from .._linear.jacobian import curvature
 from .._linear.linear_solvers import AbstractLinearSolver, as_linear_solver
-from .._model.model import ReducedModel, _StaticArray
+from .._model.model import ReducedModel
 from .._terms.cliques import MAX_HANDLE_BLOCK, CliquePairs, handle_groups
 from .._terms.handles import Handles, fitted_start
 from .._weights.binding import bind, support_size
@@ -381,7 +382,7 @@ class PreparedSolve(eqx.Module):
     problem: Problem
     # Rows of the sources that repeat an earlier row, and those rows `(2, R)`: their
     # targets must agree (`_repeated_sources`).
-    repeated: _StaticArray | None = eqx.field(static=True, default=None)
+    repeated: StaticArray | None = eqx.field(static=True, default=None)
     # What the compiled loop reports progress to in eager calls (`ProgressChannel`).
     channel: ProgressChannel | None = eqx.field(static=True, default=None)
 
@@ -653,7 +654,7 @@ def _spans_plane(sources) -> bool:
     return len(spread) > 1 and bool(spread[1] > 1e-6 * spread[0])
 
 
-def _repeated_sources(sources) -> _StaticArray | None:
+def _repeated_sources(sources) -> StaticArray | None:
     """``(2, R)`` pairs (row, earlier row) of `sources` that are the same point, or None
     (also for traced sources, which cannot be compared)."""
     if is_traced(sources):
@@ -663,7 +664,7 @@ def _repeated_sources(sources) -> _StaticArray | None:
     rows = np.flatnonzero(first[inverse.reshape(-1)] != np.arange(len(points)))
     if not len(rows):
         return None
-    return _StaticArray(np.stack([rows, first[inverse.reshape(-1)][rows]]))
+    return StaticArray(np.stack([rows, first[inverse.reshape(-1)][rows]]))
 
 
 def _check_repeated(repeated, targets) -> None:

@@ -66,11 +66,18 @@ def bind(family, nodes, sigma, points, k_support: int, indices=None) -> Binding:
     k = min(k_support, n)
     if indices is None:
         indices = nearest_nodes(nodes, points, support_size(family, k_support, n))
+    return _bound(family, nodes, sigma, points, indices, k)
+
+
+# One program wherever it is called: called eagerly, its array operations would each
+# compile a program of their own (about 30 per family and shape).
+@eqx.filter_jit
+def _bound(family, nodes, sigma, points, indices, k: int) -> Binding:
     idx = indices[:, :k]
     d_max = None
     if family.extra_lookup:
         far = indices[:, -1]
-        d_max = family.reach(points, nodes[far], sigma[far], k == n)
+        d_max = family.reach(points, nodes[far], sigma[far], k == nodes.shape[0])
     w = family.weight_at_points(nodes[idx], sigma[idx], points, d_max)
     dropped = jnp.zeros(w.shape[:1], w.dtype)
     if has_ball_support(family) and indices.shape[1] > k:
@@ -106,7 +113,7 @@ def needed_support(family, nodes, sigma, points) -> np.ndarray:
         d, j = d.reshape(len(d), -1), j.reshape(len(j), -1)
         inside = np.isfinite(d)
         j = np.where(inside, j, 0)
-        w = np.asarray(family.weight(jnp.asarray(x[sl, None, :] - g[j]), jnp.asarray(s[j])))
+        w = np.asarray(_weights(family, x[sl, None, :] - g[j], s[j]))
         positive = inside & (w > 0)
         last = np.where(positive, np.arange(1, j.shape[1] + 1)[None, :], 0).max(axis=1)
         # Nodes tied in distance with the farthest one needed may come in either order
@@ -115,3 +122,8 @@ def needed_support(family, nodes, sigma, points) -> np.ndarray:
         tied = np.sum(inside & (d <= far * (1 + 1e-12)), axis=1)
         need[rows[sl]] = np.where(last > 0, np.maximum(last, tied), 0)
     return need
+
+
+@eqx.filter_jit
+def _weights(family, offsets, sigma):
+    return family.weight(offsets, sigma)

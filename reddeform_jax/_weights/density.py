@@ -44,6 +44,7 @@ class PairMoments(eqx.Module):
         return self.mass.shape[0]
 
 
+@eqx.filter_jit  # one program when called eagerly, not one per array operation
 def pair_residuals(
     moments: PairMoments, nodes: Float[Array, "n 3"], transforms: RigidTransforms
 ) -> Float[Array, "T 12"]:

@@ -452,13 +452,13 @@ def test_cost_is_linear_in_pairs():
     """The largest array in the traced energy + gradient grows linearly with the model
     (doubling n and the pairs doubles it): nothing is n x n."""
     from reddeform_jax._geometry import graph as _graph
-    from reddeform_jax._model.model import _StaticArray
+    from reddeform_jax.internal import StaticArray
 
     def largest(n, kind, method):
         nodes = np.random.default_rng(19).uniform(0, 1, size=(n, 3))
         pairs = _graph.knn_pairs(nodes, 4)
         model = rd.ReducedModel(
-            jnp.asarray(nodes), jnp.full(n, 0.05), _StaticArray(pairs), "gaussian", 8, 4, 1
+            jnp.asarray(nodes), jnp.full(n, 0.05), StaticArray(pairs), "gaussian", 8, 4, 1
         )
         T = rd.RigidTransforms.identity(n)
         f = jax.value_and_grad(lambda T, m: rd.energy(m, T, kind=kind, method=method), (0, 1))

@@ -5,9 +5,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import bent_bar_scan
 
 import reddeform_jax as rd
+from benchmarks._common import bent_bar_scan, with_noise_and_outliers
 from reddeform_jax._solvers.fit import CONVERGED, RESULT_NAMES
 
 
@@ -131,9 +131,7 @@ def noisy_bar():
     normals (0.01) and every 20th point 0.1 off the surface: residuals on every side of
     a kernel's scale of 0.03."""
     model, pts, _, scan, normals = bent_bar_scan(2, 16, 600)
-    off = 0.01 * np.random.default_rng(0).normal(size=(len(scan), 1))
-    off[::20] += 0.1
-    return model, pts, np.asarray(scan) + off * normals, normals
+    return model, pts, with_noise_and_outliers(scan, normals), normals
 
 
 @pytest.mark.slow
