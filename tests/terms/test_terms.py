@@ -220,18 +220,21 @@ def test_a_plane_term_pulls_a_bar_end_onto_a_plane():
         "levenberg_marquardt": gn.levenberg_marquardt(problem, init, cg),
         "linearize_project": linearize_project(problem, init, cg),
     }
+    # One compiled check for the four answers (eagerly, each would compile its operations).
+    residuals = jax.jit(lambda t: problem.residuals(t))
+    gradient = jax.jit(jax.grad(
+        lambda y, t: 0.5 * sum_squares(problem.residuals(chart(t, y)))))  # fmt: skip
     energies = {}
     for name, raw in runs.items():
         assert bool(raw.converged), name
         t = raw.transforms
-        pairs, handles, plane = problem.residuals(t)
+        pairs, handles, plane = residuals(t)
         assert float(jnp.max(jnp.abs(plane))) / 1e2 < 1e-3, name  # n.(D(u) - t), normalised
         assert float(jnp.max(jnp.abs(handles))) / 1e2 < 1e-3, name
         assert float(jnp.sum(pairs**2)) > 1e-6, name  # the bar did bend
-        grad = jax.grad(lambda y: 0.5 * sum_squares(problem.residuals(chart(t, y))))(
-            jnp.zeros((n, 6)))  # fmt: skip
+        grad = gradient(jnp.zeros((n, 6)), t)
         assert float(jnp.max(jnp.abs(grad))) < 1e-6, name
-        energies[name] = float(sum_squares(problem.residuals(t)))
+        energies[name] = float(sum_squares(residuals(t)))
     ref = energies["gauss_newton dense"]
     for name, e in energies.items():
         np.testing.assert_allclose(e, ref, rtol=1e-6, err_msg=name)
