@@ -77,7 +77,6 @@ def test_fork_other_tine_stays_only_with_geodesic_distance(distance):
         assert other.min() > 0.4, other.min()  # measured 0.50
 
 
-@pytest.mark.slow
 def test_fork_binding_and_graph_do_not_cross_the_gap():
     v, f = tuning_fork()
     model = rd.ReducedModel.from_mesh(v, f, num_nodes=60)

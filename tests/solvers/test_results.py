@@ -64,7 +64,6 @@ def test_traced_sources_outside_every_support(bar):
 
 
 @pytest.mark.parametrize("solver", ["gauss_newton", "levenberg_marquardt", "linearize_project"])
-@pytest.mark.slow
 def test_a_failing_linear_solve(bar, solver, monkeypatch):
     """The dense path's Cholesky made to return NaN (as it does for a matrix that is not
     positive definite) while the objective stays finite. The compiled solves are dropped

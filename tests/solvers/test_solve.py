@@ -419,7 +419,6 @@ def test_prepared_solve_equals_solve(smooth, linear_solver):
         prepared.solve(targets[:-1])
 
 
-@pytest.mark.slow
 def test_prepared_solve_under_jit_compiles_once_and_differentiates(smooth):
     pts, model, sources, targets, goal = smooth
     prepared = rd.prepare(
@@ -525,7 +524,6 @@ def test_a_single_node_is_one_rigid_transform(coarse_bar):
         assert bool(lifted.converged) and np.isfinite(float(lifted.energy)), solver
 
 
-@pytest.mark.slow
 def test_mixed_dtypes_take_the_models(coarse_bar):
     pts, ends, targets = coarse_bar
     model = rd.ReducedModel.from_points(pts.astype(np.float32), 20)

@@ -165,7 +165,6 @@ def test_motion_gram_is_what_the_jacobian_sees_of_global_motions(setup, kind):
     np.testing.assert_allclose(np.asarray(gram), seen @ seen.T, atol=1e-10)
 
 
-@pytest.mark.slow
 def test_coarse_level_of_a_matrix_free_term(setup):
     """The coarse Jacobian of a sum with a matrix-free (projected) term is the Galerkin
     projection ``P^T J^T J P``."""

@@ -219,7 +219,6 @@ def test_the_gaussian_taper_is_c2_at_the_support_radius():
 
 
 @pytest.mark.parametrize("family", [rd.Gaussian(), rd.Wendland(), Triweight()])
-@pytest.mark.slow
 def test_the_binding_is_the_partition_of_unity_over_every_node(family):
     """phi from the binding equals the all-node normalised weights exactly (every node
     reaching a point is bound), at the model's points and at new points."""
@@ -263,7 +262,6 @@ def test_a_budget_too_small_warns_at_build_and_cuts_there():
     np.testing.assert_allclose(np.asarray(b.weights).sum(1), 1.0, atol=1e-14)
 
 
-@pytest.mark.slow
 def test_new_points_beyond_the_budget_warn_outside_jit_and_are_a_value_inside():
     """K is derived from the model's points; a point that more nodes reach (here: the
     middle of a gap between two clusters) is reported, never silently cut."""
