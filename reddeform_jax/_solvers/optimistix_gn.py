@@ -30,8 +30,14 @@ from .common import AbstractSolver, RawResult, SolverOptions, report_progress
 from .problem import Problem, chart, sum_squares, tangent_to_chart, without_free_motions
 from .results import from_optimistix
 
-# Radians between coupled nodes (1k nodes: 0.3 rebuilt three times for no fewer CG steps).
+# A preconditioner turned along is rebuilt once more than REBUILD_SHARE of the coupled
+# node pairs have turned against each other by more than REBUILD_ANGLE radians (1k nodes:
+# 0.3 rad rebuilt three times for no fewer CG steps). A share, not the largest turn: from
+# the handles' fitted start a few pairs at the edge of the handles turn by the handles'
+# whole rotation, and rebuilding for them cost 75 ms each (1k tapered nodes, twice per
+# solve) for 0-5% fewer CG iterations (`is_stale`).
 REBUILD_ANGLE = 0.6
+REBUILD_SHARE = 0.05
 
 
 class _State(eqx.Module):
@@ -280,12 +286,21 @@ def _step_result(objective, grad, step, result=optx.RESULTS.successful) -> optx.
 
 def is_stale(jac: BlockJacobian, turn: Float[Array, "n 3 3"]) -> Bool[Array, ""]:
     """Whether a preconditioner built where every node has since turned by `turn` is
-    stale: some pair of nodes a term couples has turned against each other by more than
-    `REBUILD_ANGLE`."""
+    stale: more than `REBUILD_SHARE` of the node pairs the terms couple have turned
+    against each other by more than `REBUILD_ANGLE`.
+
+    Turned along, the preconditioner is exact for the diagonal blocks and off by the
+    relative turn in each coupling; CG absorbs a few bad couplings in a few iterations
+    (a low-rank error), while a rebuild inverts every dense block again (1k tapered
+    nodes, handles turned by 90 degrees: 0.41 s with the largest turn as the test, three
+    rebuilds; 0.15-0.18 s and 177 CG iterations against 168 without; 4k nodes 1.28 ->
+    0.64 s)."""
     pairs = [p for p in (t.coupled() for t in jac.terms) if p is not None]
     # cos of the angle of turn_a^T turn_b is (tr(turn_a^T turn_b) - 1) / 2.
-    cos = [(jnp.sum(turn[a] * turn[b], axis=(-2, -1)) - 1.0) / 2.0 for a, b in pairs]
-    return jnp.min(jnp.concatenate(cos)) < np.cos(REBUILD_ANGLE)
+    cos = jnp.concatenate(
+        [(jnp.sum(turn[a] * turn[b], axis=(-2, -1)) - 1.0) / 2.0 for a, b in pairs]
+    )
+    return jnp.mean((cos < np.cos(REBUILD_ANGLE)).astype(cos.dtype)) > REBUILD_SHARE
 
 
 def preconditioner_of(jac: BlockJacobian, precision: str):

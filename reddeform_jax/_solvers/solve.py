@@ -42,9 +42,9 @@ from .._linear.cg import normal_preconditioner, pcg, rotated_preconditioner, rot
 from .._linear.jacobian import curvature
 from .._linear.linear_solvers import AbstractLinearSolver, as_linear_solver
 from .._model.model import ReducedModel
-from .._terms.cliques import MAX_HANDLE_BLOCK, CliquePairs, handle_groups
+from .._terms.cliques import MAX_HANDLE_BLOCK, CliquePairs, clique_tables, handle_groups
 from .._terms.handles import Handles, fitted_start
-from .._weights.binding import bind, support_size
+from .._weights.binding import bind, has_ball_support, support_size
 from .common import (
     AbstractSolver,
     ProgressChannel,
@@ -523,10 +523,24 @@ def _prepare(model, sources, energy: AbstractEnergy, solver: AbstractSolver, con
     else:
         indices = model.support_indices(sources)
     clique_columns = min(model.k_support, k)
-    if not is_traced(indices):  # handles sharing node pairs are summed per pair
-        cliques = CliquePairs.from_indices(np.asarray(indices)[:, :clique_columns])
+    # Handles sharing node pairs are summed per pair; entries of weight 0 couple nothing
+    # (ball supports, whose weights vanish with their derivatives: `clique_tables`).
+    ball = has_ball_support(model.family)
+    if not is_traced(indices):
+        sigma_value = _primal(model.sigma)
+        positive = None
+        if ball and not any(v is None for v in (nodes_value, sigma_value, sources_value)):
+            with jax.ensure_compile_time_eval():
+                w = bind(model.family, nodes_value, sigma_value, sources_value,
+                         model.k_support, indices).weights  # fmt: skip
+            positive = np.asarray(w) > 0
+        cliques = CliquePairs.from_indices(np.asarray(indices)[:, :clique_columns], positive)
     else:
-        cliques = traced_cliques(indices[:, :clique_columns], model.num_nodes)
+        positive = None
+        if ball:
+            w = bind(model.family, model.nodes, model.sigma, sources, model.k_support, indices)
+            positive = jax.lax.stop_gradient(w.weights) > 0
+        cliques = traced_cliques(indices[:, :clique_columns], model.num_nodes, positive)
 
     # Tolerances below the working precision cannot be met (float32 has eps ~ 1e-7).
     floor = 100 * float(jnp.finfo(model.nodes.dtype).eps)
@@ -553,10 +567,11 @@ def _prepare(model, sources, energy: AbstractEnergy, solver: AbstractSolver, con
     return PreparedSolve(params, support, spec, problem, repeated, ProgressChannel())
 
 
-def traced_cliques(indices: Int[Array, "L K"], num_nodes: int) -> CliquePairs:
+def traced_cliques(indices: Int[Array, "L K"], num_nodes: int,
+                   positive: Bool[Array, "L K"] | None = None) -> CliquePairs:
     """`CliquePairs.from_indices` of traced handle indices, found on the host by a
     `jax.pure_callback`, in arrays of static sizes: the bounds the indices' shape and the
-    node count allow, padded.
+    node count allow, padded; `positive`, where given, as for `CliquePairs.from_indices`.
 
     - `pairs` `(Q_max, 2)`, ``Q_max = min(n (n + 1) / 2, L K (K + 1) / 2)``: the real pairs
       first, then ``(0, 0)``, which no entry of `index` refers to, so that its Gram blocks
@@ -577,18 +592,11 @@ def traced_cliques(indices: Int[Array, "L K"], num_nodes: int) -> CliquePairs:
     m = max(1, min(MAX_HANDLE_BLOCK, h_max))
     g_max = 2 * h_max // m + 1
 
-    def host(idx):
-        # `CliquePairs.from_indices` in numpy (no jax inside a callback).
-        idx = np.asarray(idx, dtype=np.int64)
-        n = int(idx.max(initial=0)) + 1
-        lo = np.minimum(idx[:, :, None], idx[:, None, :])
-        hi = np.maximum(idx[:, :, None], idx[:, None, :])
-        codes, inverse = np.unique((lo * n + hi).reshape(-1), return_inverse=True)
-        found = np.stack([codes // n, codes % n], axis=1)
+    def host(idx, *positive):
+        found, index, distinct = clique_tables(idx, *positive)  # numpy: no jax in a callback
         pairs = np.zeros((q_max, 2), np.int32)
         pairs[: len(found)] = found
-        index = inverse.reshape(idx.shape + idx.shape[-1:]).astype(np.int32)
-        distinct = np.unique(idx)
+        index = index.astype(np.int32)
         nodes = np.full(h_max, -1, np.int32)
         nodes[: len(distinct)] = distinct
         rows = [r[r >= 0] for r in handle_groups(found, distinct)]
@@ -607,7 +615,8 @@ def traced_cliques(indices: Int[Array, "L K"], num_nodes: int) -> CliquePairs:
               jax.ShapeDtypeStruct((num, k, k), jnp.int32),
               jax.ShapeDtypeStruct((h_max,), jnp.int32),
               jax.ShapeDtypeStruct((g_max, m), jnp.int32))  # fmt: skip
-    out = jax.pure_callback(_Remembered(host), shapes, jax.lax.stop_gradient(indices),
+    given = () if positive is None else (positive,)
+    out = jax.pure_callback(_Remembered(host), shapes, jax.lax.stop_gradient(indices), *given,
                             vmap_method="sequential")  # fmt: skip
     return CliquePairs(*out)
 

@@ -36,21 +36,44 @@ class CliquePairs(eqx.Module):
     groups: Int[Array, "G m"]
 
     @classmethod
-    def from_indices(cls, indices) -> CliquePairs:
-        """From concrete `(L, K)` handle indices (numpy work, at the Python boundary)."""
-        idx = np.asarray(indices, dtype=np.int64)
-        n = int(idx.max(initial=0)) + 1
-        lo = np.minimum(idx[:, :, None], idx[:, None, :])
-        hi = np.maximum(idx[:, :, None], idx[:, None, :])
-        code = (lo * n + hi).reshape(-1)  # (a, b) as one integer
-        codes, inverse = np.unique(code, return_inverse=True)
-        pairs = np.stack([codes // n, codes % n], axis=1)
-        index = inverse.reshape(idx.shape + idx.shape[-1:])
-        nodes = np.unique(idx)
+    def from_indices(cls, indices, positive=None) -> CliquePairs:
+        """From concrete `(L, K)` handle indices (numpy work, at the Python boundary);
+        `positive` `(L, K)` bool, where given, marks the entries of positive weight, and
+        the others couple nothing (`clique_tables`)."""
+        pairs, index, nodes = clique_tables(indices, positive)
         return cls(
             jnp.asarray(pairs, jnp.int32), jnp.asarray(index, jnp.int32),
             jnp.asarray(nodes, jnp.int32), jnp.asarray(handle_groups(pairs, nodes), jnp.int32),
         )  # fmt: skip
+
+
+def clique_tables(indices, positive=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The `pairs` `(Q, 2)`, `index` `(L, K, K)` and `nodes` `(h,)` of `CliquePairs`, in
+    numpy, from `(L, K)` indices.
+
+    With `positive` `(L, K)` bool (the entries of positive weight), an entry of weight 0
+    is counted as the row's first positive one: its Gram sums are zero whatever pair it
+    is filed under, so it adds no pair and no node. A binding sized for ball supports
+    holds many such entries (1000 tapered Gaussian nodes, K = 20: 69% of the handles'),
+    and left in they tripled the pairs, put far-apart nodes in one clique and, with them,
+    made the preconditioner look stale after the bend (two rebuilds per solve). Valid
+    where the weights and their first derivatives vanish together, as they do outside a
+    tapered support; a row with no positive entry is kept whole."""
+    idx = np.asarray(indices, dtype=np.int64)
+    kept = np.ones(idx.shape, dtype=bool)
+    if positive is not None and idx.size:
+        kept = np.asarray(positive, dtype=bool) | ~np.any(positive, axis=1, keepdims=True)
+        first = np.take_along_axis(idx, np.argmax(kept, axis=1)[:, None], axis=1)
+        idx = np.where(kept, idx, first)
+    n = int(idx.max(initial=0)) + 1
+    lo = np.minimum(idx[:, :, None], idx[:, None, :])
+    hi = np.maximum(idx[:, :, None], idx[:, None, :])
+    code = lo * n + hi  # (a, b) as one integer
+    # The distinct pairs are those of kept entries (the others file under them), and a
+    # search among them is cheaper than the inverse of a sort of every entry.
+    codes = np.unique(code[kept[:, :, None] & kept[:, None, :]])
+    pairs = np.stack([codes // n, codes % n], axis=1)
+    return pairs, np.searchsorted(codes, code), np.unique(idx)
 
 
 # The nodes under handles are inverted exactly in groups (`BlockJacobian.grouped_block` of

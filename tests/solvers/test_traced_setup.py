@@ -13,18 +13,24 @@ from reddeform_jax._solvers import solve as _solve
 from reddeform_jax._terms.handles import CliquePairs
 
 
-@pytest.mark.parametrize("cut", [False, True])
-def test_traced_cliques_are_the_concrete_ones_padded(cut, monkeypatch):
+@pytest.mark.parametrize("cut, weighed", [(False, False), (True, False), (False, True)])
+def test_traced_cliques_are_the_concrete_ones_padded(cut, weighed, monkeypatch):
     """Pairs, index and nodes are the concrete ones followed by padding; the groups are
     the concrete rows (or, when those do not fit the static layout, the same nodes packed
-    into rows of `MAX_HANDLE_BLOCK`), each node once."""
+    into rows of `MAX_HANDLE_BLOCK`), each node once. Also with the entries of positive
+    weight marked (the others couple nothing)."""
     pts, model, src, _ = turned_bar()
     if cut:  # tiny pieces: more concrete rows than the static layout has
         monkeypatch.setattr("reddeform_jax._terms.cliques.MAX_HANDLE_BLOCK", 2)
         monkeypatch.setattr("reddeform_jax._terms.cliques.MAX_HANDLE_GROUP", 1)
     indices = np.asarray(model.support_indices(src))[:, : model.k_support]
-    ref = CliquePairs.from_indices(indices)
-    got = jax.jit(lambda i: _solve.traced_cliques(i, model.num_nodes))(jnp.asarray(indices))
+    positive = None
+    if weighed:
+        positive = np.asarray(model.bind(src).weights) > 0
+        assert not positive.all()
+    ref = CliquePairs.from_indices(indices, positive)
+    traced = jax.jit(lambda i, p: _solve.traced_cliques(i, model.num_nodes, p))
+    got = traced(jnp.asarray(indices), None if positive is None else jnp.asarray(positive))
     num, k = indices.shape
     n = model.num_nodes
     q = len(ref.pairs)

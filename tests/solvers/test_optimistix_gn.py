@@ -1,0 +1,46 @@
+"""The structured Gauss–Newton loop's preconditioner upkeep: turned along with the nodes,
+and rebuilt only once a share of the coupled pairs have turned against each other."""
+
+import jax.numpy as jnp
+import numpy as np
+from helpers import turned_bar
+
+import reddeform_jax as rd
+from reddeform_jax._solvers.optimistix_gn import REBUILD_ANGLE, REBUILD_SHARE, is_stale
+
+
+def _turn_about_z(angle):
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_a_preconditioner_is_stale_once_a_share_of_pairs_have_turned_apart():
+    """A common turn of every node is no reason to rebuild, nor are a few pairs turned far
+    apart (the edge of the handles at their fitted start); more than `REBUILD_SHARE` of
+    the coupled pairs turned by more than `REBUILD_ANGLE` are."""
+    _, model, src, _ = turned_bar()
+    prepared = rd.prepare(model, src, linear_solver="cg")
+    n = model.num_nodes
+    jac = prepared.problem.jacobian(rd.RigidTransforms.identity(n))
+    pairs = np.concatenate([np.stack(p, 1) for p in (t.coupled() for t in jac.terms)
+                            if p is not None])  # fmt: skip
+    far = _turn_about_z(2 * REBUILD_ANGLE)
+
+    def stale(turned_nodes, base=np.eye(3)):
+        turn = np.broadcast_to(base, (n, 3, 3)).copy()
+        turn[turned_nodes] = far @ base
+        return bool(is_stale(jac, jnp.asarray(turn)))
+
+    assert not stale([], _turn_about_z(3.0))  # every node turned alike
+    # Turning nodes one at a time, the share of pairs turned apart crosses the threshold
+    # exactly where the test changes its answer.
+    order = np.random.default_rng(0).permutation(n)
+    answers, shares = [], []
+    for m in range(0, n // 2, 2):
+        turned = np.zeros(n, bool)
+        turned[order[:m]] = True
+        shares.append(np.mean(turned[pairs[:, 0]] != turned[pairs[:, 1]]))
+        answers.append(stale(order[:m]))
+    shares, answers = np.array(shares), np.array(answers)
+    assert not answers[0] and answers[-1]
+    np.testing.assert_array_equal(answers, shares > REBUILD_SHARE)

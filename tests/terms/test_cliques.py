@@ -1,0 +1,72 @@
+"""Clique structure of point terms: entries of zero weight couple nothing, so leaving them
+out of the pairs changes no product of the handles' ``J^T J``."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import turned_bar
+
+import reddeform_jax as rd
+from reddeform_jax._terms.cliques import CliquePairs, clique_tables
+from reddeform_jax._terms.points import PointTerm
+from reddeform_jax._weights.families import bind
+
+
+@pytest.fixture(scope="module")
+def tapered():
+    """Handles on a bar of 80 tapered Gaussian nodes, whose binding holds many entries of
+    weight 0 (K is what the worst point needs)."""
+    pts, model, src, tg = turned_bar()
+    binding = bind(model.family, model.nodes, model.sigma, jnp.asarray(src), model.k_support)
+    positive = np.asarray(binding.weights) > 0
+    assert 0.2 < 1 - positive.mean() < 0.9  # the case this is about
+    rng = np.random.default_rng(0)
+    pose_q = rng.normal(size=(model.num_nodes, 4))
+    pose = rd.RigidTransforms(
+        jnp.asarray(pose_q / np.linalg.norm(pose_q, axis=1, keepdims=True)),
+        jnp.asarray(0.1 * rng.normal(size=(model.num_nodes, 3))),
+    )
+    return model, jnp.asarray(src), jnp.asarray(tg), binding, positive, pose
+
+
+def test_pairs_and_nodes_are_those_of_positive_entries(tapered):
+    """With `positive`, the pairs are exactly the node pairs that share a point of positive
+    weight on both, and the nodes those under some point's positive weight."""
+    _, _, _, binding, positive, _ = tapered
+    idx = np.asarray(binding.indices)
+    pairs, index, nodes = clique_tables(idx, positive)
+    want = {(min(a, b), max(a, b)) for row, ok in zip(idx, positive)
+            for a in row[ok] for b in row[ok]}  # fmt: skip
+    assert {tuple(p) for p in pairs} == want
+    np.testing.assert_array_equal(nodes, np.unique(idx[positive]))
+    # every entry of positive weight on both sides is filed under its own pair
+    both = positive[:, :, None] & positive[:, None, :]
+    lo = np.minimum(idx[:, :, None], idx[:, None, :])
+    hi = np.maximum(idx[:, :, None], idx[:, None, :])
+    np.testing.assert_array_equal(pairs[index][both], np.stack([lo, hi], -1)[both])
+    assert len(pairs) < len(clique_tables(idx)[0])
+
+
+def test_pruned_cliques_give_the_same_normal_products(tapered):
+    """The Gram route with pruned cliques gives the normal products, block diagonal,
+    gradient and curvature sums of the term summed over its points."""
+    model, src, tg, binding, positive, pose = tapered
+    lam = jnp.asarray(7.0)
+    plain = PointTerm(src, tg, binding, lam)
+    pruned = PointTerm(src, tg, binding, lam, CliquePairs.from_indices(binding.indices, positive))
+    pruned = pruned.prepared(model.nodes)
+    assert pruned.gram is not None
+    n = model.num_nodes
+    jac, ref = pruned.jacobian(model.nodes, pose), plain.jacobian(model.nodes, pose)
+    x = jnp.asarray(np.random.default_rng(1).normal(size=(n, 6)))
+    scale = float(np.max(np.abs(ref.normal_mv(x))))
+    np.testing.assert_allclose(jac.normal_mv(x), ref.normal_mv(x), atol=1e-12 * scale)
+    np.testing.assert_allclose(jac.block_diagonal(), ref.block_diagonal(), atol=1e-12 * scale)
+    r = pruned.residuals(model.nodes, pose)
+    grad, sums = pruned.gradient(model.nodes, pose, jac, r)
+    np.testing.assert_allclose(grad, ref.rmv(r), atol=1e-12 * scale)
+    np.testing.assert_allclose(sums, ref.curvature_sums(r), atol=1e-12 * scale)
+    # The preconditioner's groups hold the nodes under positive weight only.
+    members = np.asarray(pruned.cliques.groups)
+    np.testing.assert_array_equal(np.sort(members[members >= 0]), np.unique(
+        np.asarray(binding.indices)[positive]))  # fmt: skip
