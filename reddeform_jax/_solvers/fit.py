@@ -710,8 +710,8 @@ def fit(
     round_options = SolverOptions(max_steps=steps_per_round, rtol=max(1e-6, floor),
                                   xtol=max(xtol, floor), linear=linear,
                                   exact_hessian=False)  # fmt: skip
-    # The last solve is the one differentiated: its minimiser must be met closely (the
-    # dense path of small models takes Gauss-Newton steps, which converge linearly).
+    # The last solve is the one differentiated: its minimiser must be met closely (with
+    # exact Newton steps, which converge quadratically where Gauss-Newton's are linear).
     final_options = SolverOptions(max_steps=50, rtol=max(1e-12, floor), xtol=max(1e-10, floor),
                                   linear=linear)  # fmt: skip
     spec = _Spec(data, robust, robust_scale is None, max_iterations,

@@ -239,14 +239,12 @@ class StructuredNewtonDescent(optx.AbstractDescent):
             precondition=precondition,
             normal=normal, atol=self.options.step_atol,
         )  # fmt: skip
-        # Small problems (the dense Cholesky path) keep Gauss–Newton steps: there, under
-        # `jax.vmap`, the Newton and fallback factorisations run side by side in one XLA
-        # CPU program, which was seen to stall (30 nodes, a batch of 5).
-        dense = linear.use_dense(jac.num_nodes)
         false = jnp.array(False)
-        if not self.options.exact_hessian or self.damped or dense:
+        if not self.options.exact_hessian or self.damped:
             return solve().value, false, false
-        normal = jac.assembled()  # one assembly for the Newton solve and its fallback
+        # One assembly for the Newton solve and its fallback (PCG's blocks; the dense
+        # path assembles its matrix in whichever branch runs).
+        normal = None if linear.use_dense(jac.num_nodes) else jac.assembled()
 
         def newton():
             sol = solve(curvature(jac, residual, sums), normal)
@@ -393,8 +391,8 @@ class GaussNewton(AbstractSolver):
     - `exact_hessian`: take Newton steps with the exact Hessian (``J^T J`` plus the
       residual's curvature, which converges quadratically although the residual is not
       zero at the optimum) wherever it is positive definite, and Gauss–Newton steps
-      elsewhere; `False`: Gauss–Newton steps only. Applies to the PCG path; the dense
-      path (small models) takes Gauss–Newton steps.
+      elsewhere; `False`: Gauss–Newton steps only. On both linear paths: PCG reports
+      negative curvature along its iterates, the dense path a failed factorisation.
     """
 
     max_steps: int = eqx.field(static=True, default=100)

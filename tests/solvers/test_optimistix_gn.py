@@ -44,3 +44,27 @@ def test_a_preconditioner_is_stale_once_a_share_of_pairs_have_turned_apart():
     shares, answers = np.array(shares), np.array(answers)
     assert not answers[0] and answers[-1]
     np.testing.assert_array_equal(answers, shares > REBUILD_SHARE)
+
+
+def test_the_dense_path_takes_exact_newton_steps():
+    """Two handles that pull a small sphere's model against each other leave a large
+    residual at the minimiser, where Gauss–Newton converges linearly. The dense path
+    (10 nodes) takes exact Newton steps like the PCG path, in about as many steps, far
+    fewer than Gauss–Newton's, to the same minimiser."""
+    import trimesh
+
+    mesh = trimesh.creation.icosphere(subdivisions=1)  # 42 vertices
+    v = np.asarray(mesh.vertices)
+    model = rd.ReducedModel.from_mesh(v, np.asarray(mesh.faces), num_nodes=10, seed=0)
+    src = v[[0, 1, 2, 10, 11]]
+    tg = src.copy()
+    tg[:3, 2] += 0.25
+    tg[3:] = [[0.1, 0.2, 0.3], [0.1, 0.3, 0.3]]
+    solve = lambda **kw: rd.solve(model, src, tg, max_steps=200, **kw)
+    dense, cg, plain = solve(), solve(linear_solver="cg"), solve(exact_hessian=False)
+    assert rd.Auto().use_dense(10)
+    assert all(bool(s.converged) for s in (dense, cg, plain))
+    assert abs(int(dense.num_steps) - int(cg.num_steps)) <= 5
+    assert 2 * int(dense.num_steps) < int(plain.num_steps)
+    np.testing.assert_allclose(float(dense.energy), float(cg.energy), rtol=1e-12)
+    assert float(dense.energy) <= float(plain.energy)
