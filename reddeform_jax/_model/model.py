@@ -15,7 +15,14 @@ from .._geometry import geodesic as _geodesic, graph as _graph, sampling as _sam
 from .._geometry.neighbours import nearest_nodes
 from .._geometry.static import StaticArray
 from .._geometry.validate import check_choice, check_points, check_positive_int, is_traced
-from .._weights.binding import Binding, bind, has_ball_support, needed_support, support_size
+from .._weights.binding import (
+    Binding,
+    bind,
+    compacted,
+    has_ball_support,
+    needed_support,
+    support_size,
+)
 from .._weights.family import AbstractWeightFamily
 from .._weights.registry import resolve_family
 
@@ -453,7 +460,9 @@ class ReducedModel(eqx.Module):
         that more than `k_support` nodes reach (`Binding.dropped` positive: possible for
         points other than those the model was built on) warn with `SupportBudgetWarning`;
         inside one, the first raise at run time (`equinox.error_if`), never a silent NaN,
-        and the second is the value `Binding.dropped`.
+        and the second is the value `Binding.dropped`. A concrete binding of ball
+        supports keeps only as many columns as some point has nodes of positive weight
+        (`reddeform_jax._weights.binding.compacted`); a traced one has `k_support`.
         """
         points = check_points(points, "points", dtype=self.nodes.dtype)
         b = bind(
@@ -479,7 +488,7 @@ class ReducedModel(eqx.Module):
                     SupportBudgetWarning,
                     stacklevel=2,
                 )
-            return b
+            return compacted(b) if has_ball_support(self.family) else b
         ok = jnp.all(b.raw_sum > 0)
         return eqx.error_if(b, ~ok, "some points lie outside every node's support")
 

@@ -24,7 +24,9 @@ class Binding(eqx.Module):
     """Points bound to their K supporting nodes, computed once per point set.
 
     **Fields:**
-    - `indices`: `(N, K)` int, the nodes that support each point (nearest first).
+    - `indices`: `(N, K)` int, the nodes that support each point (nearest first; a
+      concrete binding of a family with ball supports from `ReducedModel.bind` has only
+      as many columns as some point has nodes of positive weight, `compacted`).
     - `weights`: `(N, K)` normalised weights ``phi_j(x) = w_j(x) / sum_k w_k(x)``; each row
       sums to 1. Differentiable in the points and in the model's ``nodes`` and ``sigma``.
     - `raw_sum`: `(N,)` the un-normalised ``sum_k w_k(x)`` (0 means "outside every support").
@@ -67,6 +69,24 @@ def bind(family, nodes, sigma, points, k_support: int, indices=None) -> Binding:
     if indices is None:
         indices = nearest_nodes(nodes, points, support_size(family, k_support, n))
     return _bound(family, nodes, sigma, points, indices, k)
+
+
+def compacted(binding: Binding) -> Binding:
+    """A concrete `binding` with its columns cut to the most nodes of positive weight any
+    point has, `(N, K')` with ``K' <= K``: each row's nodes of positive weight first, in
+    the order they had (nearest first), then nodes of weight 0. The same blend, with
+    fewer slots to gather: a ball-support K is the rank of the farthest node that reaches
+    some point, which is more than the nodes reaching any one point (1000 tapered
+    Gaussian nodes in a box: K = 20, at most 12 positive; a 1M-point deform 132 -> 34
+    ms, XLA's CPU gathers being much slower past about 12 slots). Host code."""
+    w = np.asarray(binding.weights)
+    positive = w > 0
+    slots = max(int(positive.sum(axis=1).max(initial=0)), 1)
+    if slots >= w.shape[1]:
+        return binding
+    order = np.argsort(~positive, axis=1, kind="stable")[:, :slots]
+    take = lambda a: jnp.asarray(np.take_along_axis(np.asarray(a), order, axis=1))
+    return Binding(take(binding.indices), take(w), binding.raw_sum, binding.dropped)
 
 
 # One program wherever it is called: called eagerly, its array operations would each

@@ -306,7 +306,9 @@ def test_unused_vertices_are_reported_and_bound():
     extra = np.concatenate([v, [[0.6, 0.025, 0.1]]])  # in the gap, in no face
     with pytest.warns(rd.DisconnectedGraphWarning, match="1 of 875 distinct vertices"):
         m = rd.ReducedModel.from_mesh(extra, f, num_nodes=30)
-    assert m.bind(extra).indices.shape == (len(extra), m.k_support)
+    b = m.bind(extra)
+    assert len(b.indices) == len(extra) and b.indices.shape[1] <= m.k_support
+    assert np.all(np.asarray(b.raw_sum) > 0)
 
 
 @pytest.mark.parametrize(

@@ -11,6 +11,7 @@ from helpers import turned_bar
 import reddeform_jax as rd
 from reddeform_jax._solvers import solve as _solve
 from reddeform_jax._terms.handles import CliquePairs
+from reddeform_jax._weights.binding import bind
 
 
 @pytest.mark.parametrize("cut, weighed", [(False, False), (True, False), (False, True)])
@@ -26,7 +27,9 @@ def test_traced_cliques_are_the_concrete_ones_padded(cut, weighed, monkeypatch):
     indices = np.asarray(model.support_indices(src))[:, : model.k_support]
     positive = None
     if weighed:
-        positive = np.asarray(model.bind(src).weights) > 0
+        binding = bind(model.family, model.nodes, model.sigma, jnp.asarray(src),
+                       model.k_support, model.support_indices(src))  # fmt: skip
+        positive = np.asarray(binding.weights) > 0
         assert not positive.all()
     ref = CliquePairs.from_indices(indices, positive)
     traced = jax.jit(lambda i, p: _solve.traced_cliques(i, model.num_nodes, p))

@@ -1,5 +1,7 @@
 """Weight families and the sparse binding: partition of unity, support, shapes."""
 
+import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -25,14 +27,37 @@ def test_partition_of_unity(weight):
 
 
 def test_binding_is_nearest_first():
+    """Each row holds its nodes of positive weight nearest first, then nodes of weight 0."""
     pts = _cloud()
     model = rd.ReducedModel.from_points(pts, num_nodes=20)
     b = model.bind(pts)
     nodes = np.asarray(model.nodes)
     d = np.linalg.norm(pts[:, None, :] - nodes[np.asarray(b.indices)], axis=-1)
-    assert np.all(np.diff(d, axis=1) >= -1e-12)
+    positive = np.asarray(b.weights) > 0
+    assert np.all(positive[:, :-1] | ~positive[:, 1:])  # no positive after a zero
+    step = np.diff(d, axis=1)
+    assert np.all((step >= -1e-12) | ~positive[:, 1:])
     nearest = np.argmin(np.linalg.norm(pts[:, None] - nodes[None], axis=-1), axis=1)
     np.testing.assert_array_equal(np.asarray(b.indices)[:, 0], nearest)
+
+
+def test_a_concrete_binding_keeps_only_the_slots_some_point_fills():
+    """For ball supports the concrete binding has as many columns as the most nodes of
+    positive weight at any point, fewer than `k_support`, and blends exactly as the full
+    binding computed under a trace does."""
+    pts = _cloud(400)
+    model = rd.ReducedModel.from_points(pts, num_nodes=60, seed=0)
+    small = model.bind(pts)
+    full = eqx.filter_jit(lambda m, p: m.bind(p))(model, jnp.asarray(pts))
+    assert full.indices.shape[1] == model.k_support
+    slots = int(np.max(np.sum(np.asarray(full.weights) > 0, axis=1)))
+    assert small.indices.shape[1] == slots < model.k_support
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(model.num_nodes, 4))
+    pose = rd.RigidTransforms(jnp.asarray(q / np.linalg.norm(q, axis=1, keepdims=True)),
+                              jnp.asarray(rng.normal(size=(model.num_nodes, 3))))  # fmt: skip
+    np.testing.assert_allclose(rd.deform(model, pose, pts, binding=small),
+                               rd.deform(model, pose, pts, binding=full), atol=1e-13)  # fmt: skip
 
 
 def test_gaussian_weights_match_the_formula():
