@@ -31,11 +31,8 @@ from .problem import Problem, chart, sum_squares, tangent_to_chart, without_free
 from .results import from_optimistix
 
 # A preconditioner turned along is rebuilt once more than REBUILD_SHARE of the coupled
-# node pairs have turned against each other by more than REBUILD_ANGLE radians (1k nodes:
-# 0.3 rad rebuilt three times for no fewer CG steps). A share, not the largest turn: from
-# the handles' fitted start a few pairs at the edge of the handles turn by the handles'
-# whole rotation, and rebuilding for them cost 75 ms each (1k tapered nodes, twice per
-# solve) for 0-5% fewer CG iterations (`is_stale`).
+# node pairs have turned against each other by more than REBUILD_ANGLE radians
+# (`is_stale`; 1k nodes: 0.3 rad rebuilt three times for no fewer CG steps).
 REBUILD_ANGLE = 0.6
 REBUILD_SHARE = 0.05
 
@@ -289,10 +286,11 @@ def is_stale(jac: BlockJacobian, turn: Float[Array, "n 3 3"]) -> Bool[Array, ""]
 
     Turned along, the preconditioner is exact for the diagonal blocks and off by the
     relative turn in each coupling; CG absorbs a few bad couplings in a few iterations
-    (a low-rank error), while a rebuild inverts every dense block again (1k tapered
-    nodes, handles turned by 90 degrees: 0.41 s with the largest turn as the test, three
-    rebuilds; 0.15-0.18 s and 177 CG iterations against 168 without; 4k nodes 1.28 ->
-    0.64 s)."""
+    (a low-rank error), while a rebuild inverts every dense block again. A share, not
+    the largest turn: from the handles' fitted start the few pairs at the edge of the
+    handles turn by the handles' whole rotation (1k tapered nodes, handles turned by 90
+    degrees: the largest turn as the test rebuilt three times, 75 ms each, 0.41 s and
+    168 CG iterations; this test none, 0.15-0.18 s and 177; 4k nodes 1.28 -> 0.64 s)."""
     pairs = [p for p in (t.coupled() for t in jac.terms) if p is not None]
     # cos of the angle of turn_a^T turn_b is (tr(turn_a^T turn_b) - 1) / 2.
     cos = jnp.concatenate(

@@ -54,11 +54,11 @@ def clique_tables(indices, positive=None) -> tuple[np.ndarray, np.ndarray, np.nd
     With `positive` `(L, K)` bool (the entries of positive weight), an entry of weight 0
     is counted as the row's first positive one: its Gram sums are zero whatever pair it
     is filed under, so it adds no pair and no node. A binding sized for ball supports
-    holds many such entries (1000 tapered Gaussian nodes, K = 20: 69% of the handles'),
-    and left in they tripled the pairs, put far-apart nodes in one clique and, with them,
-    made the preconditioner look stale after the bend (two rebuilds per solve). Valid
-    where the weights and their first derivatives vanish together, as they do outside a
-    tapered support; a row with no positive entry is kept whole."""
+    holds many such entries (1000 tapered Gaussian nodes, K = 20: 69% of the handles'):
+    left in, they tripled the pairs and joined far-apart nodes in the preconditioner's
+    groups (the prepared solve there 0.40 -> 0.30 s without them). Valid where the
+    weights and their first derivatives vanish together, as they do outside a tapered
+    support; a row with no positive entry is kept whole."""
     idx = np.asarray(indices, dtype=np.int64)
     kept = np.ones(idx.shape, dtype=bool)
     if positive is not None and idx.size:

@@ -77,8 +77,8 @@ def compacted(binding: Binding) -> Binding:
     the order they had (nearest first), then nodes of weight 0. The same blend, with
     fewer slots to gather: a ball-support K is the rank of the farthest node that reaches
     some point, which is more than the nodes reaching any one point (1000 tapered
-    Gaussian nodes in a box: K = 20, at most 12 positive; a 1M-point deform 132 -> 34
-    ms, XLA's CPU gathers being much slower past about 12 slots). Host code."""
+    Gaussian nodes, 1M points in their box: K = 20, 13 columns kept, the deform 55 -> 29
+    ms; XLA's CPU backend gathers much more slowly past about 12 slots). Host code."""
     w = np.asarray(binding.weights)
     positive = w > 0
     slots = max(int(positive.sum(axis=1).max(initial=0)), 1)
