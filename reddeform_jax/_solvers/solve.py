@@ -44,7 +44,7 @@ from .._linear.linear_solvers import AbstractLinearSolver, as_linear_solver
 from .._model.model import ReducedModel
 from .._terms.cliques import MAX_HANDLE_BLOCK, CliquePairs, clique_tables, handle_groups
 from .._terms.handles import Handles, fitted_start
-from .._weights.binding import bind, has_ball_support, support_size
+from .._weights.binding import bind, has_ball_support, positive_first, support_size
 from .common import (
     AbstractSolver,
     ProgressChannel,
@@ -150,7 +150,10 @@ def _problem(params: _Params, support, spec: _Spec) -> Problem:
     m = params.model
     moments = params.energy.moments(m)
     indices, cliques = support
-    binding = bind(m.family, m.nodes, m.sigma, params.sources, m.k_support, indices)
+    # The slots the cliques were found for: `k_support`, or fewer for a concrete set-up
+    # of ball supports (`_prepare`).
+    slots = cliques.index.shape[-1]
+    binding = bind(m.family, m.nodes, m.sigma, params.sources, slots, indices)
     handles = Handles(params.sources, params.targets, binding, params.weight, cliques)
     num_clusters = spec.linear.num_clusters(m.num_nodes)
     return Problem.build(m.nodes, moments, handles, num_clusters, m.sigma, spec.pinned)
@@ -534,6 +537,15 @@ def _prepare(model, sources, energy: AbstractEnergy, solver: AbstractSolver, con
                 w = bind(model.family, nodes_value, sigma_value, sources_value,
                          model.k_support, indices).weights  # fmt: skip
             positive = np.asarray(w) > 0
+            # Only as many slots as some handle has nodes of positive weight, as a
+            # concrete `ReducedModel.bind` keeps; the budget column stays last.
+            order = positive_first(positive)
+            if order is not None:
+                table = np.asarray(indices)
+                head = np.take_along_axis(table[:, :clique_columns], order, axis=1)
+                indices = jnp.asarray(np.concatenate([head, table[:, clique_columns:]], 1))
+                positive = np.take_along_axis(positive, order, axis=1)
+                clique_columns = order.shape[1]
         cliques = CliquePairs.from_indices(np.asarray(indices)[:, :clique_columns], positive)
     else:
         positive = None

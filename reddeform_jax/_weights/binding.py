@@ -80,13 +80,21 @@ def compacted(binding: Binding) -> Binding:
     Gaussian nodes, 1M points in their box: K = 20, 13 columns kept, the deform 55 -> 29
     ms; XLA's CPU backend gathers much more slowly past about 12 slots). Host code."""
     w = np.asarray(binding.weights)
-    positive = w > 0
-    slots = max(int(positive.sum(axis=1).max(initial=0)), 1)
-    if slots >= w.shape[1]:
+    order = positive_first(w > 0)
+    if order is None:
         return binding
-    order = np.argsort(~positive, axis=1, kind="stable")[:, :slots]
     take = lambda a: jnp.asarray(np.take_along_axis(np.asarray(a), order, axis=1))
     return Binding(take(binding.indices), take(w), binding.raw_sum, binding.dropped)
+
+
+def positive_first(positive: np.ndarray) -> np.ndarray | None:
+    """For a mask `(N, K)` of positive weights, the column order `(N, K')` that puts each
+    row's positive entries first, in their order, and keeps as many columns as the
+    fullest row has (at least one); None where that is all ``K``."""
+    slots = max(int(positive.sum(axis=1).max(initial=0)), 1)
+    if slots >= positive.shape[1]:
+        return None
+    return np.argsort(~positive, axis=1, kind="stable")[:, :slots]
 
 
 # One program wherever it is called: called eagerly, its array operations would each

@@ -67,6 +67,26 @@ def test_solve_with_traced_model_and_sources_takes_the_concrete_steps():
     assert float(jnp.max(jnp.abs(moved - ref))) <= 1e-9 * scale
 
 
+def test_a_concrete_set_up_binds_handles_to_the_slots_they_fill():
+    """A concrete set-up of ball supports binds its handles to as many slots as some
+    handle has nodes of positive weight, with each row's nodes and weights those of the
+    full binding (which a traced set-up keeps)."""
+    _, model, src, _ = turned_bar()
+    got = rd.prepare(model, src).problem.handles.binding
+    full = bind(model.family, model.nodes, model.sigma, jnp.asarray(src), model.k_support,
+                model.support_indices(src))  # fmt: skip
+    w_full = np.asarray(full.weights)
+    slots = int(np.max(np.sum(w_full > 0, axis=1)))
+    assert got.indices.shape[1] == slots < model.k_support
+
+    def dense(b):  # (L, n): each handle's weight on every node
+        out = np.zeros((len(src), model.num_nodes))
+        np.add.at(out, (np.arange(len(src))[:, None], np.asarray(b.indices)), b.weights)
+        return out
+
+    np.testing.assert_allclose(dense(got), dense(full), rtol=1e-13, atol=1e-15)
+
+
 def test_a_set_up_inside_a_callers_trace_compiles_whole_programs():
     """`prepare` of a concrete model inside a caller's `jax.jit` (here through `rd.solve`)
     runs outside that trace: it compiles its own program whole (under
