@@ -514,6 +514,39 @@ def _prepare(model, sources, energy: AbstractEnergy, solver: AbstractSolver, con
             f"constraint_weight must be positive and finite, got {constraint_weight!r}"
         )
 
+    indices, cliques = _handle_support(model, sources)
+    sources_value = _primal(sources)
+
+    # Tolerances below the working precision cannot be met (float32 has eps ~ 1e-7).
+    floor = 100 * float(jnp.finfo(model.nodes.dtype).eps)
+    if solver.rtol < floor or solver.xtol < floor:
+        solver = dataclasses.replace(
+            solver, rtol=max(solver.rtol, floor), xtol=max(solver.xtol, floor)
+        )
+    pinned = sources_value is not None and _spans_plane(sources_value)
+    spec = _Spec(solver, linear, pinned)
+    weight = jnp.asarray(constraint_weight, model.nodes.dtype)
+    # The targets are filled in by each solve; nothing prepared depends on them.
+    params = _Params(model, sources, sources, weight, energy)
+    support = (indices, cliques)
+    if is_traced(indices):  # a jit-traced model or sources
+        problem, support_min = _prepare_traced(params, support, spec, _Memo())
+    else:
+        problem, support_min = _prepare_jit(params, support, spec)
+    if not is_traced(support_min) and not float(support_min) > 0:
+        raise ValueError(
+            "some handle points (sources) lie outside every node's support; add nodes or "
+            "widen sigma"
+        )
+    repeated = None if sources_value is None else _repeated_sources(sources_value)
+    return PreparedSolve(params, support, spec, problem, repeated, ProgressChannel())
+
+
+def _handle_support(model: ReducedModel, sources) -> tuple:
+    """The handles' `support`: the nodes `(L, k)` they bind to (their slots, then the
+    budget column of ball supports) and their `CliquePairs`. Concrete where the model's
+    nodes and widths and the sources are (also their primals under eager autodiff);
+    else traced, with the cliques found by a host callback (`traced_cliques`)."""
     k = support_size(model.family, model.k_support, model.num_nodes)
     # The indices are piecewise constant: under eager autodiff they come from the values
     # being differentiated, and the clique structure with them. A `from_mesh` model binds
@@ -553,30 +586,7 @@ def _prepare(model, sources, energy: AbstractEnergy, solver: AbstractSolver, con
             w = bind(model.family, model.nodes, model.sigma, sources, model.k_support, indices)
             positive = jax.lax.stop_gradient(w.weights) > 0
         cliques = traced_cliques(indices[:, :clique_columns], model.num_nodes, positive)
-
-    # Tolerances below the working precision cannot be met (float32 has eps ~ 1e-7).
-    floor = 100 * float(jnp.finfo(model.nodes.dtype).eps)
-    if solver.rtol < floor or solver.xtol < floor:
-        solver = dataclasses.replace(
-            solver, rtol=max(solver.rtol, floor), xtol=max(solver.xtol, floor)
-        )
-    pinned = sources_value is not None and _spans_plane(sources_value)
-    spec = _Spec(solver, linear, pinned)
-    weight = jnp.asarray(constraint_weight, model.nodes.dtype)
-    # The targets are filled in by each solve; nothing prepared depends on them.
-    params = _Params(model, sources, sources, weight, energy)
-    support = (indices, cliques)
-    if is_traced(indices):  # a jit-traced model or sources
-        problem, support_min = _prepare_traced(params, support, spec, _Memo())
-    else:
-        problem, support_min = _prepare_jit(params, support, spec)
-    if not is_traced(support_min) and not float(support_min) > 0:
-        raise ValueError(
-            "some handle points (sources) lie outside every node's support; add nodes or "
-            "widen sigma"
-        )
-    repeated = None if sources_value is None else _repeated_sources(sources_value)
-    return PreparedSolve(params, support, spec, problem, repeated, ProgressChannel())
+    return indices, cliques
 
 
 def traced_cliques(indices: Int[Array, "L K"], num_nodes: int,

@@ -101,10 +101,19 @@ def test_solve_binds_handles_through_the_model():
     v, f = tuning_fork()
     model = rd.ReducedModel.from_mesh(v, f, num_nodes=60)
     upper = np.flatnonzero((v[:, 0] > 1.2) & (v[:, 2] > 0.1))
-    indices, _ = rd.prepare(model, v[upper]).support
-    np.testing.assert_array_equal(
-        np.asarray(indices), np.asarray(model.support_indices(v[upper]))
-    )
+    prepared = rd.prepare(model, v[upper])
+    indices, _ = prepared.support
+    table = np.asarray(model.support_indices(v[upper]))
+    # Its slots are the positive ones of the model's surface support, then the budget
+    # column; every row draws from its own row of that support.
+    slots = prepared.problem.handles.binding.indices.shape[1]
+    got = np.asarray(indices)
+    assert got.shape[1] == slots + table.shape[1] - model.k_support
+    np.testing.assert_array_equal(got[:, slots:], table[:, model.k_support:])
+    assert all(set(a) <= set(b) for a, b in zip(got[:, :slots], table[:, : model.k_support]))
+    w = np.asarray(prepared.problem.handles.binding.weights)
+    positive = np.asarray(model.bind(v[upper]).weights) > 0
+    assert np.array_equal(np.sum(w > 0, axis=1), np.sum(positive, axis=1))
 
 
 @pytest.mark.parametrize("weight", ["gaussian", "wendland", "embedded", "cells"])
