@@ -71,14 +71,17 @@ def main(argv=None) -> int:
                   f"{'smoke' if args.smoke else 'quick' if args.quick else 'full'} run; "
                   f"results -> {args.out}")
     failed = []
+    # Redrawn only when a suite advances: a refresh thread redrawing ten times a second
+    # ran beside the timed calls and slowed them (the 1000-node full solve: 247 -> 289 ms).
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}"),
-                  TimeElapsedColumn(), console=console, transient=False) as progress:
+                  TimeElapsedColumn(), console=console, transient=False,
+                  auto_refresh=False) as progress:
         overall = progress.add_task("suites", total=len(suites))
         for name in suites:
             task = progress.add_task(f"  {name}", total=None)
 
             def advance(text, task=task, name=name):
-                progress.update(task, advance=1, description=f"  {name}: {text}")
+                progress.update(task, advance=1, description=f"  {name}: {text}", refresh=True)
 
             ctx.advance = advance
             ctx.log = progress.console.print
@@ -95,7 +98,7 @@ def main(argv=None) -> int:
             notes = (notes + " " if notes else "") + f"Suite wall time {elapsed:.1f} s."
             _common.write_results(args.out, name, rows, targets, ctx, info, notes)
             _write_markdown(args.out, name, rows, targets, notes, info, ctx, module)
-            progress.update(task, description=f"  {name}: done in {elapsed:.0f} s")
+            progress.update(task, description=f"  {name}: done in {elapsed:.0f} s", refresh=True)
             progress.advance(overall)
     if not args.no_plots:
         try:
