@@ -562,9 +562,9 @@ def _handle_support(model: ReducedModel, sources) -> tuple:
     # Handles sharing node pairs are summed per pair; entries of weight 0 couple nothing
     # (ball supports, whose weights vanish with their derivatives: `clique_tables`).
     ball = has_ball_support(model.family)
+    positive = None
     if not is_traced(indices):
         sigma_value = _primal(model.sigma)
-        positive = None
         if ball and not any(v is None for v in (nodes_value, sigma_value, sources_value)):
             with jax.ensure_compile_time_eval():
                 w = bind(model.family, nodes_value, sigma_value, sources_value,
@@ -581,7 +581,6 @@ def _handle_support(model: ReducedModel, sources) -> tuple:
                 clique_columns = order.shape[1]
         cliques = CliquePairs.from_indices(np.asarray(indices)[:, :clique_columns], positive)
     else:
-        positive = None
         if ball:
             w = bind(model.family, model.nodes, model.sigma, sources, model.k_support, indices)
             positive = jax.lax.stop_gradient(w.weights) > 0
