@@ -6,7 +6,11 @@ pose, warm interactive re-solve (targets nudged, warm start from the previous re
 vertices deformed), handle error, and quality of the full-solve output by one shared
 function (ARAP spokes energy, RMS edge strain; `benchmarks._common`). reddeform_jax runs at
 300 nodes (with two more configurations on the armadillo) and at 1000, where the quality
-target is set (``arap_ratio_vs_igl``: its ARAP energy over libigl's).
+target is set (``arap_ratio_vs_igl``: its ARAP energy over libigl's), each in two
+configurations: the library's defaults (a model of the points, the generalized energy's
+closed form over all of space) and the mesh route that ``reddeform deform`` takes by
+default (``ReducedModel.from_mesh``, geodesic, with the energy integrated over the
+surface, ``PointSet.from_mesh``).
 """
 
 from __future__ import annotations
@@ -32,6 +36,10 @@ INTERACTIVE_ROUNDS, INTERACTIVE_BLOCK = 3, 5
 # The quality target: the ARAP spokes energy of the full solve at this many nodes, against
 # libigl's (the goal and the ambition, ours / libigl's).
 QUALITY_NODES, QUALITY_GOAL, QUALITY_AMBITION = 1000, 2.0, 1.5
+# The mesh route's configuration label, and the configurations whose set-up and full solve
+# are timed.
+SURFACE = "from_mesh, surface energy"
+FULL = ("defaults", SURFACE)
 
 
 def run(ctx: C.Context):
@@ -49,15 +57,16 @@ def run(ctx: C.Context):
                 ctx.log(f"libigl suite: {name} not found under {C.MESH_DIR}, skipped")
             else:
                 scenes.append(s)
-    # (label, solve options, nodes, every scene or only the armadillo)
-    configs = [("defaults", {}, num_nodes, True)]
+    # (label, solve options, nodes, every scene or only the armadillo); the full
+    # configurations (`FULL`) have their set-up and full solve timed too.
+    configs = [("defaults", {}, num_nodes, True), (SURFACE, {}, num_nodes, True)]
     if not ctx.quick:
         configs.append(("rtol=1e-6, xtol=1e-5", {"rtol": 1e-6, "xtol": 1e-5}, num_nodes, False))
         # A fixed budget per frame, as arap_solve's fixed iteration count: not converged
         # (the row says so), its handle error and quality are reported beside it.
         configs.append(("max_steps=2 per update", {"max_steps": 2}, num_nodes, False))
-        # The quality target's node count, with its full solve and set-up timed too.
-        configs.append(("defaults", {}, QUALITY_NODES, True))
+        # The quality target's node count.
+        configs += [("defaults", {}, QUALITY_NODES, True), (SURFACE, {}, QUALITY_NODES, True)]
     rows, targets = [], []
     rounds, block = ctx.pick(INTERACTIVE_ROUNDS, 1), ctx.pick(INTERACTIVE_BLOCK, ctx.repeats)
     for scene in scenes:
@@ -68,7 +77,7 @@ def run(ctx: C.Context):
             if not everywhere and scene.name != "armadillo.obj":
                 continue  # the looser tolerance only where the target is set
             ctx.advance(f"{scene.name} reddeform_jax {nodes} nodes, {label}")
-            full = label == "defaults"
+            full = label in FULL
             sides.append((label, *_rd(ctx, scene, nodes, kw, label, full=full)))
         ctx.advance(f"{scene.name} interactive updates")
         timings = _interleaved(ctx, [igl_update] + [update for _, _, update, _ in sides])
@@ -95,7 +104,7 @@ def run(ctx: C.Context):
             if nodes == QUALITY_NODES and scene.name in MESHES:
                 r = row["arap_ratio_vs_igl"]
                 targets.append(C.target(
-                    f"ARAP spokes energy, {nodes} nodes, {scene.name}",
+                    f"ARAP spokes energy, {nodes} nodes, {scene.name} ({row['config']})",
                     f"<= {QUALITY_GOAL:g} x libigl (ambition {QUALITY_AMBITION:g} x)",
                     f"{r:.3g} x ({row['arap_energy']:.3g} vs {igl_row['arap_energy']:.3g})",
                     r <= QUALITY_GOAL))
@@ -106,11 +115,14 @@ def run(ctx: C.Context):
     notes = (f"libigl arap_solve with its default max_iter={igl.ARAPData().max_iter} "
              "(ARAP_ENERGY_TYPE_DEFAULT); reddeform_jax with the library defaults "
              "(energy='generalized', solver='gauss_newton', linear_solver='auto') and, on the "
-             "armadillo, a looser-tolerance row; its set-up (like arap_precomputation) builds "
-             "the model, binds the vertices and calls rd.prepare once, and every solve is "
-             "PreparedSolve.solve. handle_error_rel = max handle miss / "
-             "bounding-box diagonal; arap_ratio_vs_igl = arap_energy / libigl's (full "
-             f"solves; the {QUALITY_NODES}-node rows are the quality target's). "
+             "armadillo, a looser-tolerance row; and the mesh route of `reddeform deform` "
+             f"({SURFACE!r}: ReducedModel.from_mesh, geodesic, and the generalized energy "
+             "integrated over the surface, rd.PointSet.from_mesh). Its set-up (like "
+             "arap_precomputation) builds the model, binds the vertices and calls "
+             "rd.prepare once, and every solve is PreparedSolve.solve. handle_error_rel = "
+             "max handle miss / bounding-box diagonal; arap_ratio_vs_igl = arap_energy / "
+             f"libigl's (full solves; the {QUALITY_NODES}-node rows are the quality "
+             "target's). "
              "Interactive: each timed call moves the top handles by 1% of the diagonal from "
              "the previous call's targets, warm-started from the previous result, and deforms "
              "all vertices; every configuration starts that loop from a converged solve. "
@@ -188,14 +200,20 @@ def _rd(ctx, scene, num_nodes, kw, label, full=True):
     # The counterpart of arap_precomputation: the model, the vertices' binding, and
     # `rd.prepare` (everything of a solve that does not depend on the targets).
     def setup():
-        model = rd.ReducedModel.from_points(scene.vertices, num_nodes=num_nodes, seed=0)
-        return model, model.bind(v), rd.prepare(model, src, **kw)
+        if label == SURFACE:
+            model = rd.ReducedModel.from_mesh(scene.vertices, scene.faces, num_nodes, seed=0)
+            rule = rd.PointSet.from_mesh(scene.vertices, scene.faces)
+            options = dict(kw, energy=rd.Generalized(method="quadrature", quadrature=rule))
+        else:
+            model = rd.ReducedModel.from_points(scene.vertices, num_nodes=num_nodes, seed=0)
+            options = kw
+        return model, model.bind(v), rd.prepare(model, src, **options), options
 
     # Every timed set-up builds afresh: `rd.prepare` would answer a model and sources of
     # the same content from its cache.
     setup_t = C.timed(C.without_setup_cache(setup), repeats=ctx.repeats if full else 1,
                       warmup=1)
-    model, binding, prepared = setup_t["out"]
+    model, binding, prepared, options = setup_t["out"]
 
     # The prepared solve compiles itself (once per shape and setting), so it is called
     # directly. (An enclosing jax.jit was once several times slower: under a trace the
@@ -243,7 +261,8 @@ def _rd(ctx, scene, num_nodes, kw, label, full=True):
         row["interactive_iterations_median"] = float(np.median([int(s) for s in steps]))
         sol, out = last
         goal = scene.nudged(state["step"])
-        ref = rd.solve(model, src, jnp.asarray(goal), init=state["prev"])
+        ref = rd.solve(model, src, jnp.asarray(goal), init=state["prev"],
+                       energy=options.get("energy", "generalized"))
         miss = np.max(np.linalg.norm(np.asarray(out)[scene.handle_indices] - goal, axis=1))
         row.update(
             interactive_converged=bool(sol.converged),

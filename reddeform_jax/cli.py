@@ -92,9 +92,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="default: generalized (botsch for --weight cells, whose cells do "
                         "not overlap)")
     d.add_argument("--method", default=None, choices=METHODS,
-                   help="closed-form moments or quadrature; default: analytic where the "
-                        "energy has a closed form for the weight family, else quadrature "
-                        "(for embedded weights: over the mesh's vertices, area-weighted)")
+                   help="closed-form moments over all of space, or quadrature over the "
+                        "mesh's surface (its vertices, area-weighted); default: quadrature "
+                        "for the generalized energies, else analytic where the energy has a "
+                        "closed form for the weight family")
     d.add_argument("--solver", default="gauss_newton", choices=SOLVERS)
     d.add_argument("--distance", default=None, choices=("geodesic", "euclidean"),
                    help="how nodes, their graph and the binding measure nearness: along the "
@@ -428,14 +429,24 @@ def default_energy(weight: str) -> str:
     return "botsch" if weight == "cells" else "generalized"
 
 
+# The energies that integrate their densities over the shape's domain, and so take the
+# surface as their domain where there is a mesh.
+SURFACE_ENERGIES = ("generalized", "generalized_neighbor")
+
+
 def pick_method(model, energy: str) -> str:
-    """``"analytic"`` where ``energy`` has closed-form moments for the model's weight
-    family, else ``"quadrature"``. Asks `reddeform_jax.energy_moments` itself (abstractly,
-    nothing is computed): it refuses a combination without a closed form before tracing."""
+    """``"quadrature"`` (over the mesh's surface, `quadrature_rule`) for the energies that
+    integrate a density over the shape and are defined on the model's weight family that
+    way; else ``"analytic"`` where ``energy`` has closed-form moments for the family, else
+    ``"quadrature"`` with the library's rule. Asks `reddeform_jax.energy_moments` itself
+    (abstractly, nothing is computed): it refuses a combination without a closed form
+    before tracing."""
     import jax
 
     import reddeform_jax as rd
 
+    if energy in SURFACE_ENERGIES and not model.family.cells:
+        return "quadrature"
     try:
         jax.eval_shape(lambda m: rd.energy_moments(m, kind=energy, method="analytic"), model)
     except ValueError:
@@ -444,21 +455,14 @@ def pick_method(model, energy: str) -> str:
 
 
 def quadrature_rule(weight: str, method: str, vertices, faces):
-    """The rule for ``method="quadrature"``: the library's default for the family, except
-    ``embedded`` weights, which are integrable only over the shape: the mesh's vertices,
-    each weighted by a third of the area of its triangles (uniform if the mesh has no
-    area). `None` means the library's default."""
-    import numpy as np
-
+    """The rule for ``method="quadrature"``: the mesh's surface (`PointSet.from_mesh`: its
+    vertices, area-weighted; uniform for a point cloud), except for ``cells``, whose
+    energies integrate over the cells' boxes by the library's rule (`None`)."""
     import reddeform_jax as rd
 
-    if method != "quadrature" or weight != "embedded":
+    if method != "quadrature" or weight == "cells":
         return None
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
-    weights = np.bincount(f.reshape(-1), np.repeat(area / 3.0, 3), minlength=len(v))
-    return rd.PointSet(v, weights if weights.sum() > 0 else None)
+    return rd.PointSet.from_mesh(vertices, faces)
 
 
 def _solve_function(model, points, sources, **options):

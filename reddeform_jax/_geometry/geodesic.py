@@ -72,6 +72,15 @@ def check_faces(faces, num_vertices: int) -> np.ndarray:
     return arr
 
 
+def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """`(N,)` each vertex's share of the surface: a third of the area of every triangle it
+    belongs to (0 for a vertex that no face uses). They sum to the surface's area."""
+    v = np.asarray(vertices, dtype=np.float64)
+    a, b, c = (v[faces[:, i]] for i in range(3))
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    return np.bincount(faces.reshape(-1), np.repeat(area / 3.0, 3), minlength=len(v))
+
+
 def edge_graph(vertices: np.ndarray, faces: np.ndarray) -> scipy.sparse.csr_matrix:
     """The mesh's edges, and the unfolded diagonals across them, as a symmetric sparse
     `(N, N)` matrix of lengths.

@@ -15,6 +15,7 @@ Rules:
 | `BoxRule(order)` | tensor Gauss-Legendre on cells / box intersections | `cells`, order >= 2 |
 | `MonteCarlo(num_samples, seed, spread)` | seeded importance sampling | never: ~ N^-1/2 |
 | `PointSet(points, weights)` | the user's points, e.g. inside a mesh | the "shape-aware" energy |
+| `PointSet.from_mesh(vertices, faces)` | a mesh's vertices, area-weighted | the surface energy |
 
 The Gaussian proposal of a node uses its family's scale ``r_j``
 (`AbstractWeightFamily.proposal_scale`: the weight's own standard deviation, ``sigma`` for
@@ -38,7 +39,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .._geometry.geodesic import check_faces, vertex_areas
 from .._geometry.neighbours import nearest_nodes
+from .._geometry.validate import check_points
 from .binding import bind
 from .density import Density, _safe_divide, moments_from_samples, safe_cholesky
 
@@ -239,9 +242,10 @@ class PointSet(AbstractQuadrature):
     ``int rho f ~ sum_i weights_i rho(points_i) f(points_i)``.
 
     Restricting the densities to these points is the "shape-aware" energy: it penalises
-    differences only where there is material. Each point sees its ``model.k_support``
-    nearest nodes (the model's sparse weights), so the cost is O(M K^2) plus the
-    nearest-node search (a KD-tree outside jit, O(M n) inside a trace); terms whose nodes
+    differences only where there is material. Each point sees the nodes the model binds
+    it to (its ``model.k_support`` nearest in space, or along the surface for a geodesic
+    model: `ReducedModel.support_indices`), so the cost is O(M K^2) plus the
+    nearest-node search (a KD-tree, on the host also inside a trace); terms whose nodes
     share no point get zero mass.
 
     **Fields:** `points` `(M, 3)`, `weights` `(M,)` (non-negative).
@@ -264,8 +268,31 @@ class PointSet(AbstractQuadrature):
         self.points = points
         self.weights = weights
 
+    @classmethod
+    def from_mesh(cls, vertices, faces=None) -> PointSet:
+        """The surface of a mesh: its vertices `(N, 3)`, each weighted by its share of the
+        area (a third of the area of each triangle of `faces` `(F, 3)` it belongs to,
+        over the whole area), so that ``sum_i weights_i f(v_i)`` is the mean of ``f``
+        over the surface to first order, whatever the mesh's units. Without faces, or
+        where every triangle is degenerate, the weights are uniform (a point cloud).
+        Vertices that no face uses get weight 0.
+
+        With it, an energy integrates its densities over the surface alone: ``(j, k)``
+        terms measure the nodes' disagreement where the shape is, and a pair of nodes
+        that no vertex binds to both drops out (a geodesic model's vertices bind along
+        the surface). On the libigl suite's meshes this brings the full solve's ARAP
+        energy closer to libigl's than the closed form of the whole space does.
+        """
+        points = np.asarray(check_points(vertices, "vertices"), dtype=np.float64)
+        tri = check_faces(faces, len(points))
+        weights = vertex_areas(points, tri) if len(tri) else np.zeros(len(points))
+        if not weights.sum() > 0:
+            weights = np.ones(len(points))
+        return cls(points, weights / weights.sum())
+
     def _binding(self, model):
-        b = bind(model.family, model.nodes, model.sigma, self.points, model.k_support)
+        indices = None if model.distance == "euclidean" else model.support_indices(self.points)
+        b = bind(model.family, model.nodes, model.sigma, self.points, model.k_support, indices)
         return b.indices, b.weights * b.raw_sum[:, None]
 
     def node_density(self, model):

@@ -393,12 +393,17 @@ def test_every_weight_gets_an_energy_and_method_that_exist(tmp_path, capsys, mon
         code, err = _run(["deform", str(path), "--handles", str(h), "--out",
                           str(tmp_path / f"{weight}.obj"), "--weight", weight, "--quiet"], capsys)
         assert code == 0, err
-    assert seen["gaussian"] == ("generalized", "analytic", None)
-    assert seen["wendland"] == ("generalized", "quadrature", None)  # the library's default rule
-    energy, method, rule = seen["embedded"]
-    assert (energy, method) == ("generalized", "quadrature") and isinstance(rule, rd.PointSet)
-    np.testing.assert_allclose(float(rule.weights.sum()), bar.area, rtol=1e-9)
+    # The generalized energy integrates over the mesh's surface, area-weighted.
+    for weight in ("gaussian", "wendland", "embedded"):
+        energy, method, rule = seen[weight]
+        assert (energy, method) == ("generalized", "quadrature") and isinstance(rule, rd.PointSet)
+        np.testing.assert_allclose(np.asarray(rule.weights) * bar.area,
+                                   (bar.faces_sparse @ bar.area_faces) / 3, rtol=1e-9)
     assert seen["cells"][:2] == ("botsch", "analytic")
+    code, err = _run(["deform", str(path), "--handles", str(h), "--out",
+                      str(tmp_path / "closed.obj"), "--method", "analytic", "--quiet"], capsys)
+    assert code == 0, err
+    assert seen["gaussian"] == ("generalized", "analytic", None)  # all of space, closed form
 
 
 def test_explicit_method_without_a_closed_form_is_bad_input(tmp_path, mesh_path, capsys):

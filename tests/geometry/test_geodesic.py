@@ -385,3 +385,21 @@ def test_vertices_bind_to_their_surface_nearest_nodes_with_euclidean_weights(wei
         d_max = np.linalg.norm(v - g[np.asarray(m.support_indices(v))[:, -1]], axis=1)
         w = np.maximum(1 - r / d_max[:, None], 0) ** 2
     np.testing.assert_allclose(np.asarray(b.weights), w / w.sum(1, keepdims=True), atol=1e-12)
+
+
+def test_the_surface_energy_of_a_geodesic_model_has_no_term_across_the_gap():
+    """The surface rule (`PointSet.from_mesh`) binds its vertices as the model does: on a
+    geodesic model no vertex binds to nodes of both tines, so every term coupling them
+    has zero mass, while the same model in Euclidean distance couples them."""
+    v, f = tuning_fork()
+    energy = rd.Generalized(method="quadrature", quadrature=rd.PointSet.from_mesh(v, f))
+    masses = {}
+    for distance in ("geodesic", "euclidean"):
+        model = rd.ReducedModel.from_mesh(v, f, num_nodes=60, distance=distance)
+        g = np.asarray(model.nodes)
+        tip = g[:, 0] > 1.0
+        upper, lower = np.flatnonzero(tip & (g[:, 2] > 0.1)), np.flatnonzero(tip & (g[:, 2] < 0.1))
+        across = np.stack(np.meshgrid(upper, lower, indexing="ij"), -1).reshape(-1, 2)
+        masses[distance] = np.asarray(rd.energy_moments(model, energy, neighbors=across).mass)
+    assert np.all(masses["geodesic"] == 0)
+    assert np.any(masses["euclidean"] > 0)

@@ -172,3 +172,46 @@ def test_rules_refuse_families_they_cannot_integrate():
         rd.GaussHermite(0)
     with pytest.raises(ValueError):
         rd.PointSet(np.zeros((4, 3)), -np.ones(4))
+
+
+def _sphere():
+    import trimesh
+
+    return trimesh.creation.icosphere(subdivisions=2)
+
+
+def test_a_mesh_surface_rule_weights_each_vertex_by_its_share_of_the_area():
+    """Against trimesh's vertex-face incidence: a third of each triangle's area per vertex,
+    over the whole area."""
+    mesh = _sphere()
+    rule = rd.PointSet.from_mesh(mesh.vertices, mesh.faces)
+    share = (mesh.faces_sparse @ mesh.area_faces) / 3.0 / mesh.area
+    np.testing.assert_allclose(np.asarray(rule.weights), share, rtol=1e-12)
+    np.testing.assert_array_equal(np.asarray(rule.points), mesh.vertices)
+
+
+def test_a_mesh_surface_rule_integrates_linear_functions_exactly():
+    """A triangle's integral of a linear function is its area times the mean of the three
+    vertex values, so the rule's mean of ``x`` is the surface's area centroid (computed
+    from the triangles' centroids) to rounding."""
+    mesh = _sphere()
+    mesh.vertices[:, 0] *= 2.0  # an ellipsoid, so that the centroid is not trivially 0
+    mesh.vertices += [0.3, -0.2, 1.0]
+    rule = rd.PointSet.from_mesh(mesh.vertices, mesh.faces)
+    centroid = (mesh.area_faces @ mesh.triangles_center) / mesh.area
+    np.testing.assert_allclose(np.asarray(rule.weights) @ np.asarray(rule.points), centroid,
+                               rtol=1e-12)  # fmt: skip
+
+
+def test_a_mesh_surface_rule_without_area_is_uniform_and_skips_unused_vertices():
+    pts = np.random.default_rng(0).normal(size=(7, 3))
+    np.testing.assert_allclose(np.asarray(rd.PointSet.from_mesh(pts).weights), 1 / 7)
+    np.testing.assert_allclose(
+        np.asarray(rd.PointSet.from_mesh(pts, np.array([[0, 1, 1]])).weights), 1 / 7
+    )  # every triangle degenerate
+    w = np.asarray(rd.PointSet.from_mesh(pts, np.array([[0, 1, 2]])).weights)
+    np.testing.assert_allclose(w, [1 / 3] * 3 + [0] * 4)
+    with pytest.raises(ValueError, match="out of range"):
+        rd.PointSet.from_mesh(pts, np.array([[0, 1, 7]]))
+    with pytest.raises(ValueError, match="shape"):
+        rd.PointSet.from_mesh(pts[:, :2])
