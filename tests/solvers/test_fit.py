@@ -50,10 +50,9 @@ def test_other_data_terms_recover_the_bend(bar, data):
 
 
 @pytest.mark.slow
-def test_robust_kernel_and_landmarks_against_outliers(bar):
+def test_a_robust_kernel_is_not_pulled_by_outliers(bar):
     """Outliers in a slab just above the bar (10% of the scan): least squares is pulled
-    up, Welsch is not; landmarks
-    take a fit whose scan is far off (the bar moved by more than half its width)."""
+    up, Welsch is not."""
     model, pts, truth, scan, normals = bar
     rng = np.random.default_rng(0)
     top = truth[:, 1].max()
@@ -66,6 +65,12 @@ def test_robust_kernel_and_landmarks_against_outliers(bar):
     robust = rd.fit(model, pts, tp, target_normals=tn, max_angle=None, robust="welsch",
                     robust_scale=0.05)  # the scan is noise-free: no MAD to adapt to
     assert _error(robust, truth) < _error(plain, truth)
+
+
+@pytest.mark.slow
+def test_landmarks_take_a_fit_whose_scan_is_far_off(bar):
+    """The bar moved by more than half its width."""
+    model, pts, truth, scan, normals = bar
     rows = np.arange(0, len(pts), 25)
     shift = np.array([0.0, 0.0, 0.6])
     far = rd.fit(model, pts, scan + shift, target_normals=normals,

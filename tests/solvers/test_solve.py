@@ -419,7 +419,7 @@ def test_prepared_solve_equals_solve(smooth, linear_solver):
         prepared.solve(targets[:-1])
 
 
-def test_prepared_solve_under_jit_compiles_once_and_differentiates(smooth):
+def _prepared_loss(smooth):
     pts, model, sources, targets, goal = smooth
     prepared = rd.prepare(
         model, sources, constraint_weight=10.0, rtol=1e-15, xtol=1e-13, max_steps=200
@@ -428,10 +428,21 @@ def test_prepared_solve_under_jit_compiles_once_and_differentiates(smooth):
     def loss(prepared, tg):
         return jnp.sum((rd.deform(model, prepared.solve(tg).transforms, pts) - goal) ** 2)
 
+    return prepared, loss
+
+
+def test_the_prepared_solves_gradient_is_the_solves(smooth):
+    pts, model, sources, targets, goal = smooth
+    prepared, loss = _prepared_loss(smooth)
     expected = jax.grad(lambda tg: _loss(model, sources, tg, pts, goal))(targets)
     np.testing.assert_allclose(
         jax.grad(loss, argnums=1)(prepared, targets), expected, rtol=1e-8, atol=1e-12
     )
+
+
+def test_a_jitted_prepared_solve_compiles_once_for_new_targets(smooth):
+    targets = smooth[3]
+    prepared, loss = _prepared_loss(smooth)
     once = jax.jit(eqx.debug.assert_max_traces(loss, max_traces=1))
     for shift in (0.0, 0.1, -0.2):
         jax.block_until_ready(once(prepared, targets + shift))
