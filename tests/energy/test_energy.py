@@ -148,24 +148,40 @@ def test_against_direct_grid_integration_of_the_paper(kind):
 # --- the paper's identities ------------------------------------------------------------------
 
 
+def _eq7_scales(pw):
+    return (0.2, 0.1, 0.05) if pw == "uniform" else (0.3, 0.2, 0.15)
+
+
+@functools.cache
+def _eq7_and_eq1(pw, sig):
+    """eq. 7 and eq. 1 (same pair weights) and ``sum_t c_jk sigma_k^2 |R_j - R_k|_F^2``."""
+    model = _model(n=8, sigma=sig)
+    T = _random_transforms(model.num_nodes, 5)
+    e7 = _eager_energy(model, T, "generalized_neighbor", pair_weight=pw)
+    e1 = _eager_energy(model, T, "sumner", pair_weight=pw)
+    m = rd.energy_moments(model, "sumner", pair_weight=pw)
+    R = np.asarray(T.rotation_matrix)
+    extra = sum(
+        float(c) * sig**2 * np.sum((R[a] - R[b]) ** 2)
+        for c, a, b in zip(np.asarray(m.mass), np.asarray(m.j), np.asarray(m.k))
+    )
+    return e7, e1, extra
+
+
+@pytest.mark.parametrize("pw", ["uniform", "overlap", "inverse_overlap"])
+def test_eq7_is_eq1_plus_the_rotation_term(pw):
+    """eq. 7 = eq. 1 + sum_t c_jk sigma_k^2 |R_j - R_k|_F^2 exactly (same pair weights)."""
+    for sig in _eq7_scales(pw):
+        e7, e1, extra = _eq7_and_eq1(pw, sig)
+        assert abs((e7 - e1) - extra) <= 1e-10 * e7
+
+
 @pytest.mark.parametrize("pw", ["uniform", "overlap", "inverse_overlap"])
 def test_eq7_tends_to_eq1_as_sigma_vanishes(pw):
-    """eq. 7 = eq. 1 + sum_t c_jk sigma_k^2 |R_j - R_k|_F^2 exactly (same pair weights), so
-    the relative gap vanishes like sigma^2 (exactly so for uniform weights)."""
+    """The relative gap vanishes like sigma^2 (exactly so for uniform weights)."""
     gaps = []
-    scales = (0.2, 0.1, 0.05) if pw == "uniform" else (0.3, 0.2, 0.15)
-    for sig in scales:
-        model = _model(n=8, sigma=sig)
-        T = _random_transforms(model.num_nodes, 5)
-        e7 = _eager_energy(model, T, "generalized_neighbor", pair_weight=pw)
-        e1 = _eager_energy(model, T, "sumner", pair_weight=pw)
-        m = rd.energy_moments(model, "sumner", pair_weight=pw)
-        R = np.asarray(T.rotation_matrix)
-        extra = sum(
-            float(c) * sig**2 * np.sum((R[a] - R[b]) ** 2)
-            for c, a, b in zip(np.asarray(m.mass), np.asarray(m.j), np.asarray(m.k))
-        )
-        assert abs((e7 - e1) - extra) <= 1e-10 * e7
+    for sig in _eq7_scales(pw):
+        e7, e1, _ = _eq7_and_eq1(pw, sig)
         gaps.append((e7 - e1) / e1)
     assert np.all(np.diff(gaps) < 0) and gaps[-1] < 0.05
     if pw == "uniform":
@@ -231,14 +247,21 @@ def test_botsch_against_voxel_integration(form):
     assert abs(got - want) <= 1e-3 * want
 
 
-def test_botsch_forms_relations():
+@functools.cache
+def _botsch_energy(form):
     model = _cells_model()
-    T = _random_transforms(model.num_nodes, 9)
-    e2 = _eager_energy(model, T, "botsch", botsch_form="union")
-    e3 = _eager_energy(model, T, "botsch", botsch_form="cell")
-    e4 = _eager_energy(model, T, "botsch", botsch_form="neighborhood")
-    assert abs(e3 - e2 / 2) <= 1e-12 * e2  # eq. 3 as written is half of eq. 2
-    assert abs(e4 - e2) <= 1e-12 * e2  # on a cubic grid V_j ∩ V_k = C_j ∪ C_k
+    return _eager_energy(model, _random_transforms(model.num_nodes, 9), "botsch", botsch_form=form)
+
+
+def test_botsch_eq3_as_written_is_half_of_eq2():
+    e2, e3 = _botsch_energy("union"), _botsch_energy("cell")
+    assert abs(e3 - e2 / 2) <= 1e-12 * e2
+
+
+def test_botsch_eq4_is_eq2_on_a_cubic_grid():
+    """On a cubic grid V_j ∩ V_k = C_j ∪ C_k."""
+    e2, e4 = _botsch_energy("union"), _botsch_energy("neighborhood")
+    assert abs(e4 - e2) <= 1e-12 * e2
 
 
 # --- axioms over every kind / weight / method ------------------------------------------------
@@ -255,7 +278,10 @@ def _all_cases():
     return cases
 
 
+@functools.cache
 def _setup(weight, kind, method):
+    """The model and the energy's keywords for one case of `_all_cases`, the same objects for
+    the same case (the tests of one case share them)."""
     model = _cells_model() if weight == "cells" else _model(weight, n=8, k_support=4)
     quad = None
     if method == "quadrature" and weight == "embedded":
@@ -265,27 +291,57 @@ def _setup(weight, kind, method):
     return model, {"kind": kind, "method": method, "quadrature": quad}
 
 
-@pytest.mark.parametrize("weight,kind,method", _all_cases())
-def test_axioms(weight, kind, method):
+@functools.cache
+def _axiom_energy(weight, kind, method):
+    """The energy of one case at the random transforms the axioms start from."""
     model, kw = _setup(weight, kind, method)
-    n = model.num_nodes
-    T = _random_transforms(n, 10)
-    e = _eager_energy(model, T, **kw)
+    return _eager_energy(model, _random_transforms(model.num_nodes, 10), **kw)
+
+
+# One rigid motion of the whole shape, left-composed with every node's transform.
+G_R = np.asarray(jaxlie.SO3.exp(jnp.array([0.3, -0.5, 0.2])).as_matrix())
+G_T = np.array([0.4, -0.1, 0.7])
+
+
+@pytest.mark.parametrize("weight,kind,method", _all_cases())
+def test_the_energy_is_positive_away_from_a_rigid_motion(weight, kind, method):
+    e = _axiom_energy(weight, kind, method)
     assert np.isfinite(e) and e > 0
-    # zero for one rigid motion, at every node (left-composed with the identity)
-    G_r = np.asarray(jaxlie.SO3.exp(jnp.array([0.3, -0.5, 0.2])).as_matrix())
-    G_t = np.array([0.4, -0.1, 0.7])
-    rigid = rd.RigidTransforms.identity(n).left_compose_global(model.nodes, G_r, G_t)
-    scale = _eager_energy(model, T, **kw)
+
+
+@pytest.mark.parametrize("weight,kind,method", _all_cases())
+def test_the_energy_vanishes_for_one_rigid_motion(weight, kind, method):
+    """Zero for one rigid motion at every node (left-composed with the identity)."""
+    model, kw = _setup(weight, kind, method)
+    rigid = rd.RigidTransforms.identity(model.num_nodes).left_compose_global(model.nodes, G_R, G_T)
+    scale = _axiom_energy(weight, kind, method)
     assert abs(_eager_energy(model, rigid, **kw)) <= 1e-20 + 1e-12 * scale
-    # invariant under one rigid motion left-composed with every T_j
-    moved = T.left_compose_global(model.nodes, G_r, G_t)
+
+
+@pytest.mark.parametrize("weight,kind,method", _all_cases())
+def test_the_energy_is_invariant_under_a_rigid_motion(weight, kind, method):
+    """One rigid motion left-composed with every T_j changes nothing."""
+    model, kw = _setup(weight, kind, method)
+    e = _axiom_energy(weight, kind, method)
+    moved = _random_transforms(model.num_nodes, 10).left_compose_global(model.nodes, G_R, G_T)
     assert abs(_eager_energy(model, moved, **kw) - e) <= 1e-10 * e
-    # symmetric in (j, k): listing the pairs the other way round changes nothing
+
+
+@pytest.mark.parametrize("weight,kind,method", _all_cases())
+def test_the_energy_is_symmetric_in_the_pair_order(weight, kind, method):
+    """Listing the pairs the other way round, (k, j) for (j, k), changes nothing."""
+    model, kw = _setup(weight, kind, method)
+    e = _axiom_energy(weight, kind, method)
     flipped = model.pairs[:, ::-1].copy()
+    T = _random_transforms(model.num_nodes, 10)
     assert abs(_eager_energy(model, T, neighbors=flipped, **kw) - e) <= 1e-10 * e
-    # residual form
-    r = rd.energy_residuals(model, T, **kw)
+
+
+@pytest.mark.parametrize("weight,kind,method", _all_cases())
+def test_the_energy_is_the_sum_of_squares_of_its_twelve_residuals_per_pair(weight, kind, method):
+    model, kw = _setup(weight, kind, method)
+    e = _axiom_energy(weight, kind, method)
+    r = rd.energy_residuals(model, _random_transforms(model.num_nodes, 10), **kw)
     assert r.shape[1] == 12
     assert abs(float(jnp.sum(r**2)) - e) <= 1e-12 * e
 
@@ -309,27 +365,52 @@ DERIV_CASES = [
 ]
 
 
-@pytest.mark.parametrize("weight,kind,method", DERIV_CASES)
-def test_derivatives(weight, kind, method):
-    """jacfwd = jacrev on the residuals and gradients = central differences, at the identity
-    and at random transforms; gradients in the model's nodes and widths too."""
+def _pose_residuals(weight, kind, method):
+    """The case's residuals as a function of a twist increment of every node from ``T``."""
     model, kw = _setup(weight, kind, method)
     n = model.num_nodes
 
     def res(inc, T):
         return rd.energy_residuals(model, T.retract_exp(inc.reshape(n, 6)), **kw).ravel()
 
+    return res, n
+
+
+def _deriv_poses(n):
+    """The identity and random transforms: where the pose derivatives are checked."""
+    return (rd.RigidTransforms.identity(n), _random_transforms(n, 12))
+
+
+@pytest.mark.parametrize("weight,kind,method", DERIV_CASES)
+def test_forward_and_reverse_jacobians_of_the_residuals_agree(weight, kind, method):
+    """jacfwd = jacrev on the residuals, at the identity and at random transforms."""
+    res, n = _pose_residuals(weight, kind, method)
+    jf, jr = jax.jit(jax.jacfwd(res)), jax.jit(jax.jacrev(res))
+    inc0 = jnp.zeros(6 * n)
+    for T in _deriv_poses(n):
+        a, b = jf(inc0, T), jr(inc0, T)
+        assert np.all(np.isfinite(a)) and np.abs(a - b).max() <= 1e-12 * (1 + np.abs(a).max())
+
+
+@pytest.mark.parametrize("weight,kind,method", DERIV_CASES)
+def test_the_gradient_in_the_poses_is_the_central_difference(weight, kind, method):
+    """At the identity and at random transforms."""
+    res, n = _pose_residuals(weight, kind, method)
     f = jax.jit(lambda inc, T: jnp.sum(res(inc, T) ** 2))
-    jf, jr, grad = jax.jit(jax.jacfwd(res)), jax.jit(jax.jacrev(res)), jax.jit(jax.grad(f))
+    grad = jax.jit(jax.grad(f))
     inc0 = jnp.zeros(6 * n)
     d = jnp.asarray(np.random.default_rng(13).normal(size=6 * n))
     eps = 1e-5
-    for T in (rd.RigidTransforms.identity(n), _random_transforms(n, 12)):
-        a, b = jf(inc0, T), jr(inc0, T)
-        assert np.all(np.isfinite(a)) and np.abs(a - b).max() <= 1e-12 * (1 + np.abs(a).max())
+    for T in _deriv_poses(n):
         fd = (f(inc0 + eps * d, T) - f(inc0 - eps * d, T)) / (2 * eps)
         assert abs(float(grad(inc0, T) @ d - fd)) <= 1e-6 * (1 + abs(float(fd)))
-    # ... and with respect to the model's nodes and widths
+
+
+@pytest.mark.parametrize("weight,kind,method", DERIV_CASES)
+def test_the_gradient_in_the_nodes_and_widths_is_the_central_difference(weight, kind, method):
+    model, kw = _setup(weight, kind, method)
+    n = model.num_nodes
+    eps = 1e-5
     Tr = _random_transforms(n, 14)
 
     @jax.jit
@@ -421,6 +502,9 @@ def test_meaningless_combinations_raise_naming_choices():
         rd.energy(_cells_model(), rd.RigidTransforms.identity(6), kind="botsch", botsch_form="x")
     with pytest.raises(ValueError, match="nodes"):
         rd.energy(wend, rd.RigidTransforms.identity(3), kind="sumner")
+
+
+def test_the_generalized_gaussian_closed_form_takes_every_pair_weight():
     assert valid_pair_weights("generalized", "gaussian", "analytic") == (
         "inverse_overlap",
         "overlap",
@@ -428,18 +512,28 @@ def test_meaningless_combinations_raise_naming_choices():
     )
 
 
-def test_neighbor_set_is_a_parameter():
+def test_a_subset_of_the_pairs_has_less_energy():
+    """The neighbour set is a parameter: half the pairs give part of the energy."""
     model = _model()
     T = _random_transforms(model.num_nodes, 18)
     sub = model.pairs[::2]
     e_sub = _eager_energy(model, T, "generalized", neighbors=sub)
     e_all = _eager_energy(model, T, "generalized")
     assert 0 < e_sub < e_all
+
+
+def test_overlap_neighbors_are_pairs_the_energy_takes():
+    model = _model()
+    T = _random_transforms(model.num_nodes, 18)
     ov = rd.overlap_neighbors(model, 0.05)
     assert ov.shape[1] == 2 and len(ov) > 0
     assert np.isfinite(_eager_energy(model, T, "generalized", neighbors=ov))
+
+
+def test_a_pair_naming_a_node_the_model_lacks_is_refused():
+    model = _model()
     with pytest.raises(ValueError):
-        rd.energy(model, T, neighbors=np.array([[0, 99]]))
+        rd.energy(model, _random_transforms(model.num_nodes, 18), neighbors=np.array([[0, 99]]))
 
 
 def test_support_table_lists_every_kind():
