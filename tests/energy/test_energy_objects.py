@@ -105,7 +105,11 @@ def test_each_class_checks_its_own_options():
         rd.GeneralizedNeighbor(quadrature=rd.GaussHermite(3))
     with pytest.raises(TypeError, match="quadrature rule"):
         rd.Generalized(method="quadrature", quadrature="gauss")
-    # ... and, against a model, what its family allows, naming the valid choices.
+
+
+def test_an_energy_refuses_what_a_models_family_does_not_allow():
+    """Against a model, an energy checks what the model's family allows, naming the valid
+    choices."""
     T = rd.RigidTransforms.identity(8)
     with pytest.raises(ValueError, match="valid weights are 'gaussian'.*quadrature"):
         rd.energy(_model("wendland"), T, rd.Generalized())
@@ -113,18 +117,25 @@ def test_each_class_checks_its_own_options():
         rd.energy(_model("wendland"), T, rd.Sumner(pair_weight="overlap"))
     with pytest.raises(ValueError, match="valid weights are 'cells'"):
         rd.energy(_model("gaussian"), T, rd.Botsch())
-    # The defaults fall back to "uniform" where the energy's own has no meaning.
+
+
+def test_the_default_pair_weight_falls_back_to_uniform_where_its_own_has_no_meaning():
     assert rd.GeneralizedNeighbor().for_model(_model("wendland")).pair_weight == "uniform"
     assert rd.GeneralizedNeighbor().for_model(_model("gaussian")).pair_weight == "overlap"
 
 
-def test_an_object_with_loose_options():
+def test_repeating_an_objects_own_options_is_no_conflict():
     model = _model("gaussian")
     T = _transforms(model.num_nodes, 2)
     e = rd.Generalized(pair_weight="overlap", method="quadrature")
-    # Repeating the object's own options is no conflict.
     same = _value(model, T, e, method="quadrature", pair_weight="overlap")
     assert same == _value(model, T, e)
+
+
+def test_a_loose_option_that_conflicts_with_the_object_is_refused():
+    model = _model("gaussian")
+    T = _transforms(model.num_nodes, 2)
+    e = rd.Generalized(pair_weight="overlap", method="quadrature")
     with pytest.raises(ValueError, match="method='analytic' conflicts with the Generalized"):
         rd.energy(model, T, e, method="analytic")
     with pytest.raises(ValueError, match="pair_weight='uniform' conflicts"):
@@ -135,6 +146,11 @@ def test_an_object_with_loose_options():
         rd.energy(model, T, e, botsch_form="union")
     with pytest.raises(ValueError, match="method='analytic' conflicts"):
         rd.prepare(model, PTS[:3], energy=e, method="analytic")
+
+
+def test_an_energy_that_is_unknown_or_unsupported_is_refused_before_any_trace():
+    model = _model("gaussian")
+    T = _transforms(model.num_nodes, 2)
     with pytest.raises(ValueError, match="energy must be one of 'sumner', 'botsch'"):
         rd.prepare(model, PTS[:3], energy="arap")
     with pytest.raises(TypeError, match="AbstractEnergy"):
@@ -179,25 +195,61 @@ def bar():
     return lifted_bar(16, weight=rd.Gaussian(cutoff=None))
 
 
-@pytest.mark.slow
-def test_an_energy_defined_outside_the_package(bar):
-    model, sources, targets = bar
-    T = _transforms(model.num_nodes, 3)
-    # Its energy is the direct sum over the pairs, and scales with its own option.
+def _direct_neighbour_centres(model, T):
+    """``sum |T_j(g_k) - T_k(g_k)|^2`` over both orientations of every pair, by a loop."""
     g, R, t = np.asarray(model.nodes), np.asarray(T.rotation_matrix), np.asarray(T.translation)
     at = lambda a, x: R[a] @ (x - g[a]) + g[a] + t[a]
-    want = sum(np.sum((at(a, g[b]) - at(b, g[b])) ** 2)
+    return sum(np.sum((at(a, g[b]) - at(b, g[b])) ** 2)
                for j, k in model.pairs for a, b in ((j, k), (k, j)))  # fmt: skip
+
+
+@pytest.mark.slow
+def test_an_energy_defined_outside_the_package_is_its_direct_sum(bar):
+    model, _, _ = bar
+    T = _transforms(model.num_nodes, 3)
+    want = _direct_neighbour_centres(model, T)
     assert _value(model, T, NeighbourCentres()) == pytest.approx(want, rel=1e-12)
+
+
+@pytest.mark.slow
+def test_an_energy_defined_outside_the_package_scales_with_its_own_option(bar):
+    model, _, _ = bar
+    T = _transforms(model.num_nodes, 3)
+    want = _direct_neighbour_centres(model, T)
     assert _value(model, T, NeighbourCentres(scale=2.0)) == pytest.approx(2 * want, rel=1e-12)
+
+
+@pytest.mark.slow
+def test_an_energy_defined_outside_the_package_checks_its_pair_weight():
     with pytest.raises(ValueError, match="one of 'uniform'"):
         NeighbourCentres(pair_weight="overlap")
-    # End to end through the solve: the same minimiser as the built-in Sumner energy.
+
+
+@pytest.fixture(scope="module")
+def outside_and_sumner_solves(bar):
+    """The bar solved end to end with `NeighbourCentres` and with the built-in Sumner."""
+    model, sources, targets = bar
     ours = rd.solve(model, sources, targets, energy=NeighbourCentres())
     theirs = rd.solve(model, sources, targets, energy="sumner")
+    return ours, theirs
+
+
+@pytest.mark.slow
+def test_an_energy_defined_outside_the_package_has_sumners_minimiser(bar,
+                                                                      outside_and_sumner_solves):
+    model, sources, _ = bar
+    ours, theirs = outside_and_sumner_solves
     assert bool(ours.converged) and bool(theirs.converged)
     deformed = lambda s: np.asarray(rd.deform(model, s.transforms, sources))
     np.testing.assert_allclose(deformed(ours), deformed(theirs), atol=1e-9)
+
+
+@pytest.mark.slow
+def test_the_solve_reports_the_value_of_an_energy_defined_outside_the_package(
+    bar, outside_and_sumner_solves
+):
+    model, _, _ = bar
+    ours, _ = outside_and_sumner_solves
     assert float(ours.energy_terms["deformation"]) == pytest.approx(
         _value(model, ours.transforms, NeighbourCentres()), rel=1e-9
     )
@@ -211,15 +263,18 @@ def test_a_name_and_its_object_share_one_set_up(bar):
     b = rd.prepare(model, sources, energy=rd.GeneralizedNeighbor(pair_weight="uniform"))
     assert a is b
     assert b.params.energy == rd.GeneralizedNeighbor(pair_weight="uniform")
+
+
+def test_a_misspelt_keyword_of_the_solve_is_refused(bar):
+    model, sources, _ = bar
     with pytest.raises(TypeError, match="unexpected keyword"):
         rd.solve(model, sources, sources, metod="quadrature")
 
 
-@pytest.mark.slow
-def test_a_point_set_energy_through_the_solve():
-    """A `PointSet` rule's points are array leaves of the energy: the name with keywords and
-    the object share one set-up, and the gradient through the solve is the central
-    difference's."""
+@functools.cache
+def _point_set_bar():
+    """The lifted bar with embedded weights and a `PointSet` rule over its vertices:
+    ``(model, rule, energy, handle points, targets, prepared solve)``."""
     pts = np.asarray(trimesh.creation.box(extents=(4, 1, 1)).subdivide_to_size(0.5).vertices)
     ends = np.flatnonzero(np.abs(pts[:, 0]) > 1.99)
     targets = pts[ends].copy()
@@ -227,9 +282,21 @@ def test_a_point_set_energy_through_the_solve():
     model = rd.ReducedModel.from_points(pts, 12, weight="embedded")
     rule = rd.PointSet(pts, jnp.full(len(pts), 0.01))
     e = rd.Generalized(method="quadrature", quadrature=rule)
-    a = rd.prepare(model, pts[ends], energy=e)
+    return model, rule, e, pts, ends, targets, rd.prepare(model, pts[ends], energy=e)
+
+
+@pytest.mark.slow
+def test_a_point_set_energy_and_its_name_share_one_set_up():
+    """A `PointSet` rule's points are array leaves of the energy: the name with keywords and
+    the object share one set-up."""
+    model, rule, _, pts, ends, _, a = _point_set_bar()
     assert a is rd.prepare(model, pts[ends], energy="generalized", method="quadrature",
                            quadrature=rule)  # fmt: skip
+
+
+@pytest.mark.slow
+def test_the_gradient_through_a_point_set_energys_solve_is_the_central_difference():
+    model, _, _, pts, _, targets, a = _point_set_bar()
     probe = np.asarray(pts[::7])
     loss = lambda t: jnp.sum(rd.deform(model, a.solve(t).transforms, probe) ** 2)
     t0 = jnp.asarray(targets)
