@@ -1,6 +1,7 @@
 """Weight families as classes: aliases, a family defined outside the package end to end,
 continuity and C1 of the blend, partition of unity, and the binding's budget."""
 
+import functools
 import warnings
 
 import equinox as eqx
@@ -53,13 +54,21 @@ def test_an_alias_gives_the_same_model_as_its_class(name, cls):
     assert name in rd.WEIGHT_FAMILIES
 
 
-def test_the_family_is_static_and_hashable():
-    pts = _cloud()
-    model = rd.ReducedModel.from_points(pts, num_nodes=20, weight=rd.Gaussian(cutoff=2.5))
+def test_the_family_is_static_structure_of_the_model():
+    model = rd.ReducedModel.from_points(_cloud(), num_nodes=20, weight=rd.Gaussian(cutoff=2.5))
     assert len(jax.tree_util.tree_leaves(model)) == 2  # nodes and sigma only
+
+
+def test_families_hash_and_compare_by_their_options():
+    model = rd.ReducedModel.from_points(_cloud(), num_nodes=20, weight=rd.Gaussian(cutoff=2.5))
     assert hash(rd.Gaussian(cutoff=2.5)) == hash(model.family)
     assert rd.Gaussian(cutoff=2.5) != rd.Gaussian(cutoff=2.0)
-    # A different family is a different static structure: jit does not confuse them.
+
+
+def test_jit_does_not_confuse_two_families():
+    """A different family is a different static structure."""
+    pts = _cloud()
+    model = rd.ReducedModel.from_points(pts, num_nodes=20, weight=rd.Gaussian(cutoff=2.5))
     other = rd.ReducedModel(model.nodes, model.sigma, model._pairs, rd.Gaussian(cutoff=3.0),
                             model.k_support, model.k_neighbors, model.num_components)
     f = eqx.filter_jit(lambda m, x: m.bind(x).raw_sum)
@@ -96,38 +105,68 @@ class Triweight(rd.AbstractWeightFamily):
         return width / 3.0  # the weight's standard deviation per axis is h / 3
 
 
-@pytest.mark.slow
-def test_a_family_defined_outside_the_package_runs_end_to_end():
+@functools.cache
+def _triweight_bar():
+    """A 24-node `Triweight` model of a cloud, a pose, and its ends (|x| > 1.6) as handles,
+    the right end raised by 0.3: ``(points, model, pose, handle rows, targets)``."""
     pts = _cloud(300)
     model = rd.ReducedModel.from_points(pts, num_nodes=24, weight=Triweight(), seed=1)
-    n = model.num_nodes
+    T = _transforms(model.num_nodes, seed=3, spread=0.1, shift=0.05)
+    ends = np.flatnonzero(np.abs(pts[:, 0]) > 1.6)
+    targets = pts[ends] + (pts[ends, :1] > 0) * [0.0, 0.0, 0.3]
+    return pts, model, T, ends, targets
+
+
+def _assert_gradient_is_the_central_difference(loss, x0, rng):
+    g = np.asarray(jax.grad(loss)(x0))
+    d = rng.normal(size=x0.shape)
+    h = 1e-5
+    fd = (float(loss(x0 + h * d)) - float(loss(x0 - h * d))) / (2 * h)
+    assert abs(np.sum(g * d) - fd) <= 1e-5 * max(1.0, abs(fd)), (np.sum(g * d), fd)
+
+
+@pytest.mark.slow
+def test_a_family_defined_outside_the_package_binds_every_node_reaching_a_point():
+    """K holds every node reaching a point: the binding equals the all-node formula."""
+    pts, model, *_ = _triweight_bar()
     assert model.weight == "triweight"
-    # K holds every node reaching a point: the binding equals the all-node formula.
     phi = _all_node_weights(model, pts)
     b = model.bind(pts)
     dense = np.zeros_like(phi)
     np.put_along_axis(dense, np.asarray(b.indices), np.asarray(b.weights), axis=1)
     np.testing.assert_allclose(dense, phi, rtol=0, atol=1e-14)
 
-    # Energy: no closed form, so quadrature (the default rule) and a clear refusal.
-    T = _transforms(n, seed=3, spread=0.1, shift=0.05)
+
+@pytest.mark.slow
+def test_a_family_defined_outside_the_package_has_a_quadrature_energy():
+    """Positive at a pose, zero at the identity (the default rule)."""
+    _, model, T, _, _ = _triweight_bar()
     e = rd.energy(model, T, kind="generalized", method="quadrature")
     assert np.isfinite(float(e)) and float(e) > 0
-    assert float(rd.energy(model, rd.RigidTransforms.identity(n), method="quadrature")) < 1e-20
+    identity = rd.RigidTransforms.identity(model.num_nodes)
+    assert float(rd.energy(model, identity, method="quadrature")) < 1e-20
+
+
+@pytest.mark.slow
+def test_a_family_defined_outside_the_package_has_no_closed_form_energy():
+    _, model, T, _, _ = _triweight_bar()
     with pytest.raises(ValueError, match="method='quadrature' supports it"):
         rd.energy(model, T, kind="generalized", method="analytic")
 
-    # Solve from handles, deform.
-    ends = np.flatnonzero(np.abs(pts[:, 0]) > 1.6)
-    targets = pts[ends] + (pts[ends, :1] > 0) * [0.0, 0.0, 0.3]
+
+@pytest.mark.slow
+def test_a_family_defined_outside_the_package_solves_from_handles():
+    pts, model, _, ends, targets = _triweight_bar()
     sol = rd.solve(model, pts[ends], targets, method="quadrature")
     assert bool(sol.converged)
     out = np.asarray(rd.deform(model, sol.transforms, pts))
     assert np.all(np.isfinite(out)) and float(sol.max_handle_error) < 0.05
 
-    # Gradients: through deform w.r.t. translations, through the solve w.r.t. targets,
-    # both against central finite differences.
-    tg = jnp.asarray(targets)
+
+@pytest.mark.slow
+def test_gradients_through_an_outside_familys_deform_and_solve_are_central_differences():
+    """Through deform w.r.t. translations, through the solve w.r.t. targets."""
+    pts, model, T, ends, targets = _triweight_bar()
 
     def loss_deform(t):
         return jnp.sum(rd.deform(model, rd.RigidTransforms(T.quat_wxyz, t), pts) ** 2)
@@ -137,12 +176,8 @@ def test_a_family_defined_outside_the_package_runs_end_to_end():
         return jnp.sum(rd.deform(model, s.transforms, pts[:50])[:, 2])
 
     rng = np.random.default_rng(5)
-    for loss, x0 in [(loss_deform, T.translation), (loss_solve, tg)]:
-        g = np.asarray(jax.grad(loss)(x0))
-        d = rng.normal(size=x0.shape)
-        h = 1e-5
-        fd = (float(loss(x0 + h * d)) - float(loss(x0 - h * d))) / (2 * h)
-        assert abs(np.sum(g * d) - fd) <= 1e-5 * max(1.0, abs(fd)), (np.sum(g * d), fd)
+    _assert_gradient_is_the_central_difference(loss_deform, T.translation, rng)
+    _assert_gradient_is_the_central_difference(loss_solve, jnp.asarray(targets), rng)
 
 
 # --- continuity, C1 and partition of unity ------------------------------------------------
@@ -165,57 +200,79 @@ def _segment_ratio(model, seed=0, num=20000, length=1e-4):
 
 @pytest.mark.parametrize("weight", ["gaussian", "wendland", "embedded"])
 def test_the_blend_is_continuous_on_short_segments(weight):
-    """A bounded ratio for every continuous family; the old binding (the untapered
-    Gaussian cut to its 8 nearest nodes) jumps on the same segments: a jump of the blend
-    (about 0.1 here) over a segment of 1e-4 gives a ratio near 1e3, and about a dozen of
-    the 20000 segments straddle a place where the 8th and 9th nearest nodes swap."""
-    pts = _cloud()
-    model = rd.ReducedModel.from_points(pts, num_nodes=60, weight=weight, seed=2)
+    """A bounded ratio for every continuous family (the segments are those on which
+    `test_the_old_binding_jumps_on_short_segments` jumps)."""
+    model = rd.ReducedModel.from_points(_cloud(), num_nodes=60, weight=weight, seed=2)
     assert _segment_ratio(model) < 30.0
-    old = rd.ReducedModel.from_points(pts, num_nodes=60, weight=rd.Gaussian(cutoff=None),
+
+
+def test_the_old_binding_jumps_on_short_segments():
+    """The old binding (the untapered Gaussian cut to its 8 nearest nodes) jumps on the
+    segments where the continuous families do not: a jump of the blend (about 0.1 here) over
+    a segment of 1e-4 gives a ratio near 1e3, and about a dozen of the 20000 segments
+    straddle a place where the 8th and 9th nearest nodes swap."""
+    old = rd.ReducedModel.from_points(_cloud(), num_nodes=60, weight=rd.Gaussian(cutoff=None),
                                       k_support=8, seed=2)
     assert _segment_ratio(old) > 200.0
 
 
-@pytest.mark.parametrize("family", [rd.Gaussian(), rd.Wendland()])
-def test_weights_are_c1(family):
-    """The normalised weights' gradients (jax.jacfwd) match central differences (so they
-    are the derivative), and change by O(|a - b|) along short segments (no jump of the
-    derivative, where the untapered Gaussian's K-nearest cut jumps)."""
-    pts = _cloud()
-    model = rd.ReducedModel.from_points(pts, num_nodes=40, weight=family, seed=3)
+@functools.cache
+def _c1_case(family):
+    """The jitted Jacobian of the normalised weights of a 40-node model, the points where
+    it is checked, and the directions: 20 for the differences, then 200 for the segments,
+    drawn in that order from one generator."""
+    model = rd.ReducedModel.from_points(_cloud(), num_nodes=40, weight=family, seed=3)
     jac = jax.jit(jax.jacfwd(lambda x: _dense_weights(model, x)))
     rng = np.random.default_rng(4)
-    x = _cloud(200, 7) * 0.95
+    d = [rng.normal(size=3) for _ in range(20)]
+    u = [rng.normal(size=3) for _ in range(200)]
+    return model, jac, _cloud(200, 7) * 0.95, d, [v / np.linalg.norm(v) for v in u]
+
+
+@pytest.mark.parametrize("family", [rd.Gaussian(), rd.Wendland()])
+def test_the_weights_jacobian_is_the_central_difference(family):
+    model, jac, x, directions, _ = _c1_case(family)
     h = 1e-6
-    for i in range(20):
-        d = rng.normal(size=3)
+    for i, d in enumerate(directions):
         fd = (_dense_weights(model, jnp.asarray(x[i] + h * d))
               - _dense_weights(model, jnp.asarray(x[i] - h * d))) / (2 * h)
         np.testing.assert_allclose(np.asarray(jac(jnp.asarray(x[i])) @ d), np.asarray(fd),
                                    rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("family", [rd.Gaussian(), rd.Wendland()])
+def test_weights_are_c1(family):
+    """The normalised weights' gradients change by O(|a - b|) along short segments (no
+    jump of the derivative, where the untapered Gaussian's K-nearest cut jumps)."""
+    _, jac, x, _, segments = _c1_case(family)
     length = 1e-6
     worst = 0.0
-    for i in range(200):
-        u = rng.normal(size=3)
-        u /= np.linalg.norm(u)
+    for i, u in enumerate(segments):
         ja, jb = jac(jnp.asarray(x[i])), jac(jnp.asarray(x[i] + length * u))
         worst = max(worst, float(jnp.max(jnp.abs(ja - jb))) / length)
     # The second derivatives of phi are of order 1 / sigma^2 (sigma ~ 0.5 here).
     assert worst < 1e3, worst
 
 
-def test_the_gaussian_taper_is_c2_at_the_support_radius():
-    """w, w' and w'' of the tapered Gaussian vanish at ``cutoff sigma`` from inside, and
-    w is exactly the Gaussian inside ``taper_start cutoff sigma``."""
+def _tapered_profile():
+    """w(r) of the Gaussian tapered from 0.5 of its cutoff 2 (width 1), along x."""
     fam = rd.Gaussian(cutoff=2.0, taper_start=0.5)
-    w = lambda r: fam.weight(jnp.stack([r, 0.0 * r, 0.0 * r], -1), jnp.asarray(1.0))
+    return lambda r: fam.weight(jnp.stack([r, 0.0 * r, 0.0 * r], -1), jnp.asarray(1.0))
+
+
+def test_the_gaussian_taper_is_c2_at_the_support_radius():
+    """w, w' and w'' of the tapered Gaussian vanish at ``cutoff sigma`` from inside."""
+    w = _tapered_profile()
     for f in (w, jax.grad(w), jax.grad(jax.grad(w))):
         assert abs(float(f(jnp.asarray(2.0 - 1e-9)))) < 1e-6
         assert float(f(jnp.asarray(2.0 + 1e-9))) == 0.0
+
+
+def test_the_tapered_gaussian_is_the_gaussian_before_its_taper_starts():
+    """Exactly the Gaussian inside ``taper_start cutoff sigma``."""
     r = jnp.linspace(0.0, 1.0, 11)
-    np.testing.assert_allclose(np.asarray(jax.vmap(w)(r)), np.exp(-np.asarray(r) ** 2 / 2),
-                               rtol=1e-15)
+    np.testing.assert_allclose(np.asarray(jax.vmap(_tapered_profile())(r)),
+                               np.exp(-np.asarray(r) ** 2 / 2), rtol=1e-15)
 
 
 @pytest.mark.parametrize("family", [rd.Gaussian(), rd.Wendland(), Triweight()])
