@@ -84,28 +84,44 @@ def test_distance_gate():
     np.testing.assert_array_equal(np.asarray(c.valid), dist <= limit)
 
 
-def test_angle_gate_oriented_and_unoriented():
-    # Every source point sits above a target point; the target normals turn by known angles.
-    angles = np.array([0.0, 20.0, 44.0, 46.0, 90.0, 134.0, 136.0, 179.0])
-    target = np.stack([np.arange(len(angles)) * 1.0, np.zeros(len(angles)),
-                       np.zeros(len(angles))], axis=1)
+ANGLES = np.array([0.0, 20.0, 44.0, 46.0, 90.0, 134.0, 136.0, 179.0])
+
+
+def _turned_normals():
+    """Every source point sits above a target point; the target normals (not unit) turn by
+    `ANGLES` from the sources' (0, 0, 1): ``(source, target, source normals, target
+    normals)``."""
+    target = np.stack([np.arange(len(ANGLES)) * 1.0, np.zeros(len(ANGLES)),
+                       np.zeros(len(ANGLES))], axis=1)
     source = target + [0.0, 0.0, 0.1]
-    t = np.deg2rad(angles)
-    target_normals = np.stack([np.sin(t), np.zeros_like(t), np.cos(t)], axis=1) * 3.0  # not unit
-    source_normals = np.tile([0.0, 0.0, 1.0], (len(angles), 1))
-    kw = dict(source_normals=source_normals, target_normals=target_normals)
+    t = np.deg2rad(ANGLES)
+    target_normals = np.stack([np.sin(t), np.zeros_like(t), np.cos(t)], axis=1) * 3.0
+    source_normals = np.tile([0.0, 0.0, 1.0], (len(ANGLES), 1))
+    return source, target, source_normals, target_normals
+
+
+def test_the_oriented_angle_gate_passes_normals_within_the_angle():
+    source, target, ns, nt = _turned_normals()
+    kw = dict(source_normals=ns, target_normals=nt)
     c = closest_points(source, target, max_angle=45.0, **kw)
-    np.testing.assert_array_equal(np.asarray(c.indices), np.arange(len(angles)))
-    np.testing.assert_array_equal(np.asarray(c.valid), angles <= 45.0)
-    u = closest_points(source, target, max_angle=45.0, oriented=False, **kw)
-    np.testing.assert_array_equal(np.asarray(u.valid), (angles <= 45.0) | (angles >= 135.0))
+    np.testing.assert_array_equal(np.asarray(c.indices), np.arange(len(ANGLES)))
+    np.testing.assert_array_equal(np.asarray(c.valid), ANGLES <= 45.0)
     every = closest_points(source, target, max_angle=180.0, **kw)
     assert bool(jnp.all(every.valid))
-    # A zero normal fails the gate rather than giving NaN
-    zero = source_normals.copy()
+
+
+def test_the_unoriented_angle_gate_also_passes_opposite_normals():
+    source, target, ns, nt = _turned_normals()
+    u = closest_points(source, target, max_angle=45.0, oriented=False, source_normals=ns,
+                       target_normals=nt)
+    np.testing.assert_array_equal(np.asarray(u.valid), (ANGLES <= 45.0) | (ANGLES >= 135.0))
+
+
+def test_a_zero_normal_fails_the_angle_gate_rather_than_giving_nan():
+    source, target, ns, nt = _turned_normals()
+    zero = ns.copy()
     zero[0] = 0.0
-    z = closest_points(source, target, max_angle=90.0, source_normals=zero,
-                       target_normals=target_normals)
+    z = closest_points(source, target, max_angle=90.0, source_normals=zero, target_normals=nt)
     assert not bool(z.valid[0]) and bool(jnp.all(z.valid[1:5]))
 
 
@@ -121,32 +137,51 @@ def test_both_gates_together():
                                   (dist <= 0.4) & (cos >= np.cos(np.deg2rad(70.0))))
 
 
-def test_gradient_at_fixed_indices():
-    """d sum|s_i - t_c(i)| / d s = unit vectors (no gradient through the indices), and it
-    is finite where a source point coincides with its partner."""
+def _coinciding_clouds():
+    """40 source points, the first on its partner, and each one's partner (brute force)."""
     source, target = _clouds(n_source=40, seed=7)
     source[0] = target[5]
-    idx, _ = _brute(source, target)
+    return source, target, _brute(source, target)[0]
 
-    def total(s, t):
-        return jnp.sum(closest_points(s, t).distances)
 
-    gs, gt = jax.grad(total, argnums=(0, 1))(jnp.asarray(source), jnp.asarray(target))
+def _total_distance(s, t):
+    return jnp.sum(closest_points(s, t).distances)
+
+
+def _unit_to_partner(source, target, idx):
+    """(s_i - t_c(i)) / |s_i - t_c(i)|, and 0 where a point coincides with its partner."""
     diff = source - target[idx]
     norm = np.linalg.norm(diff, axis=1, keepdims=True)
-    unit = np.where(norm > 0, diff / np.where(norm > 0, norm, 1), 0.0)
+    return np.where(norm > 0, diff / np.where(norm > 0, norm, 1), 0.0)
+
+
+def test_the_gradient_at_fixed_indices_is_the_unit_vectors_to_the_partners():
+    """d sum|s_i - t_c(i)| / d s = unit vectors (no gradient through the indices), and it
+    is finite where a source point coincides with its partner."""
+    source, target, idx = _coinciding_clouds()
+    gs, gt = jax.grad(_total_distance, argnums=(0, 1))(jnp.asarray(source), jnp.asarray(target))
+    unit = _unit_to_partner(source, target, idx)
     np.testing.assert_allclose(np.asarray(gs), unit, atol=1e-14)
     expect_t = np.zeros_like(target)
     np.add.at(expect_t, idx, -unit)
     np.testing.assert_allclose(np.asarray(gt), expect_t, atol=1e-14)
-    # the same through the traced search (host callback) under jit
-    gs_jit = jax.jit(jax.grad(total))(jnp.asarray(source), jnp.asarray(target))
-    np.testing.assert_allclose(np.asarray(gs_jit), unit, atol=1e-14)
-    # central differences on one coordinate of one point (indices unchanged by the step)
+
+
+def test_the_gradient_through_the_traced_search_under_jit_is_the_same():
+    source, target, idx = _coinciding_clouds()
+    gs_jit = jax.jit(jax.grad(_total_distance))(jnp.asarray(source), jnp.asarray(target))
+    np.testing.assert_allclose(np.asarray(gs_jit), _unit_to_partner(source, target, idx),
+                               atol=1e-14)
+
+
+def test_the_gradient_is_the_central_difference_where_the_indices_do_not_change():
+    """On one coordinate of one point."""
+    source, target, _ = _coinciding_clouds()
+    gs = jax.grad(_total_distance)(jnp.asarray(source), jnp.asarray(target))
     h = 1e-6
     e = np.zeros_like(source)
     e[3, 1] = h
-    fd = (total(source + e, target) - total(source - e, target)) / (2 * h)
+    fd = (_total_distance(source + e, target) - _total_distance(source - e, target)) / (2 * h)
     np.testing.assert_allclose(float(gs[3, 1]), float(fd), rtol=1e-7)
 
 

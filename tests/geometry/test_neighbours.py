@@ -139,16 +139,32 @@ def test_vmap_over_point_sets_is_one_host_query(monkeypatch):
         np.testing.assert_array_equal(got[i], real(np.asarray(nodes), np.asarray(sets[i]), K))
 
 
-def test_vmap_over_node_sets_and_nested_vmap():
+def _node_and_point_sets():
+    """Two node sets and three point sets: ``(nodes (2, n, 3), points (3, N, 3))``."""
     nodes = jnp.asarray(np.stack([_random(N_NODES, s) for s in range(2)]))
     pts = jnp.asarray(np.stack([_random(N_POINTS, 10 + s) for s in range(3)]))
-    search = lambda g, x: _weights.nearest_nodes(g, x, K)
-    by_nodes = jax.jit(jax.vmap(search, in_axes=(0, None)))(nodes, pts[0])
-    both = jax.jit(jax.vmap(jax.vmap(search, in_axes=(None, 0)), in_axes=(0, None)))(nodes, pts)
-    assert by_nodes.shape == (2, N_POINTS, K) and both.shape == (2, 3, N_POINTS, K)
+    return nodes, pts
+
+
+def _search(g, x):
+    return _weights.nearest_nodes(g, x, K)
+
+
+def test_vmap_over_node_sets():
+    nodes, pts = _node_and_point_sets()
+    by_nodes = jax.jit(jax.vmap(_search, in_axes=(0, None)))(nodes, pts[0])
+    assert by_nodes.shape == (2, N_POINTS, K)
     for i in range(2):
         g = np.asarray(nodes[i])
         np.testing.assert_array_equal(by_nodes[i], _neighbours.host_nearest(g, pts[0], K))
+
+
+def test_nested_vmap_over_node_and_point_sets():
+    nodes, pts = _node_and_point_sets()
+    both = jax.jit(jax.vmap(jax.vmap(_search, in_axes=(None, 0)), in_axes=(0, None)))(nodes, pts)
+    assert both.shape == (2, 3, N_POINTS, K)
+    for i in range(2):
+        g = np.asarray(nodes[i])
         for j in range(3):
             np.testing.assert_array_equal(both[i, j], _neighbours.host_nearest(g, pts[j], K))
 
@@ -226,20 +242,29 @@ def test_every_way_of_calling_deform_gives_the_same_binding_and_vertices(cloud):
         np.testing.assert_allclose(out, expected, rtol=0, atol=1e-13)
 
 
-def test_vmap_over_transforms_and_point_sets_without_a_binding(cloud):
+def test_vmap_over_transforms_without_a_binding(cloud):
     model, pts = cloud
     sets = [_transforms(model.num_nodes, s) for s in range(3)]
     batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *sets)
     by_T = jax.jit(jax.vmap(lambda T: rd.deform(model, T, pts)))(batch)
-    moved = jnp.asarray(np.stack([pts + 0.01 * s for s in range(3)]))
-    by_x = jax.jit(jax.vmap(lambda x: rd.deform(model, sets[0], x)))(moved)
     for i in range(3):
         np.testing.assert_allclose(by_T[i], rd.deform(model, sets[i], pts), atol=1e-13)
-        np.testing.assert_allclose(by_x[i], rd.deform(model, sets[0], moved[i]), atol=1e-13)
 
 
-@pytest.mark.slow
-def test_value_and_grad_under_jit_equals_eager_and_a_fixed_binding(cloud):
+def test_vmap_over_point_sets_without_a_binding(cloud):
+    model, pts = cloud
+    T = _transforms(model.num_nodes, 0)
+    moved = jnp.asarray(np.stack([pts + 0.01 * s for s in range(3)]))
+    by_x = jax.jit(jax.vmap(lambda x: rd.deform(model, T, x)))(moved)
+    for i in range(3):
+        np.testing.assert_allclose(by_x[i], rd.deform(model, T, moved[i]), atol=1e-13)
+
+
+@pytest.fixture(scope="module")
+def value_and_grads(cloud):
+    """A loss through `deform` (the search inside it) and its gradient in the transforms,
+    the points and the model, under jit and eagerly, and the same loss with the binding
+    fixed (the search taken out): ``(jit, eager, fixed)``, each ``(value, grads)``."""
     model, pts = cloud
     T, x = _transforms(model.num_nodes, 3), jnp.asarray(pts)
     idx = model.bind(pts).indices
@@ -247,21 +272,40 @@ def test_value_and_grad_under_jit_equals_eager_and_a_fixed_binding(cloud):
     def loss(T, x, m):
         return jnp.sum(jnp.sin(3.0 * rd.deform(m, T, x)))
 
-    def fixed(T, x, m):  # the same loss with the search taken out
+    def fixed(T, x, m):
         b = _weights.bind(m.family, m.nodes, m.sigma, x, m.k_support, idx)
         return jnp.sum(jnp.sin(3.0 * rd.deform(m, T, x, binding=b)))
 
     vg = jax.value_and_grad(loss, argnums=(0, 1, 2))
-    (v_jit, g_jit), (v_eager, g_eager) = jax.jit(vg)(T, x, model), vg(T, x, model)
-    v_ref, g_ref = jax.value_and_grad(fixed, argnums=(0, 1, 2))(T, x, model)
-    assert float(v_jit) == pytest.approx(float(v_ref), rel=1e-13)
-    assert float(v_eager) == pytest.approx(float(v_ref), rel=1e-13)
-    leaves = lambda g: jax.tree_util.tree_leaves(g)
-    for got in (g_jit, g_eager):
-        assert len(leaves(got)) == len(leaves(g_ref))
-        for a, r in zip(leaves(got), leaves(g_ref)):
-            np.testing.assert_allclose(a, r, rtol=1e-11, atol=1e-11)
-    assert float(jnp.max(jnp.abs(g_jit[2].sigma))) > 0  # the widths get a gradient
+    ref = jax.value_and_grad(fixed, argnums=(0, 1, 2))(T, x, model)
+    return jax.jit(vg)(T, x, model), vg(T, x, model), ref
+
+
+def _assert_same_value_and_grads(got, ref):
+    (v, g), (v_ref, g_ref) = got, ref
+    assert float(v) == pytest.approx(float(v_ref), rel=1e-13)
+    leaves = jax.tree_util.tree_leaves
+    assert len(leaves(g)) == len(leaves(g_ref))
+    for a, r in zip(leaves(g), leaves(g_ref)):
+        np.testing.assert_allclose(a, r, rtol=1e-11, atol=1e-11)
+
+
+@pytest.mark.slow
+def test_value_and_grad_under_jit_are_those_of_a_fixed_binding(value_and_grads):
+    jitted, _, fixed = value_and_grads
+    _assert_same_value_and_grads(jitted, fixed)
+
+
+@pytest.mark.slow
+def test_value_and_grad_eagerly_are_those_of_a_fixed_binding(value_and_grads):
+    _, eager, fixed = value_and_grads
+    _assert_same_value_and_grads(eager, fixed)
+
+
+@pytest.mark.slow
+def test_the_widths_get_a_gradient_through_deform(value_and_grads):
+    (_, g_jit), _, _ = value_and_grads
+    assert float(jnp.max(jnp.abs(g_jit[2].sigma))) > 0
 
 
 def test_closed_over_points_outside_the_support_are_refused_while_tracing(cloud):

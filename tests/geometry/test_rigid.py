@@ -63,23 +63,32 @@ def test_project_twist_is_the_polar_factor(omega, scale):
     np.testing.assert_allclose(np.asarray(quat_wxyz_to_matrix(q)), expected, atol=1e-12)
 
 
-def test_project_twist_at_zero_and_extremes():
+def test_project_twist_of_zero_is_the_identity():
     q0 = rd.project_twist(jnp.zeros(3))
     np.testing.assert_array_equal(np.asarray(q0), [1.0, 0.0, 0.0, 0.0])
+
+
+def test_project_twist_of_a_large_twist_is_the_polar_factor():
     big = rd.project_twist(jnp.array([1e3, 0.0, 0.0]))
     expected = _polar(np.eye(3) + np.asarray(skew(jnp.array([1e3, 0.0, 0.0]))))
     np.testing.assert_allclose(np.asarray(quat_wxyz_to_matrix(big)), expected, atol=1e-12)
-    # batch axes
+
+
+def test_project_twist_keeps_batch_axes():
     assert rd.project_twist(jnp.zeros((3, 1, 2, 3))).shape == (3, 1, 2, 4)
 
 
-def test_project_twist_gradient_finite_at_zero():
+def test_project_twist_derivatives_are_finite_at_zero():
     w = jnp.array([0.3, -0.2, 0.5, 0.1])
     jac = jax.jacfwd(rd.project_twist)(jnp.zeros(3))
     assert np.all(np.isfinite(np.asarray(jac)))
     g = jax.grad(lambda om: jnp.dot(rd.project_twist(om), w))(jnp.zeros(3))
     assert np.all(np.isfinite(np.asarray(g)))
-    # At zero the projection is q = (1, omega / 2) to first order.
+
+
+def test_project_twist_is_one_and_half_the_twist_to_first_order_at_zero():
+    """q = (1, omega / 2) to first order."""
+    jac = jax.jacfwd(rd.project_twist)(jnp.zeros(3))
     np.testing.assert_allclose(np.asarray(jac)[1:], 0.5 * np.eye(3), atol=1e-12)
 
 
