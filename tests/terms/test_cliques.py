@@ -29,32 +29,51 @@ def tapered():
     return model, jnp.asarray(src), jnp.asarray(tg), binding, positive, pose
 
 
-def test_pairs_and_nodes_are_those_of_positive_entries(tapered):
+def test_the_pairs_are_those_sharing_a_point_of_positive_weight(tapered):
     """With `positive`, the pairs are exactly the node pairs that share a point of positive
-    weight on both, and the nodes those under some point's positive weight."""
+    weight on both: fewer than without it."""
     _, _, _, binding, positive, _ = tapered
     idx = np.asarray(binding.indices)
-    pairs, index, nodes = clique_tables(idx, positive)
+    pairs, _, _ = clique_tables(idx, positive)
     want = {(min(a, b), max(a, b)) for row, ok in zip(idx, positive)
             for a in row[ok] for b in row[ok]}  # fmt: skip
     assert {tuple(p) for p in pairs} == want
+    assert len(pairs) < len(clique_tables(idx)[0])
+
+
+def test_the_nodes_are_those_under_some_points_positive_weight(tapered):
+    _, _, _, binding, positive, _ = tapered
+    idx = np.asarray(binding.indices)
+    _, _, nodes = clique_tables(idx, positive)
     np.testing.assert_array_equal(nodes, np.unique(idx[positive]))
-    # every entry of positive weight on both sides is filed under its own pair
+
+
+def test_every_entry_of_positive_weight_is_filed_under_its_own_pair(tapered):
+    _, _, _, binding, positive, _ = tapered
+    idx = np.asarray(binding.indices)
+    pairs, index, _ = clique_tables(idx, positive)
     both = positive[:, :, None] & positive[:, None, :]
     lo = np.minimum(idx[:, :, None], idx[:, None, :])
     hi = np.maximum(idx[:, :, None], idx[:, None, :])
     np.testing.assert_array_equal(pairs[index][both], np.stack([lo, hi], -1)[both])
-    assert len(pairs) < len(clique_tables(idx)[0])
 
 
-def test_pruned_cliques_give_the_same_normal_products(tapered):
-    """The Gram route with pruned cliques gives the normal products, block diagonal,
-    gradient and curvature sums of the term summed over its points."""
-    model, src, tg, binding, positive, pose = tapered
+@pytest.fixture(scope="module")
+def pruned(tapered):
+    """The handles' term summed over its points, and on the Gram route with pruned cliques:
+    ``(plain, pruned)``."""
+    model, src, tg, binding, positive, _ = tapered
     lam = jnp.asarray(7.0)
     plain = PointTerm(src, tg, binding, lam)
     pruned = PointTerm(src, tg, binding, lam, CliquePairs.from_indices(binding.indices, positive))
-    pruned = pruned.prepared(model.nodes)
+    return plain, pruned.prepared(model.nodes)
+
+
+def test_pruned_cliques_give_the_same_normal_products(tapered, pruned):
+    """The Gram route with pruned cliques gives the normal products, block diagonal,
+    gradient and curvature sums of the term summed over its points."""
+    model, _, _, _, _, pose = tapered
+    plain, pruned = pruned
     assert pruned.gram is not None
     n = model.num_nodes
     jac, ref = pruned.jacobian(model.nodes, pose), plain.jacobian(model.nodes, pose)
@@ -66,7 +85,10 @@ def test_pruned_cliques_give_the_same_normal_products(tapered):
     grad, sums = pruned.gradient(model.nodes, pose, jac, r)
     np.testing.assert_allclose(grad, ref.rmv(r), atol=1e-12 * scale)
     np.testing.assert_allclose(sums, ref.curvature_sums(r), atol=1e-12 * scale)
-    # The preconditioner's groups hold the nodes under positive weight only.
-    members = np.asarray(pruned.cliques.groups)
+
+
+def test_the_preconditioners_groups_hold_the_nodes_under_positive_weight_only(tapered, pruned):
+    _, _, _, binding, positive, _ = tapered
+    members = np.asarray(pruned[1].cliques.groups)
     np.testing.assert_array_equal(np.sort(members[members >= 0]), np.unique(
         np.asarray(binding.indices)[positive]))  # fmt: skip

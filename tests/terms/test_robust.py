@@ -38,18 +38,28 @@ def test_weight_is_derivative_over_residual(kernel, scale):
                                atol=1e-14)
 
 
+def _away_from_the_kinks(scale):
+    r = _residuals()
+    return r[np.abs(np.abs(r) - scale) > 1e-6]  # Huber's and Tukey's kinks
+
+
 @pytest.mark.parametrize("kernel", ALL, ids=lambda k: k.__name__)
 @pytest.mark.parametrize("scale", [0.3, 3.0])
 def test_second_derivative_against_autodiff(kernel, scale):
-    """``rho''`` in closed form against autodiff's, and the sign the fit's Hessian check
-    relies on: negative somewhere for the bounded kernels, never for Huber."""
+    """``rho''`` in closed form against autodiff's (and 1 at 0)."""
     k = kernel(scale)
-    r = _residuals()
-    r = r[np.abs(np.abs(r) - scale) > 1e-6]  # Huber's and Tukey's kinks
+    r = _away_from_the_kinks(scale)
     d2 = jax.vmap(jax.grad(jax.grad(k.rho)))(jnp.asarray(r))
     np.testing.assert_allclose(np.asarray(k.second(r)), np.asarray(d2), rtol=1e-10, atol=1e-12)
     assert float(k.second(0.0)) == 1.0
-    negative = bool(np.any(np.asarray(k.second(r)) < 0))
+
+
+@pytest.mark.parametrize("kernel", ALL, ids=lambda k: k.__name__)
+@pytest.mark.parametrize("scale", [0.3, 3.0])
+def test_second_derivative_is_negative_somewhere_for_the_bounded_kernels_alone(kernel, scale):
+    """The sign the fit's Hessian check relies on: negative somewhere for the bounded
+    kernels, never for Huber (or least squares)."""
+    negative = bool(np.any(np.asarray(kernel(scale).second(_away_from_the_kinks(scale))) < 0))
     assert negative == (kernel in (Welsch, GemanMcClure, Tukey))
 
 
@@ -66,11 +76,14 @@ def test_limits_at_zero(kernel):
 
 
 @pytest.mark.parametrize("kernel", ALL, ids=lambda k: k.__name__)
-def test_even_and_bounded_weights(kernel):
-    k = kernel(1.3)
+def test_rho_is_even(kernel):
     r = _residuals()
-    np.testing.assert_array_equal(np.asarray(k.rho(r)), np.asarray(k.rho(-r)))
-    w = np.asarray(k.weight(r))
+    np.testing.assert_array_equal(np.asarray(kernel(1.3).rho(r)), np.asarray(kernel(1.3).rho(-r)))
+
+
+@pytest.mark.parametrize("kernel", ALL, ids=lambda k: k.__name__)
+def test_weights_lie_between_zero_and_one(kernel):
+    w = np.asarray(kernel(1.3).weight(_residuals()))
     assert np.all((w >= 0) & (w <= 1))
 
 
@@ -91,7 +104,11 @@ def test_closed_forms_at_chosen_points():
     np.testing.assert_allclose(float(Tukey(c).rho(3.0)), c**2 / 6)
     assert float(Tukey(c).weight(2.5)) == 0.0
     np.testing.assert_allclose(float(Tukey(c).weight(1.0)), (1 - 0.25) ** 2)
-    # Huber and Tukey are continuous (Huber with its slope) where their pieces meet
+
+
+def test_huber_and_tukey_are_continuous_where_their_pieces_meet():
+    """Huber with its slope too."""
+    c = 2.0
     for kernel in (Huber(c), Tukey(c)):
         lo, hi = kernel.rho(c - 1e-9), kernel.rho(c + 1e-9)
         np.testing.assert_allclose(float(lo), float(hi), rtol=1e-8)
@@ -138,15 +155,21 @@ def test_irls_reaches_the_kernels_minimiser(kernel):
     assert abs(x) < 0.1 < 0.8 < abs(np.mean(y))  # the outliers pull the mean, not x
 
 
-def test_robust_kernel_by_name_and_errors():
+def test_robust_kernel_finds_a_kernel_by_name_or_takes_one_as_it_is():
     assert isinstance(robust_kernel(None), Quadratic)
     for name, cls in KERNELS.items():
         k = robust_kernel(name, 0.2)
         assert type(k) is cls and float(k.scale) == 0.2
     h = Huber(1.0)
     assert robust_kernel(h) is h
+
+
+def test_an_unknown_kernel_name_is_refused():
     with pytest.raises(ValueError, match="one of"):
         robust_kernel("cauchy")
+
+
+def test_a_scale_that_is_not_a_positive_finite_scalar_is_refused():
     for bad in (0.0, -1.0, np.nan, np.inf):
         with pytest.raises(ValueError, match="positive and finite"):
             Huber(bad)
@@ -154,30 +177,57 @@ def test_robust_kernel_by_name_and_errors():
         Welsch(np.ones(3))
 
 
-def test_geometric_schedule():
-    s = GeometricSchedule(0.1, 0.001, 5)
-    scales = np.asarray(s.scales())
+def test_the_geometric_schedule_steps_by_one_ratio_from_start_to_end():
+    """Down (0.1 to 0.001) and up (1 to 4)."""
+    scales = np.asarray(GeometricSchedule(0.1, 0.001, 5).scales())
     np.testing.assert_allclose(scales, [0.1, 0.1 / 10**0.5, 0.01, 0.01 / 10**0.5, 0.001],
                                rtol=1e-13)
     np.testing.assert_allclose(scales[1:] / scales[:-1], 10**-0.5, rtol=1e-13)
-    assert float(s.scale(-3)) == pytest.approx(0.1) and float(s.scale(99)) == pytest.approx(0.001)
-    traced = jax.jit(lambda sched, i: sched.scale(i))(s, 2)
-    np.testing.assert_allclose(float(traced), 0.01, rtol=1e-13)
-    assert float(GeometricSchedule(0.1, 0.02, 1).scale(0)) == pytest.approx(0.02)
     np.testing.assert_allclose(np.asarray(GeometricSchedule(1.0, 4.0, 3).scales()), [1, 2, 4])
+
+
+def test_the_schedule_holds_its_ends_outside_its_steps():
+    """Before the first step the start, after the last the end; one step is the end."""
+    s = GeometricSchedule(0.1, 0.001, 5)
+    assert float(s.scale(-3)) == pytest.approx(0.1) and float(s.scale(99)) == pytest.approx(0.001)
+    assert float(GeometricSchedule(0.1, 0.02, 1).scale(0)) == pytest.approx(0.02)
+
+
+def test_the_schedule_takes_a_traced_step():
+    traced = jax.jit(lambda sched, i: sched.scale(i))(GeometricSchedule(0.1, 0.001, 5), 2)
+    np.testing.assert_allclose(float(traced), 0.01, rtol=1e-13)
+
+
+def test_bad_schedules_are_refused():
     with pytest.raises(ValueError, match="steps"):
         GeometricSchedule(1.0, 0.1, 0)
     with pytest.raises(ValueError, match="positive"):
         GeometricSchedule(1.0, 0.0, 3)
 
 
-def test_mad_scale():
-    rng = np.random.default_rng(1)
-    r = rng.normal(0.0, 0.02, 20000)
-    np.testing.assert_allclose(float(mad_scale(r)), 0.02, rtol=0.03)
+def _normal_residuals():
+    """20000 draws of N(0, 0.02^2), then 2000 outliers at 50 and the mask of the draws."""
+    r = np.random.default_rng(1).normal(0.0, 0.02, 20000)
     noisy = np.concatenate([r, np.full(2000, 50.0)])
-    valid = np.arange(len(noisy)) < len(r)
+    return r, noisy, np.arange(len(noisy)) < len(r)
+
+
+def test_mad_scale_estimates_the_spread_of_normal_residuals():
+    r, _, _ = _normal_residuals()
+    np.testing.assert_allclose(float(mad_scale(r)), 0.02, rtol=0.03)
+
+
+def test_mad_scale_ignores_the_entries_outside_its_mask():
+    r, noisy, valid = _normal_residuals()
     np.testing.assert_allclose(float(mad_scale(noisy, valid)), float(mad_scale(r)), rtol=1e-12)
+
+
+def test_mad_scale_under_jit_is_the_eager_value():
+    r, noisy, valid = _normal_residuals()
     jitted = jax.jit(mad_scale)(jnp.asarray(noisy), jnp.asarray(valid))
     np.testing.assert_allclose(float(jitted), float(mad_scale(r)), rtol=1e-12)
+
+
+def test_mad_scale_of_no_valid_entry_is_the_floor():
+    r, _, _ = _normal_residuals()
     assert float(mad_scale(r, np.zeros(len(r), bool), floor=1e-3)) == 1e-3
