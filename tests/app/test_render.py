@@ -36,12 +36,16 @@ def test_scene_bounds_cover_every_point_set():
     assert np.all(lo < v.min(0)) and np.all(hi > (v + 5.0).max(0))
 
 
-def test_figure_and_png(tmp_path):
+def test_the_before_after_figure_has_two_panels():
     v, f = _box()
     fig = figure_before_after(f, v, v * 1.5, handles=[0, 1], targets=v[:2] * 1.5,
                               title="t", summary="s\ns", labels=("a", "b"))
     assert len(fig.axes) == 2
     plt.close(fig)
+
+
+def test_render_before_after_writes_a_png(tmp_path):
+    v, f = _box()
     path = tmp_path / "p.png"
     render_before_after(path, f, v, v * 1.5, handles=[0, 1], targets=v[:2] * 1.5, title="t")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -79,13 +83,19 @@ def test_before_after_keeps_every_vertex_and_target_inside_its_panel():
     plt.close(fig)
 
 
-def test_draw_mesh_fits_its_mesh_by_default_and_keeps_a_given_zoom():
+def test_draw_mesh_fits_its_mesh_by_default():
     v, f, after, ends = _lifted_bar()
     fig = plt.figure(figsize=(6, 3))
     ax = fig.add_subplot(projection="3d")
     draw_mesh(ax, after, f, handles=ends, targets=after[ends])
     frac = _inside_fraction(ax, after)
     assert frac.min() > 0.02 and frac.max() < 0.98
+    plt.close(fig)
+
+
+def test_draw_mesh_keeps_a_given_zoom():
+    _, f, after, _ = _lifted_bar()
+    fig = plt.figure(figsize=(6, 3))
     ax2 = fig.add_axes([0, 0, 0.5, 0.5], projection="3d")
     draw_mesh(ax2, after, f, zoom=1.3)
     lo, hi = np.array([ax2.get_xlim(), ax2.get_ylim(), ax2.get_zlim()]).T

@@ -85,22 +85,41 @@ def test_point_cloud_without_normals_estimates_them(tmp_path, writer):
     _assert_normals(scan.normals, p, 0.98)  # outward
 
 
-@pytest.mark.parametrize("writer", [_write_ply, _write_obj], ids=["ply", "obj"])
-def test_mesh_normals_from_faces_and_from_the_file(tmp_path, writer):
+def _sphere_mesh_files(tmp_path, writer):
+    """An icosphere written without normals (``m``) and with the normals `given`, (0, 0, 2)
+    at every vertex (``n``): ``(vertices, faces, given, path m, path n)``."""
     sphere = trimesh.creation.icosphere(3)
     v, f = np.asarray(sphere.vertices), np.asarray(sphere.faces)
     ext = writer.__name__[-3:]
-    scan = load_scan(writer(tmp_path / f"m.{ext}", v, faces=f))
+    given = np.tile([0.0, 0.0, 2.0], (len(v), 1))
+    plain = writer(tmp_path / f"m.{ext}", v, faces=f)
+    with_normals = writer(tmp_path / f"n.{ext}", v, given, f)
+    return v, f, given, plain, with_normals
+
+
+@pytest.mark.parametrize("writer", [_write_ply, _write_obj], ids=["ply", "obj"])
+def test_mesh_normals_come_from_the_faces(tmp_path, writer):
+    v, f, _, plain, _ = _sphere_mesh_files(tmp_path, writer)
+    scan = load_scan(plain)
     assert scan.normals_from == "faces"
     np.testing.assert_array_equal(scan.faces, f)
     _assert_normals(scan.normals, v / np.linalg.norm(v, axis=1, keepdims=True), 0.999)
-    given = np.tile([0.0, 0.0, 2.0], (len(v), 1))
-    with_normals = load_scan(writer(tmp_path / f"n.{ext}", v, given, f))
-    assert with_normals.normals_from == "file"
-    np.testing.assert_allclose(with_normals.normals, given / 2, rtol=1e-12)
-    # normals="faces" overrides the file's; "pca" ignores both
-    assert load_scan(tmp_path / f"n.{ext}", normals="faces").normals_from == "faces"
-    pca = load_scan(tmp_path / f"n.{ext}", normals="pca")
+
+
+@pytest.mark.parametrize("writer", [_write_ply, _write_obj], ids=["ply", "obj"])
+def test_a_meshs_normals_in_the_file_are_used_unit_length(tmp_path, writer):
+    _, _, given, _, with_normals = _sphere_mesh_files(tmp_path, writer)
+    scan = load_scan(with_normals)
+    assert scan.normals_from == "file"
+    np.testing.assert_allclose(scan.normals, given / 2, rtol=1e-12)
+
+
+@pytest.mark.parametrize("writer", [_write_ply, _write_obj], ids=["ply", "obj"])
+def test_the_normals_option_overrides_a_meshs_file_normals(tmp_path, writer):
+    """normals="faces" overrides the file's; "pca" ignores both."""
+    *_, with_normals = _sphere_mesh_files(tmp_path, writer)
+    assert load_scan(with_normals, normals="faces").normals_from == "faces"
+    pca = load_scan(with_normals, normals="pca")
     assert pca.normals_from == "pca" and pca.faces is not None
 
 
@@ -113,7 +132,7 @@ def test_off_mesh_through_trimesh(tmp_path):
 
 
 @pytest.mark.parametrize("delimiter", [" ", ","])
-def test_xyz(tmp_path, delimiter):
+def test_xyz_normals_come_from_the_file(tmp_path, delimiter):
     p = _sphere_points(400, seed=2)
     n = p.copy()
     np.savetxt(tmp_path / "n.xyz", np.hstack([p, n]), delimiter=delimiter,
@@ -122,20 +141,34 @@ def test_xyz(tmp_path, delimiter):
     assert scan.normals_from == "file"
     np.testing.assert_allclose(scan.points, p, rtol=1e-12)
     np.testing.assert_allclose(scan.normals, n, rtol=1e-12)
+
+
+@pytest.mark.parametrize("delimiter", [" ", ","])
+def test_xyz_without_normals_estimates_them(tmp_path, delimiter):
+    p = _sphere_points(400, seed=2)
     np.savetxt(tmp_path / "p.xyz", p, delimiter=delimiter)
     plain = load_scan(tmp_path / "p.xyz")
     assert plain.normals_from == "pca"
     _assert_normals(plain.normals, p, 0.98)
-    # six columns that are not unit vectors are colours, not normals
+
+
+@pytest.mark.parametrize("delimiter", [" ", ","])
+def test_six_xyz_columns_that_are_not_unit_vectors_are_colours(tmp_path, delimiter):
+    p = _sphere_points(400, seed=2)
     colours = np.hstack([p, np.tile([255.0, 128.0, 0.0], (len(p), 1))])
     np.savetxt(tmp_path / "rgb.xyz", colours, delimiter=delimiter)
     assert load_scan(tmp_path / "rgb.xyz").normals_from == "pca"
+
+
+@pytest.mark.parametrize("delimiter", [" ", ","])
+def test_xyz_normals_of_zero_length_are_refused(tmp_path, delimiter):
+    p = _sphere_points(400, seed=2)
+    np.savetxt(tmp_path / "z.xyzn", np.hstack([p, np.zeros_like(p)]), delimiter=delimiter)
     with pytest.raises(ValueError, match="zero length"):
-        np.savetxt(tmp_path / "z.xyzn", np.hstack([p, np.zeros_like(p)]), delimiter=delimiter)
         load_scan(tmp_path / "z.xyzn")
 
 
-def test_file_errors(tmp_path):
+def test_a_missing_empty_or_unreadable_file_is_refused(tmp_path):
     with pytest.raises(ValueError, match="not found"):
         load_scan(tmp_path / "missing.ply")
     with pytest.raises(ValueError, match="not a file"):
@@ -152,6 +185,11 @@ def test_file_errors(tmp_path):
     (tmp_path / "junk.ply").write_bytes(b"ply\nformat ascii 1.0\ngarbage\n")
     with pytest.raises(ValueError, match="junk.ply"):
         load_scan(tmp_path / "junk.ply")
+
+
+def test_a_normals_option_the_file_cannot_meet_is_refused(tmp_path):
+    """A file without normals or faces cannot give them; unknown options and a too small
+    k are refused too."""
     p = _sphere_points(20)
     _write_ply(tmp_path / "plain.ply", p)
     with pytest.raises(ValueError, match="no normals"):
@@ -167,12 +205,19 @@ def test_file_errors(tmp_path):
 # --- arrays and estimation ---------------------------------------------------------------
 
 
-def test_as_scan_and_its_errors():
+def test_as_scan_keeps_given_normals_at_unit_length():
     p = _sphere_points(100)
     s = as_scan(p, normals=3 * p)
     assert s.normals_from == "file"
     np.testing.assert_allclose(s.normals, p, rtol=1e-12)
-    assert as_scan(p).normals_from == "pca"
+
+
+def test_as_scan_without_normals_estimates_them():
+    assert as_scan(_sphere_points(100)).normals_from == "pca"
+
+
+def test_bad_arrays_are_refused_naming_the_problem():
+    p = _sphere_points(100)
     with pytest.raises(ValueError, match="empty"):
         as_scan(np.zeros((0, 3)))
     with pytest.raises(ValueError, match=r"shape \(N, 3\)"):
@@ -197,7 +242,10 @@ def test_pca_normals_of_a_torus_are_outward():
     p, n = _torus()
     est = estimate_normals(p, k=12)
     _assert_normals(est, n, 0.95)
-    # also when every input normal starts with a random sign
+
+
+def test_orienting_normals_of_random_signs_on_a_torus_turns_them_outward():
+    p, n = _torus()
     rng = np.random.default_rng(3)
     signs = rng.choice([-1.0, 1.0], size=(len(p), 1))
     _assert_normals(orient_normals(p, n * signs, k=12), n, 1 - 1e-12)
@@ -211,6 +259,12 @@ def test_normals_towards_a_viewpoint():
     assert np.all(est[:, 2] > 0.95)
     below = estimate_normals(p, k=10, viewpoint=[0.0, 0.0, -5.0])
     assert np.all(below[:, 2] < -0.95)
+
+
+def test_a_viewpoint_that_is_not_a_point_in_space_is_refused():
+    rng = np.random.default_rng(4)
+    p = np.column_stack([rng.uniform(-1, 1, (500, 2)), rng.normal(0, 1e-3, 500)])
+    est = estimate_normals(p, k=10, viewpoint=[0.0, 0.0, 5.0])
     with pytest.raises(ValueError, match="viewpoint"):
         orient_normals(p, est, viewpoint=[0.0, 1.0])
 
@@ -234,7 +288,12 @@ def test_face_normals_area_weighted_against_a_hand_case():
     np.testing.assert_allclose(n[1], shared, atol=1e-15)
     np.testing.assert_allclose(n[2], [0, 0, 1], atol=1e-15)
     np.testing.assert_allclose(n[3], [0, 1, 0], atol=1e-15)
-    # a vertex in no face has a zero row, and load/as_scan fill it by PCA
+
+
+def test_a_vertex_in_no_face_has_a_zero_face_normal():
+    """(load_scan and as_scan fill such a row by PCA.)"""
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 2]])
+    f = np.array([[0, 1, 2], [0, 3, 1]])
     v5 = np.vstack([v, [[5.0, 5.0, 5.0]]])
     assert np.all(face_normals_at_vertices(v5, f)[4] == 0)
 

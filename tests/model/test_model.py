@@ -1,5 +1,7 @@
 """ReducedModel construction: determinism, the energy graph, and bad input."""
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -10,12 +12,24 @@ def _cloud(n=200, seed=0):
     return np.random.default_rng(seed).uniform(-1.0, 1.0, size=(n, 3))
 
 
-def test_fields_and_shapes():
-    model = rd.ReducedModel.from_points(_cloud(), num_nodes=15)
+@functools.cache
+def _fifteen_nodes():
+    return rd.ReducedModel.from_points(_cloud(), num_nodes=15)
+
+
+def test_a_model_has_the_nodes_it_was_asked_for_and_a_width_each():
+    model = _fifteen_nodes()
     assert model.nodes.shape == (15, 3) and model.sigma.shape == (15,)
     assert model.num_nodes == 15
-    assert model.pairs.ndim == 2 and model.pairs.shape[1] == 2
-    assert np.all(np.asarray(model.sigma) > 0)
+
+
+def test_the_pairs_are_a_table_of_two_columns():
+    pairs = _fifteen_nodes().pairs
+    assert pairs.ndim == 2 and pairs.shape[1] == 2
+
+
+def test_the_widths_are_positive():
+    assert np.all(np.asarray(_fifteen_nodes().sigma) > 0)
 
 
 @pytest.mark.parametrize("sampling", ["farthest_point", "voxel"])
@@ -35,9 +49,14 @@ def test_nodes_are_input_points():
     np.testing.assert_array_equal(d, 0.0)
 
 
+@functools.cache
+def _graph_model(weight):
+    return rd.ReducedModel.from_points(_cloud(), num_nodes=25, weight=weight, k_neighbors=5)
+
+
 @pytest.mark.parametrize("weight", rd.WEIGHT_FAMILIES)
 def test_graph_is_symmetric_without_duplicates(weight):
-    model = rd.ReducedModel.from_points(_cloud(), num_nodes=25, weight=weight, k_neighbors=5)
+    model = _graph_model(weight)
     pairs = model.pairs
     n = model.num_nodes
     assert len(pairs) > 0
@@ -48,12 +67,21 @@ def test_graph_is_symmetric_without_duplicates(weight):
     adj[pairs[:, 0], pairs[:, 1]] = True
     sym = adj | adj.T
     assert np.array_equal(sym, sym.T)
-    if weight != "cells":  # every node is joined to its k nearest (symmetric union)
-        nodes = np.asarray(model.nodes)
-        d = np.linalg.norm(nodes[:, None] - nodes[None], axis=-1)
-        nearest = np.argsort(d, axis=1)[:, 1:6]
-        for j in range(n):
-            assert sym[j, nearest[j]].all()
+
+
+@pytest.mark.parametrize("weight", [w for w in rd.WEIGHT_FAMILIES if w != "cells"])
+def test_every_node_is_joined_to_its_k_nearest(weight):
+    """The graph is the symmetric union of each node's k nearest (the cells' is the grid's)."""
+    model = _graph_model(weight)
+    pairs, n = model.pairs, model.num_nodes
+    adj = np.zeros((n, n), dtype=bool)
+    adj[pairs[:, 0], pairs[:, 1]] = True
+    sym = adj | adj.T
+    nodes = np.asarray(model.nodes)
+    d = np.linalg.norm(nodes[:, None] - nodes[None], axis=-1)
+    nearest = np.argsort(d, axis=1)[:, 1:6]
+    for j in range(n):
+        assert sym[j, nearest[j]].all()
 
 
 def test_model_is_a_pytree_with_differentiable_fields():
@@ -107,18 +135,21 @@ def test_num_nodes_counts_distinct_points():
         rd.ReducedModel.from_points(pts, num_nodes=6)
 
 
-@pytest.mark.parametrize("weight", ["wendland", "cells", "embedded"])
+@pytest.mark.parametrize("weight", ["wendland", "cells"])
 def test_points_outside_every_support_are_refused(weight):
     pts = _cloud()
     model = rd.ReducedModel.from_points(pts, num_nodes=10, weight=weight)
     far = np.array([[50.0, 50.0, 50.0], [0.0, 0.0, 0.0]])
-    if weight == "embedded":  # Sumner's weights reach to the (K+1)-th node: never outside
-        model.bind(far)
-        return
     with pytest.raises(ValueError, match="outside every node's support"):
         model.bind(far)
     with pytest.raises(ValueError, match="outside every node's support"):
         rd.deform(model, rd.RigidTransforms.identity(model.num_nodes), far)
+
+
+def test_embedded_weights_bind_points_far_from_every_node():
+    """Sumner's weights reach to the (K+1)-th node: no point is outside them."""
+    model = rd.ReducedModel.from_points(_cloud(), num_nodes=10, weight="embedded")
+    model.bind(np.array([[50.0, 50.0, 50.0], [0.0, 0.0, 0.0]]))
 
 
 def test_outside_support_at_construction():
