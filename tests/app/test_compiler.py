@@ -9,7 +9,12 @@ def test_the_flag_is_added_where_jaxlib_has_it():
     assert compiler.use_fast_cpu_compiles(env)
     assert env["XLA_FLAGS"].split() == [
         "--xla_backend_optimization_level=1", "--xla_cpu_use_fusion_emitters=false"]
-    assert compiler.use_fast_cpu_compiles(env)  # again: already there, not doubled
+
+
+def test_the_flag_is_not_doubled():
+    """Where it is already there (as a second call finds it), it is not added again."""
+    env = {"XLA_FLAGS": "--xla_backend_optimization_level=1 --xla_cpu_use_fusion_emitters=false"}
+    assert compiler.use_fast_cpu_compiles(env)
     assert env["XLA_FLAGS"].count(compiler.FUSION_EMITTERS) == 1
 
 

@@ -25,6 +25,11 @@ def test_round_trip(tmp_path, sphere, suffix):
     if suffix != "stl":  # STL stores triangle soup: vertex order is not kept
         np.testing.assert_allclose(back.vertices, sphere.vertices, atol=1e-6)
         np.testing.assert_array_equal(back.faces, sphere.faces)
+
+
+@pytest.mark.parametrize("suffix", ["obj", "ply", "off", "stl"])
+def test_a_save_leaves_no_temporary_file(tmp_path, sphere, suffix):
+    save_mesh(sphere, tmp_path / f"m.{suffix}")
     assert [p.name for p in tmp_path.iterdir()] == [f"m.{suffix}"], "no temp files left"
 
 

@@ -1,6 +1,8 @@
 """The terms core: point terms with weights and projectors against autodiff, and a problem
 with an extra point-to-plane term solved by every structured solver."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -47,15 +49,32 @@ def _variants(setup):
     }  # fmt: skip
 
 
-@pytest.mark.parametrize("kind", ["plain", "weighted", "plane", "plane_nn", "projected"])
-def test_point_term_jacobian_equals_autodiff(setup, kind):
-    """The hand-derived blocks, and the products of `PointJacobian`, equal ``jax.jacfwd``
-    of the residuals ``sqrt(lambda w) P (D(u) - t)`` under node-centred increments."""
+POINT_TERMS = ["plain", "weighted", "plane", "plane_nn", "projected"]
+
+
+@pytest.fixture(scope="module")
+def autodiff_jacobian(setup):
+    """``jax.jacfwd`` of a point term's residuals ``sqrt(lambda w) P (D(u) - t)`` under
+    node-centred increments, `(L m, 6n)`, once per kind of term."""
+    model, *_, pose = setup
+    n = model.num_nodes
+
+    @functools.cache
+    def of(kind):
+        term = _variants(setup)[kind]
+        f = lambda d: term.residuals(model.nodes, pose.retract_exp(d.reshape(n, 6))).reshape(-1)
+        return np.asarray(jax.jacfwd(f)(jnp.zeros(6 * n)))
+
+    return of
+
+
+@pytest.mark.parametrize("kind", POINT_TERMS)
+def test_point_term_jacobian_blocks_equal_autodiff(setup, autodiff_jacobian, kind):
+    """The hand-derived blocks, added into place, are ``jax.jacfwd`` of the residuals."""
     model, *_, pose = setup
     term = _variants(setup)[kind]
     n = model.num_nodes
-    f = lambda d: term.residuals(model.nodes, pose.retract_exp(d.reshape(n, 6))).reshape(-1)
-    auto = np.asarray(jax.jacfwd(f)(jnp.zeros(6 * n)))  # (L m, 6n)
+    auto = autodiff_jacobian(kind)
     blocks = np.asarray(term.jacobian_blocks(model.nodes, pose))  # (L, K, m, 6)
     dense = np.zeros((blocks.shape[0], blocks.shape[2], n, 6))
     idx = np.asarray(term.indices)
@@ -63,13 +82,23 @@ def test_point_term_jacobian_equals_autodiff(setup, kind):
         np.add.at(dense, (np.arange(idx.shape[0]), slice(None), idx[:, kk]), blocks[:, kk])
     np.testing.assert_allclose(dense.reshape(auto.shape), auto, atol=1e-12)
 
+
+@pytest.mark.parametrize("kind", POINT_TERMS)
+def test_point_jacobian_products_are_those_of_the_autodiff_jacobian(setup, autodiff_jacobian,
+                                                                     kind):
+    """`PointJacobian`'s mv, rmv, normal_mv, block diagonal and entries."""
+    model, *_, pose = setup
+    n = model.num_nodes
+    auto = autodiff_jacobian(kind)
+    term = _variants(setup)[kind]
     jac = term.jacobian(model.nodes, pose)
     rng = np.random.default_rng(2)
     x = jnp.asarray(rng.normal(size=(n, 6)))
     r = jnp.asarray(rng.normal(size=auto.shape[0]))
+    m = auto.shape[0] // term.indices.shape[0]  # rows per point
     normal = auto.T @ auto
     np.testing.assert_allclose(np.asarray(jac.mv(x)).reshape(-1), auto @ np.ravel(x), atol=1e-11)
-    np.testing.assert_allclose(np.ravel(jac.rmv(r.reshape(-1, blocks.shape[2]))), auto.T @ r,
+    np.testing.assert_allclose(np.ravel(jac.rmv(r.reshape(-1, m))), auto.T @ r,
                                atol=1e-11)  # fmt: skip
     np.testing.assert_allclose(np.ravel(jac.normal_mv(x)), normal @ np.ravel(x), atol=1e-11)
     diag = np.stack([normal[6 * i : 6 * i + 6, 6 * i : 6 * i + 6] for i in range(n)])
@@ -81,16 +110,19 @@ def test_point_term_jacobian_equals_autodiff(setup, kind):
                                atol=1e-11)  # fmt: skip
 
 
-def test_zero_point_weight_has_finite_derivatives(setup):
-    """A point of weight 0 has a zero residual, and gradients w.r.t. the weights stay
-    finite there (no ``sqrt'(0)``)."""
+def test_a_point_of_weight_zero_has_a_zero_residual(setup):
+    model, sources, targets, binding, _, weights, pose = setup
+    term = PointTerm(sources, targets, binding, jnp.asarray(7.0), point_weights=weights)
+    assert np.all(np.asarray(term.residuals(model.nodes, pose))[3] == 0.0)
+
+
+def test_the_gradient_in_the_point_weights_is_finite_at_a_weight_of_zero(setup):
+    """No ``sqrt'(0)``."""
     model, sources, targets, binding, _, weights, pose = setup
     f = lambda w: jnp.sum(
         PointTerm(sources, targets, binding, jnp.asarray(7.0), point_weights=w).residuals(
             model.nodes, pose) ** 2
     )  # fmt: skip
-    term = PointTerm(sources, targets, binding, jnp.asarray(7.0), point_weights=weights)
-    assert np.all(np.asarray(term.residuals(model.nodes, pose))[3] == 0.0)
     g = np.asarray(jax.grad(f)(weights))
     assert np.all(np.isfinite(g))
 
