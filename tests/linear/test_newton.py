@@ -1,6 +1,8 @@
 """Newton's exact Hessian (residual curvature) and the coarse level of the preconditioner,
 each against an independent route (autodiff Hessians, materialised prolongations)."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -33,10 +35,10 @@ def _residuals(moments, handles, nodes, t):
     return rd.pair_residuals(moments, nodes, t), constraint_residuals(handles, nodes, t)
 
 
-@pytest.mark.slow
-def test_exact_hessian_is_gauss_newton_plus_curvature(setup):
-    """``J^T J + blockdiag(0, S)`` = the autodiff Hessian of ``|r|^2 / 2`` under the
-    exponential update, at a pose where the residual is far from zero."""
+@pytest.fixture(scope="module")
+def exact_hessian(setup):
+    """The autodiff Hessian of ``|r|^2 / 2`` under the exponential update, at a pose where
+    the residual is far from zero, and the residual curvature ``S`` there."""
     model, moments, handles, pose, jac = setup
     n = model.num_nodes
 
@@ -45,21 +47,36 @@ def test_exact_hessian_is_gauss_newton_plus_curvature(setup):
         return 0.5 * sum(jnp.sum(r**2) for r in _residuals(moments, handles, model.nodes, t))
 
     hess = jax.jit(jax.hessian(half_sum_squares))(jnp.zeros(6 * n))
-    s = curvature(jac, _residuals(moments, handles, model.nodes, pose))
+    return np.asarray(hess), curvature(jac, _residuals(moments, handles, model.nodes, pose))
+
+
+@pytest.mark.slow
+def test_exact_hessian_is_gauss_newton_plus_curvature(setup, exact_hessian):
+    """``J^T J + blockdiag(0, S)`` = the autodiff Hessian, where ``S`` is not negligible."""
+    model, _, _, _, jac = setup
+    hess, s = exact_hessian
     mine = np.asarray(jac.dense_normal()).copy()
-    for i in range(n):
+    for i in range(model.num_nodes):
         mine[6 * i + 3 : 6 * i + 6, 6 * i + 3 : 6 * i + 6] += np.asarray(s[i])
     assert np.max(np.abs(np.asarray(s))) > 1e-2  # the curvature is not negligible here
-    np.testing.assert_allclose(mine, np.asarray(hess), atol=1e-10)
-    # and the PCG / dense routes of the Newton system agree with it
+    np.testing.assert_allclose(mine, hess, atol=1e-10)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["cg", "cholesky"])
+def test_the_newton_system_solved_with_the_curvature_is_the_exact_hessians(setup, exact_hessian,
+                                                                           method):
+    """PCG and the dense route solve ``(H + damping I) x = b`` for the autodiff Hessian."""
+    model, _, _, _, jac = setup
+    n = model.num_nodes
+    hess, s = exact_hessian
     b = jnp.asarray(np.random.default_rng(1).normal(size=(n, 6)))
-    shifted = np.asarray(hess) + 5.0 * np.eye(6 * n)  # positive definite
+    shifted = hess + 5.0 * np.eye(6 * n)  # positive definite
     exact = np.linalg.solve(shifted, np.asarray(b).reshape(-1))
-    for method in ("cg", "cholesky"):
-        config = LinearSolverConfig(method, 1e-12, 5000)
-        sol = jax.jit(lambda j, b, s: solve_normal(j, b, 5.0, config, curvature=s))(jac, b, s)
-        assert bool(sol.converged) and not bool(sol.indefinite)
-        np.testing.assert_allclose(np.asarray(sol.value).reshape(-1), exact, rtol=1e-8)
+    config = LinearSolverConfig(method, 1e-12, 5000)
+    sol = jax.jit(lambda j, b, s: solve_normal(j, b, 5.0, config, curvature=s))(jac, b, s)
+    assert bool(sol.converged) and not bool(sol.indefinite)
+    np.testing.assert_allclose(np.asarray(sol.value).reshape(-1), exact, rtol=1e-8)
 
 
 def test_pcg_reports_indefinite_matrices():
@@ -70,50 +87,66 @@ def test_pcg_reports_indefinite_matrices():
     assert bool(spd.converged) and not bool(spd.indefinite)
 
 
-def test_pcg_energy_norm_stopping_rule():
-    """With `energy_norm`, PCG stops once ``r^T M^-1 r <= rtol^2 b^T M^-1 b`` (checked here
-    from the returned iterate, from zero and from a warm start), on a badly scaled system;
-    run to a tight tolerance it reaches the exact solution."""
-    rng = np.random.default_rng(3)
+@functools.cache
+def _block_system(seed, badly_scaled):
+    """A random SPD system of 40 blocks of 6 (spectrum 1..1e3; `badly_scaled`: the first
+    12 rows scaled by 1e3) and its block Jacobi preconditioner: ``(a, precondition, matvec,
+    b, size)`` with ``size(r) = sqrt(r^T M^-1 r)``."""
+    rng = np.random.default_rng(seed)
     n = 40
     q, _ = np.linalg.qr(rng.normal(size=(6 * n, 6 * n)))
-    scale = np.sqrt(np.where(np.arange(6 * n) < 12, 1e6, 1.0))
-    a = scale[:, None] * ((q * rng.uniform(1.0, 1e3, 6 * n)) @ q.T) * scale[None, :]
+    if badly_scaled:
+        scale = np.sqrt(np.where(np.arange(6 * n) < 12, 1e6, 1.0))
+        a = scale[:, None] * ((q * rng.uniform(1.0, 1e3, 6 * n)) @ q.T) * scale[None, :]
+    else:
+        a = (q * rng.uniform(1.0, 1e3, 6 * n)) @ q.T
     blocks = np.stack([a[6 * i : 6 * i + 6, 6 * i : 6 * i + 6] for i in range(n)])
     precondition = block_jacobi(jnp.asarray(blocks))
     matvec = lambda x: (jnp.asarray(a) @ x.reshape(-1)).reshape(n, 6)
     b = jnp.asarray(rng.normal(size=(n, 6)))
     size = lambda r: float(jnp.sqrt(jnp.sum(r * precondition(r))))
+    return a, precondition, matvec, b, size
+
+
+def test_pcg_energy_norm_stopping_rule():
+    """With `energy_norm`, PCG stops once ``r^T M^-1 r <= rtol^2 b^T M^-1 b`` (checked here
+    from the returned iterate, from zero and from a warm start), on a badly scaled system."""
+    _, precondition, matvec, b, size = _block_system(3, True)
     for x0 in (None, 0.1 * b):
         out = pcg(matvec, b, precondition, x0, rtol=1e-3, max_steps=2000, energy_norm=True)
         assert bool(out.converged) and int(out.num_steps) > 1
         assert size(b - matvec(out.value)) <= 1e-3 * size(b) * (1 + 1e-8)
+
+
+def test_pcg_in_the_energy_norm_run_to_a_tight_tolerance_reaches_the_exact_solution():
+    a, precondition, matvec, b, _ = _block_system(3, True)
     out = pcg(matvec, b, precondition, rtol=1e-12, max_steps=2000, energy_norm=True)
     exact = np.linalg.solve(a, np.asarray(b).reshape(-1))
     np.testing.assert_allclose(np.asarray(out.value).reshape(-1), exact, rtol=1e-6, atol=1e-9)
 
 
+@functools.cache
+def _tight_run(atol=None):
+    """PCG in the energy norm to ``rtol=1e-14`` on `_block_system(4, False)`, with `atol`."""
+    _, precondition, matvec, b, _ = _block_system(4, False)
+    kw = {} if atol is None else {"atol": atol}
+    return pcg(matvec, b, precondition, rtol=1e-14, max_steps=2000, energy_norm=True, **kw)
+
+
+def test_pcg_with_an_absolute_tolerance_of_zero_changes_nothing():
+    np.testing.assert_array_equal(np.asarray(_tight_run().value),
+                                  np.asarray(_tight_run(0.0).value))  # fmt: skip
+
+
 def test_pcg_absolute_stopping_rule():
     """With `atol`, PCG also stops once its relative residual times ``max|x|`` is below
     `atol` (checked from the returned iterate): sooner than the tight relative tolerance,
-    and then near the exact solution in the max norm; without it, nothing changes."""
-    rng = np.random.default_rng(4)
-    n = 40
-    q, _ = np.linalg.qr(rng.normal(size=(6 * n, 6 * n)))
-    a = (q * rng.uniform(1.0, 1e3, 6 * n)) @ q.T
-    blocks = np.stack([a[6 * i : 6 * i + 6, 6 * i : 6 * i + 6] for i in range(n)])
-    precondition = block_jacobi(jnp.asarray(blocks))
-    matvec = lambda x: (jnp.asarray(a) @ x.reshape(-1)).reshape(n, 6)
-    b = jnp.asarray(rng.normal(size=(n, 6)))
-    exact = np.linalg.solve(a, np.asarray(b).reshape(-1)).reshape(n, 6)
-    size = lambda r: float(jnp.sqrt(jnp.sum(r * precondition(r))))
-    run = lambda **kw: pcg(matvec, b, precondition, rtol=1e-14, max_steps=2000,
-                           energy_norm=True, **kw)  # fmt: skip
-    tight, plain = run(), run(atol=0.0)
-    np.testing.assert_array_equal(np.asarray(tight.value), np.asarray(plain.value))
+    and then near the exact solution in the max norm."""
+    a, _, matvec, b, size = _block_system(4, False)
+    exact = np.linalg.solve(a, np.asarray(b).reshape(-1)).reshape(40, 6)
     atol = 1e-6 * np.max(np.abs(exact))
-    out = run(atol=atol)
-    assert bool(out.converged) and 0 < int(out.num_steps) < int(tight.num_steps)
+    out = _tight_run(float(atol))
+    assert bool(out.converged) and 0 < int(out.num_steps) < int(_tight_run().num_steps)
     rel = size(b - matvec(out.value)) / size(b)
     assert rel * float(jnp.max(jnp.abs(out.value))) <= atol * (1 + 1e-8)
     assert np.max(np.abs(np.asarray(out.value) - exact)) <= 10 * atol
@@ -126,39 +159,69 @@ def test_farthest_point_clusters(setup):
     assert labels.shape == (model.num_nodes,) and set(labels) == {0, 1, 2, 3}
     again = Clusters.farthest_point(model.nodes, 4)
     np.testing.assert_array_equal(np.asarray(again.labels), labels)
-    # about 2 sqrt(n), at least 8 nodes each, at most the cap
+
+
+def test_the_number_of_clusters_is_about_twice_the_root_of_n_within_its_bounds():
+    """About 2 sqrt(n), at least 8 nodes each, at most the cap."""
     assert Clusters.size_for(10_000, 256) == 200 and Clusters.size_for(100, 256) == 12
     assert Clusters.size_for(90_000, 256) == 256 and Clusters.size_for(1_000, 256) == 63
     assert Clusters.size_for(5, 256) == 1
 
 
-@pytest.mark.slow
-def test_coarse_level_is_the_galerkin_projection(setup):
-    """`CoarseLevel.jacobian` gives ``P^T J^T J P`` for the rigid-cluster prolongation
-    ``P`` (materialised here by autodiff of `prolong`), `restrict` is ``P^T`` and
-    `gram` is ``P^T P``; a global rigid motion of a cluster lies in the coarse space."""
-    model, _, _, pose, jac = setup
-    n = model.num_nodes
+@pytest.fixture(scope="module")
+def coarse(setup):
+    """Three rigid clusters of the nodes, their `CoarseLevel` and its prolongation ``P``
+    materialised by autodiff of `prolong`, `(6n, 18)`."""
+    model, _, _, pose, _ = setup
     clusters = Clusters.farthest_point(model.nodes, 3)
     level = CoarseLevel.build(clusters, model.nodes + pose.translation)
     p = jax.jacfwd(lambda xc: level.prolong(xc.reshape(3, 6)).reshape(-1))(jnp.zeros(18))
-    p = np.asarray(p)
+    return level, np.asarray(p)
+
+
+def _coarse_residual(n):
+    return jnp.asarray(np.random.default_rng(2).normal(size=(n, 6)))
+
+
+@pytest.mark.slow
+def test_coarse_level_is_the_galerkin_projection(setup, coarse):
+    """`CoarseLevel.jacobian` gives ``P^T J^T J P`` for the rigid-cluster prolongation."""
+    _, _, _, _, jac = setup
+    level, p = coarse
     normal = np.asarray(jac.dense_normal())
-    coarse = np.asarray(level.jacobian(jac).dense_normal())
-    np.testing.assert_allclose(coarse, p.T @ normal @ p, rtol=1e-10, atol=1e-10)
-    r = jnp.asarray(np.random.default_rng(2).normal(size=(n, 6)))
+    coarse_normal = np.asarray(level.jacobian(jac).dense_normal())
+    np.testing.assert_allclose(coarse_normal, p.T @ normal @ p, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.slow
+def test_coarse_restriction_is_the_prolongations_transpose(setup, coarse):
+    level, p = coarse
+    r = _coarse_residual(setup[0].num_nodes)
     np.testing.assert_allclose(
         np.asarray(level.restrict(r)).reshape(-1), p.T @ np.asarray(r).reshape(-1), atol=1e-12
     )
+
+
+@pytest.mark.slow
+def test_coarse_gram_is_ptp(coarse):
+    level, p = coarse
     gram = np.zeros((18, 18))
     for c, block in enumerate(np.asarray(level.gram())):
         gram[6 * c : 6 * c + 6, 6 * c : 6 * c + 6] = block
     np.testing.assert_allclose(gram, p.T @ p, atol=1e-12)
-    # The correction solves the coarse system exactly, with its floor on the global rigid
-    # motions: (P^T A P + F) x_c = P^T r for x = P x_c.
+
+
+@pytest.mark.slow
+def test_the_coarse_correction_solves_the_coarse_system_with_its_rigid_floor(setup, coarse):
+    """(P^T A P + F) x_c = P^T r for x = P x_c, to round-off, where F is the floor on the
+    global rigid motions."""
+    model, _, _, _, jac = setup
+    level, p = coarse
+    n = model.num_nodes
+    r = _coarse_residual(n)
     damping = 0.3
     apply = level.correction(jac, damping, precision="working")  # to round-off
-    a = normal + damping * np.eye(6 * n)
+    a = np.asarray(jac.dense_normal()) + damping * np.eye(6 * n)
     x = np.asarray(apply(r)).reshape(-1)
     xc = np.linalg.lstsq(p, x, rcond=None)[0]
     floor = np.asarray(level._rigid_floor(jac))
