@@ -436,11 +436,10 @@ SURFACE_ENERGIES = ("generalized", "generalized_neighbor")
 
 def pick_method(model, energy: str) -> str:
     """``"quadrature"`` (over the mesh's surface, `quadrature_rule`) for the energies that
-    integrate a density over the shape and are defined on the model's weight family that
-    way; else ``"analytic"`` where ``energy`` has closed-form moments for the family, else
-    ``"quadrature"`` with the library's rule. Asks `reddeform_jax.energy_moments` itself
-    (abstractly, nothing is computed): it refuses a combination without a closed form
-    before tracing."""
+    integrate a density over the shape (`SURFACE_ENERGIES`), on any family but cells;
+    else ``"analytic"`` where ``energy`` has closed-form moments for the family, else
+    ``"quadrature"``. Asks `reddeform_jax.energy_moments` itself (abstractly, nothing is
+    computed): it refuses a combination without a closed form before tracing."""
     import jax
 
     import reddeform_jax as rd

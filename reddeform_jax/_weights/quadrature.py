@@ -283,7 +283,8 @@ class PointSet(AbstractQuadrature):
         the surface). On the libigl suite's meshes this brings the full solve's ARAP
         energy closer to libigl's than the closed form of the whole space does.
         """
-        points = np.asarray(check_points(vertices, "vertices"), dtype=np.float64)
+        check_points(vertices, "vertices")
+        points = np.asarray(vertices, dtype=np.float64)  # the areas in full precision
         tri = check_faces(faces, len(points))
         weights = vertex_areas(points, tri) if len(tri) else np.zeros(len(points))
         if not weights.sum() > 0:
