@@ -61,6 +61,14 @@ def test_constraint_jacobian_equals_autodiff(setup, frame):
 
 
 @pytest.mark.slow
+def _paper_identity_gradient(handles, n):
+    """`(n, 6)` the paper's gradient of the constraint term at the identity, per node."""
+    d_cbar, d_c = paper_identity_gradients(handles)
+    idx = handles.indices.reshape(-1)
+    expect = jnp.zeros((n, 6))
+    return expect.at[idx, :3].add(d_cbar.reshape(-1, 3)).at[idx, 3:].add(d_c.reshape(-1, 3))
+
+
 def test_constraint_gradient_reduces_to_the_paper_at_identity(setup):
     """At the identity, d/dcbar_j = -2 w_j (u' - D(u)) and d/dc_j = -2 w_j u x (u' - D(u))."""
     model, handles, _ = setup
@@ -73,17 +81,22 @@ def test_constraint_gradient_reduces_to_the_paper_at_identity(setup):
         return jnp.sum(constraint_residuals(handles, model.nodes, t) ** 2) / lam
 
     grad = jax.grad(objective)(jnp.zeros(6 * n)).reshape(n, 6)
-    d_cbar, d_c = paper_identity_gradients(handles)
-    idx = handles.indices.reshape(-1)
-    expect = jnp.zeros((n, 6))
-    expect = expect.at[idx, :3].add(d_cbar.reshape(-1, 3)).at[idx, 3:].add(d_c.reshape(-1, 3))
+    expect = _paper_identity_gradient(handles, n)
     np.testing.assert_allclose(np.asarray(grad), np.asarray(expect), atol=1e-12)
-    # and the hand-derived world-frame blocks give the same gradient: 2 J^T r / lambda
+
+
+def test_the_world_frame_blocks_give_the_papers_gradient_at_identity(setup):
+    """The hand-derived world-frame blocks: ``2 J^T r / lambda`` is the paper's gradient."""
+    model, handles, _ = setup
+    n = model.num_nodes
+    ident = rd.RigidTransforms.identity(n)
+    lam = handles.weight
     blocks = constraint_jacobian_blocks(handles, model.nodes, ident, frame="world")
     r = constraint_residuals(handles, model.nodes, ident)
     via_blocks = (
         jnp.zeros((n, 6)).at[handles.indices].add(2 * jnp.einsum("lkab,la->lkb", blocks, r) / lam)
     )
+    expect = _paper_identity_gradient(handles, n)
     np.testing.assert_allclose(np.asarray(via_blocks), np.asarray(expect), atol=1e-12)
 
 

@@ -231,18 +231,17 @@ def _plane_problem(num_clusters=0):
     return model, problem, right
 
 
-@pytest.mark.slow
-def test_a_plane_term_pulls_a_bar_end_onto_a_plane():
-    """With an extra point-to-plane term the problem solves with Gauss–Newton (PCG with
-    the coarse level and the rest preconditioner, and dense), Levenberg–Marquardt and
-    linearise–project: the bar's end lands on the plane, the left end stays, the
-    minimiser is stationary (autodiff's gradient vanishes) and all solvers agree."""
+@pytest.fixture(scope="module")
+def plane_solves():
+    """A bar problem with an extra point-to-plane term, solved by Gauss–Newton (PCG with the
+    coarse level and the rest preconditioner, and dense), Levenberg–Marquardt and
+    linearise–project; with one compiled residual and one compiled gradient for the four
+    answers (eagerly, each would compile its operations)."""
     from reddeform_jax._solvers import optimistix_gn as gn
     from reddeform_jax._solvers.linearize_project import linearize_project
 
     model, problem, right = _plane_problem(num_clusters=3)
-    n = model.num_nodes
-    init = rd.RigidTransforms.identity(n)
+    init = rd.RigidTransforms.identity(model.num_nodes)
     cg = SolverOptions(max_steps=100, linear=LinearSolverConfig("cg", 1e-3, 300))
     dense = SolverOptions(max_steps=100, linear=LinearSolverConfig("cholesky"))
     runs = {
@@ -251,26 +250,56 @@ def test_a_plane_term_pulls_a_bar_end_onto_a_plane():
         "levenberg_marquardt": gn.levenberg_marquardt(problem, init, cg),
         "linearize_project": linearize_project(problem, init, cg),
     }
-    # One compiled check for the four answers (eagerly, each would compile its operations).
     residuals = jax.jit(lambda t: problem.residuals(t))
     gradient = jax.jit(jax.grad(
         lambda y, t: 0.5 * sum_squares(problem.residuals(chart(t, y)))))  # fmt: skip
-    energies = {}
+    return model, problem, right, runs, residuals, gradient
+
+
+@pytest.mark.slow
+def test_every_solver_converges_with_a_plane_term(plane_solves):
+    runs = plane_solves[3]
     for name, raw in runs.items():
         assert bool(raw.converged), name
-        t = raw.transforms
-        pairs, handles, plane = residuals(t)
+
+
+@pytest.mark.slow
+def test_a_plane_term_pulls_a_bar_end_onto_its_plane(plane_solves):
+    """Every solver's answer lies on the plane, and the bar's end moved to it."""
+    model, problem, right, runs, residuals, _ = plane_solves
+    for name, raw in runs.items():
+        plane = residuals(raw.transforms)[2]
         assert float(jnp.max(jnp.abs(plane))) / 1e2 < 1e-3, name  # n.(D(u) - t), normalised
+    moved = rd.deform(model, problem.to_world(runs["gauss_newton"].transforms), right)
+    np.testing.assert_allclose(np.asarray(moved)[:, 1] - right[:, 1], 0.4, atol=2e-3)
+
+
+@pytest.mark.slow
+def test_the_handles_hold_and_the_bar_bends_with_a_plane_term(plane_solves):
+    """The left end stays on its handles while the energy's pairs are not at rest."""
+    runs, residuals = plane_solves[3], plane_solves[4]
+    for name, raw in runs.items():
+        pairs, handles, _ = residuals(raw.transforms)
         assert float(jnp.max(jnp.abs(handles))) / 1e2 < 1e-3, name
         assert float(jnp.sum(pairs**2)) > 1e-6, name  # the bar did bend
-        grad = gradient(jnp.zeros((n, 6)), t)
+
+
+@pytest.mark.slow
+def test_the_minimiser_with_a_plane_term_is_stationary(plane_solves):
+    """Autodiff's gradient of the objective vanishes at every solver's answer."""
+    model, _, _, runs, _, gradient = plane_solves
+    for name, raw in runs.items():
+        grad = gradient(jnp.zeros((model.num_nodes, 6)), raw.transforms)
         assert float(jnp.max(jnp.abs(grad))) < 1e-6, name
-        energies[name] = float(sum_squares(residuals(t)))
+
+
+@pytest.mark.slow
+def test_every_solver_reaches_the_same_energy_with_a_plane_term(plane_solves):
+    runs, residuals = plane_solves[3], plane_solves[4]
+    energies = {name: float(sum_squares(residuals(raw.transforms))) for name, raw in runs.items()}
     ref = energies["gauss_newton dense"]
     for name, e in energies.items():
         np.testing.assert_allclose(e, ref, rtol=1e-6, err_msg=name)
-    moved = rd.deform(model, problem.to_world(runs["gauss_newton"].transforms), right)
-    np.testing.assert_allclose(np.asarray(moved)[:, 1] - right[:, 1], 0.4, atol=2e-3)
 
 
 @pytest.mark.parametrize("kind", ["weighted", "plane", "projected"])
