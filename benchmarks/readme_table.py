@@ -24,12 +24,18 @@ def block(results: Path, rel: str = "benchmarks/results") -> str:
     docs = _docs(results)
     if not docs:
         return "No benchmark results committed yet (`python -m benchmarks run`).\n"
-    any_doc = next(iter(docs.values()))
-    m = any_doc["machine"]
     dates = sorted(d["created"][:10] for d in docs.values())
     quick = any(d["quick"] for d in docs.values())
+    # Suites rerun on another machine keep their own; the line names each with its suites.
+    machines: dict[str, list[str]] = {}
+    for name, d in docs.items():
+        m = d["machine"]
+        label = f"{m['cpu_model']}, {m['cores']} cores ({m['device']}), jax {m['jax']}"
+        machines.setdefault(label, []).append(name)
+    where = (next(iter(machines)) if len(machines) == 1 else "; ".join(
+        f"{label} ({', '.join(names)})" for label, names in machines.items()))
     lines = [
-        f"Measured on {m['cpu_model']}, {m['cores']} cores ({m['device']}), jax {m['jax']}, "
+        f"Measured on {where}, "
         f"float64, {dates[0]}{'' if dates[0] == dates[-1] else ' to ' + dates[-1]}"
         f"{' (quick run)' if quick else ''}: a shared 2-core machine with other jobs "
         "running, so absolute times are noisy (each figure is the median of >= 5 warm runs "
