@@ -292,8 +292,8 @@ class PointSet(AbstractQuadrature):
         return cls(points, weights / weights.sum())
 
     def _binding(self, model):
-        indices = None if model.distance == "euclidean" else model.support_indices(self.points)
-        b = bind(model.family, model.nodes, model.sigma, self.points, model.k_support, indices)
+        b = bind(model.family, model.nodes, model.sigma, self.points, model.k_support,
+                 model.support_indices(self.points))
         return b.indices, b.weights * b.raw_sum[:, None]
 
     def node_density(self, model):
