@@ -21,6 +21,8 @@ from jax.tree_util import Partial
 from jaxtyping import Array, Bool, Float, Int
 
 from .._geometry.batched import matvec, rmatvec
+from .._terms.term import over_filled
+from .jacobian import GROUP_FLOOR
 from .linear_solvers import (
     AbstractLinearSolver,
     LinearSolverConfig as LinearSolverConfig,  # the older name
@@ -202,7 +204,7 @@ def normal_preconditioner(jac, damping=0.0, precision="single") -> Partial:
     precondition = block_jacobi(jac.block_diagonal(), shift=damping)
     if jac.groups is not None:
         block = jac.grouped_block(damping, precision)
-        precondition = Partial(_with_block, precondition, jac.groups, block)
+        precondition = Partial(_with_block, precondition, jac.groups, block, jac.groups_filled)
     if jac.coarse is not None:
         coarse = jac.coarse.correction(jac, damping, precision)
         precondition = Partial(_additive, precondition, coarse)
@@ -228,12 +230,20 @@ def _rotated(precondition, turn, r):
     return jnp.concatenate([forth(z[:, :3]), forth(z[:, 3:])], -1)
 
 
-def _with_block(fine, groups, block, r):
+def _with_block(fine, groups, block, filled, r):
     """Block Jacobi, except that each group of nodes `(G, m)` (padded with ``n``) is one
-    block, solved by ``block``."""
+    block, solved by ``block``; of a padded table (`filled`: its filled rows and columns,
+    or None), only the columns that hold the groups (`over_filled`; the rows are few)."""
     padded = jnp.concatenate([r, jnp.zeros_like(r[:1])])
-    out = block(padded[groups])
-    return fine(r).at[groups.reshape(-1)].set(out.reshape(-1, 6), mode="drop")
+    smooth = fine(r)
+
+    def leading(cols):
+        table = groups[:, :cols]
+        out = block(padded[table])
+        return smooth.at[table.reshape(-1)].set(out.reshape(-1, 6), mode="drop")
+
+    return over_filled(leading, None if filled is None else filled[1], groups.shape[1],
+                       floor=GROUP_FLOOR)  # fmt: skip
 
 
 def _additive(fine, coarse, r):

@@ -26,11 +26,14 @@ from .._geometry.rigid import RigidTransforms
 from .._terms.cliques import HandleGram
 from .._terms.pairs import PairTerm, pair_jacobian_blocks as pair_jacobian_blocks
 from .._terms.points import PointTerm
-from .._terms.term import RotatedGram as RotatedGram, dense_from_blocks
+from .._terms.term import RotatedGram as RotatedGram, dense_from_blocks, filled_sizes
 from .._weights.density import PairMoments
-from .spd import spd_solver
+from .spd import spd_leading, spd_solver
 
 _seg = jax.ops.segment_sum
+
+# The fewest columns `over_filled` cuts a padded table of node groups down to.
+GROUP_FLOOR = 16
 
 # `BlockJacobian.regularisation`'s share of the energy's stiffness (at least 1e6 eps).
 REGULARISATION = 1e-10
@@ -39,13 +42,16 @@ REGULARISATION = 1e-10
 class BlockJacobian(eqx.Module):
     """``J`` of a sum of terms: `terms`, one `AbstractTermJacobian` each (residuals are
     a tuple in that order); `groups` `(G, m)`, nodes the preconditioner inverts together
-    (`grouped_block`), padded with ``num_nodes``, or None; `coarse`, a
-    `reddeform_jax._linear.coarse.CoarseLevel` for the preconditioner, or None."""
+    (`grouped_block`), padded with ``num_nodes``, or None, and `groups_filled` `(2,)`
+    the rows and columns they fill where the table is padded to a static bound
+    (`AbstractTerm.block_groups`); `coarse`, a `reddeform_jax._linear.coarse.CoarseLevel`
+    for the preconditioner, or None."""
 
     terms: tuple
     groups: Int[Array, "G m"] | None
     coarse: object
     num_nodes: int = eqx.field(static=True)
+    groups_filled: Int[Array, "2"] | None = None
 
     @classmethod
     def of_terms(cls, terms, nodes, transforms: RigidTransforms, coarse=None) -> BlockJacobian:
@@ -53,9 +59,9 @@ class BlockJacobian(eqx.Module):
         those of the first term that offers any (`AbstractTerm.block_groups`)."""
         n = nodes.shape[0]
         offered = (term.block_groups(n) for term in terms)
-        groups = next((g for g in offered if g is not None), None)
+        groups, filled = next((g for g in offered if g is not None), (None, None))
         jacs = tuple(term.jacobian(nodes, transforms) for term in terms)
-        return cls(jacs, groups, coarse, n)
+        return cls(jacs, groups, coarse, n, filled)
 
     @classmethod
     def build(
@@ -99,10 +105,13 @@ class BlockJacobian(eqx.Module):
                 diagonal.append(d)
             if c is not None:
                 coupling.append(c)
-        if coupling:  # one product for all of them
-            coupling = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *coupling)
-        else:
-            coupling = None
+        # One product for all the unpadded ones; a padded table (`RotatedGram.filled`)
+        # keeps its own, over its filled rows.
+        whole = [c for c in coupling if c.filled is None]
+        padded = tuple(c for c in coupling if c.filled is not None)
+        if whole:
+            whole = (jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *whole),)
+        coupling = tuple(whole) + padded
         n = self.num_nodes
         diagonal = _total(diagonal) if diagonal else jnp.zeros((n, 6, 6), self.dtype)
         return NormalBlocks(diagonal, coupling, tuple(free), n)
@@ -177,15 +186,20 @@ class BlockJacobian(eqx.Module):
         scale = jnp.trace(mat, axis1=-2, axis2=-1)[:, None, None] / (6 * m)
         eye = jnp.eye(6 * m, dtype=mat.dtype)
         mat = mat + (damping + 1e-12 * scale + jnp.finfo(mat.dtype).tiny) * eye
-        return Partial(_grouped, spd_solver(mat, precision))
+        solver = spd_solver(mat, precision)
+        # Of a padded table, also the solvers of the leading slots the groups may fill
+        # (`reddeform_jax._linear.cg`'s product takes the one they do): a padded slot is
+        # coupled to nothing, so their inverses are the leading parts of the whole one.
+        widths = [m] if self.groups_filled is None else filled_sizes(m, floor=GROUP_FLOOR)
+        return Partial(_grouped, {w: spd_leading(solver, 6 * w) for w in widths})
 
     def dense_normal(self) -> Float[Array, "dof dof"]:
         """``J^T J`` as a dense `(6n, 6n)` matrix, assembled from blocks (small ``n`` only)."""
         normal = self.assembled()
         nodes = jnp.arange(self.num_nodes)
         rows, cols, blocks = nodes, nodes, normal.diagonal
-        if normal.coupling is not None:
-            r, c, b = normal.coupling.entries()
+        for coupling in normal.coupling:
+            r, c, b = coupling.entries()
             rows = jnp.concatenate([rows, r.astype(rows.dtype)])
             cols = jnp.concatenate([cols, c.astype(cols.dtype)])
             blocks = jnp.concatenate([blocks, b])
@@ -205,8 +219,8 @@ def _total(parts):
 class NormalBlocks(eqx.Module):
     """``J^T J`` of a `BlockJacobian` as its terms expose it: per node the 6x6 diagonal
     blocks they assemble, every coupling they give in `RotatedGram`'s 16 numbers (the
-    energy's pair terms, the handles' clique pairs), and the terms that keep their own
-    matrix-free product (`free`).
+    energy's pair terms, the handles' clique pairs: one table, and each padded one
+    apart), and the terms that keep their own matrix-free product (`free`).
 
     A product then costs gathers, cross products and one segment sum, where the
     Jacobian's own form (`BlockJacobian.normal_mv`) takes about twenty passes over the
@@ -214,14 +228,14 @@ class NormalBlocks(eqx.Module):
     read 72 (memory-bound at 10k nodes, 44k pairs)."""
 
     diagonal: Float[Array, "n 6 6"]
-    coupling: RotatedGram | None
+    coupling: tuple  # of RotatedGram
     free: tuple
     num_nodes: int = eqx.field(static=True)
 
     def mv(self, x: Float[Array, "n 6"]) -> Float[Array, "n 6"]:
         out = matvec(self.diagonal, x)
-        if self.coupling is not None:
-            out = out + self.coupling.mv(x, self.num_nodes)
+        for coupling in self.coupling:
+            out = out + coupling.mv(x, self.num_nodes)
         for t in self.free:
             out = out + t.normal_mv(x)
         return out
@@ -229,12 +243,13 @@ class NormalBlocks(eqx.Module):
     def entries(self) -> list:
         """``[(rows, cols, blocks), ...]`` of everything but `diagonal`, to be added into
         a dense matrix."""
-        out = [] if self.coupling is None else [self.coupling.entries()]
+        out = [c.entries() for c in self.coupling]
         return out + [t.entries() for t in self.free]
 
 
-def _grouped(solver, r: Float[Array, "G m 6"]) -> Float[Array, "G m 6"]:
-    return solver(r.reshape(r.shape[0], -1)).reshape(r.shape)
+def _grouped(solvers: dict, r: Float[Array, "G w 6"]) -> Float[Array, "G w 6"]:
+    """The groups' blocks solved by ``solvers[w]``, for the groups' leading ``w`` slots."""
+    return solvers[r.shape[1]](r.reshape(r.shape[0], -1)).reshape(r.shape)
 
 
 def curvature(jac: BlockJacobian, res, sums=None) -> Float[Array, "n 3 3"]:

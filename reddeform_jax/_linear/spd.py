@@ -108,6 +108,15 @@ def spd_solver(mats: Float[Array, "G d d"], precision: str = "single") -> Partia
     return Partial(_apply, inverses)
 
 
+def spd_leading(solver: Partial, dim: int) -> Partial:
+    """`spd_solver`'s solver of its matrices' leading `dim` rows and columns: theirs
+    exactly where the rows after `dim` are coupled to nothing before them (padding)."""
+    inverse = solver.args[0]
+    if inverse.shape[-1] == dim:
+        return solver
+    return Partial(_apply, inverse[:, :dim, :dim])
+
+
 def _apply(inverse, r):
     # Blocks of a node or two are applied written out (`reddeform_jax._geometry.batched`).
     if inverse.shape[-1] <= _WRITTEN_MAX:

@@ -26,6 +26,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .._geometry.rigid import RigidTransforms
 from .._linear.cg import normal_preconditioner, rotated_preconditioner, solve_normal
 from .._linear.jacobian import BlockJacobian, curvature
+from .._terms.term import over_filled
 from .common import AbstractSolver, RawResult, SolverOptions, report_progress
 from .problem import Problem, chart, sum_squares, tangent_to_chart, without_free_motions
 from .results import from_optimistix
@@ -298,11 +299,19 @@ def is_stale(jac: BlockJacobian, turn: Float[Array, "n 3 3"]) -> Bool[Array, ""]
     degrees: the largest turn as the test rebuilt three times, 75 ms each, 0.41 s and
     168 CG iterations; this test none, 0.15-0.18 s and 177; 4k nodes 1.28 -> 0.64 s)."""
     pairs = [p for p in (t.coupled() for t in jac.terms) if p is not None]
-    # cos of the angle of turn_a^T turn_b is (tr(turn_a^T turn_b) - 1) / 2.
-    cos = jnp.concatenate(
-        [(jnp.sum(turn[a] * turn[b], axis=(-2, -1)) - 1.0) / 2.0 for a, b in pairs]
-    )
-    return jnp.mean((cos < np.cos(REBUILD_ANGLE)).astype(cos.dtype)) > REBUILD_SHARE
+    limit = np.cos(REBUILD_ANGLE)
+
+    def turned(a, b):  # cos of the angle of turn_a^T turn_b is (tr(turn_a^T turn_b) - 1) / 2
+        cos = (jnp.sum(turn[a] * turn[b], axis=(-2, -1)) - 1.0) / 2.0
+        return jnp.sum(cos < limit)
+
+    # Of a padded table, its filled pairs alone (`over_filled`).
+    count = sum(turned(a, b) if f is None else
+                over_filled(lambda s, a=a, b=b: turned(a[:s], b[:s]), f, a.shape[0])
+                for a, b, f in pairs)  # fmt: skip
+    total = sum(a.shape[0] if f is None else f for a, b, f in pairs)
+    dtype = turn.dtype
+    return jnp.asarray(count, dtype) > REBUILD_SHARE * jnp.asarray(total, dtype)
 
 
 def preconditioner_of(jac: BlockJacobian, precision: str):

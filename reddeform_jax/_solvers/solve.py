@@ -42,7 +42,13 @@ from .._linear.cg import normal_preconditioner, pcg, rotated_preconditioner, rot
 from .._linear.jacobian import curvature
 from .._linear.linear_solvers import AbstractLinearSolver, as_linear_solver
 from .._model.model import ReducedModel
-from .._terms.cliques import MAX_HANDLE_BLOCK, CliquePairs, clique_tables, handle_groups
+from .._terms.cliques import (
+    MAX_HANDLE_BLOCK,
+    CliquePairs,
+    HandleGram,
+    clique_tables,
+    handle_groups,
+)
 from .._terms.handles import Handles, fitted_start
 from .._weights.binding import bind, compacted_support, has_ball_support, support_size
 from .common import (
@@ -595,7 +601,12 @@ def traced_cliques(indices: Int[Array, "L K"], num_nodes: int,
     - `groups` `(G_max, m)`, ``m = min(MAX_HANDLE_BLOCK, h_max)``, ``G_max = 2 h_max // m +
       1``, padded with -1: the concrete groups row by row when they fit (the same
       preconditioner), else those rows packed first-fit, largest first, into rows of
-      ``m`` (first fit leaves at most one row half empty, hence ``G_max``).
+      ``m`` (first fit leaves at most one row half empty, hence ``G_max``);
+    - `filled` and `groups_filled`: the real pairs, and the rows and columns the groups
+      fill. The products, the gradient's sums and the groups' solves run over those
+      (`reddeform_jax._terms.term.over_filled`): over the whole padded tables, the
+      armadillo's 319 pairs padded to 45,150 and its three groups of 20 nodes to five of
+      128 made the traced solve's steps 3 to 5 times dearer.
 
     Without this the traced set-up had no clique structure, and its solve used neither
     the handles' Gram sums nor their exact preconditioner blocks (armadillo, 300 nodes: 9
@@ -624,12 +635,15 @@ def traced_cliques(indices: Int[Array, "L K"], num_nodes: int,
         groups = np.full((g_max, m), -1, np.int32)
         for i, r in enumerate(rows):
             groups[i, : len(r)] = r
-        return pairs, index, nodes, groups
+        filled = np.array([len(rows), max(map(len, rows), default=0)], np.int32)
+        return pairs, index, nodes, groups, np.int32(len(found)), filled
 
     shapes = (jax.ShapeDtypeStruct((q_max, 2), jnp.int32),
               jax.ShapeDtypeStruct((num, k, k), jnp.int32),
               jax.ShapeDtypeStruct((h_max,), jnp.int32),
-              jax.ShapeDtypeStruct((g_max, m), jnp.int32))  # fmt: skip
+              jax.ShapeDtypeStruct((g_max, m), jnp.int32),
+              jax.ShapeDtypeStruct((), jnp.int32),
+              jax.ShapeDtypeStruct((2,), jnp.int32))  # fmt: skip
     given = () if positive is None else (positive,)
     out = jax.pure_callback(_Remembered(host), shapes, jax.lax.stop_gradient(indices), *given,
                             vmap_method="sequential")  # fmt: skip
@@ -731,25 +745,41 @@ def _prepare_jit(params: _Params, support, spec: _Spec):
 
 
 def _prepare_traced(params: _Params, support, spec: _Spec, memo: _Memo):
-    """`_prepare_jit` inside a trace of traced inputs, with the rest preconditioner (its
-    factorisations: the padded handle groups, the coarse level) remembered on the host
-    by the content of what it depends on (`remembered`): the enclosing program, called
-    again with the same model and sources, fetches it instead of factorising again
-    (armadillo, 300 nodes: five 768-row groups, 0.4 s and more per call)."""
+    """`_prepare_jit` inside a trace of traced inputs, with its dearest parts remembered
+    on the host by the content of what they depend on (`remembered`): the handles' Gram
+    sums (a segment sum over every clique entry) and the rest preconditioner (its
+    factorisations: the padded handle groups, the coarse level). The enclosing program,
+    called again with the same model and sources, fetches them instead of building them
+    again (armadillo, 300 nodes: the Gram sums 30-60 ms per call; the factorisations five
+    768-row groups, 0.4 s and more)."""
     problem = _problem(params, support, spec)
     dense = spec.linear.use_dense(params.model.num_nodes)
-    if spec.solver.uses_rest_preconditioner and not dense:
-        precision = spec.linear.inverse_precision
+    rest = spec.solver.uses_rest_preconditioner and not dense
+    i = problem.handle_index
+    if problem.handles.gram is None and not rest:
+        return problem, jnp.min(problem.handles.binding.raw_sum)
+    precision = spec.linear.inverse_precision
 
-        def rest_of(fixed, key):  # under `jax.vmap`, once per element (a cond each)
-            build = lambda: fixed.with_rest_preconditioner(precision).rest_preconditioner
-            return remembered(build, key, memo)
+    def structure_of(fixed, key):  # under `jax.vmap`, once per element (a cond each)
+        def build():
+            handles = fixed.handles
+            if handles.gram is not None:  # built here, so that a remembered one costs nothing
+                gram = HandleGram.build(handles, fixed.nodes)
+                handles = eqx.tree_at(lambda h: h.gram, handles, gram)
+            built = fixed.with_term(i, handles)
+            pre = built.with_rest_preconditioner(precision).rest_preconditioner if rest else None
+            return handles.gram, pre
 
-        key = (params.model, params.sources, params.weight, params.energy, support)
-        key = jax.lax.stop_gradient(eqx.filter(key, eqx.is_array))
-        rest = one_at_a_time(rest_of, jax.lax.stop_gradient(problem), key)
-        problem = eqx.tree_at(lambda p: p.rest_preconditioner, problem, rest,
-                              is_leaf=lambda x: x is None)  # fmt: skip
+        return remembered(build, key, memo)
+
+    key = (params.model, params.sources, params.weight, params.energy, support)
+    key = jax.lax.stop_gradient(eqx.filter(key, eqx.is_array))
+    gram, pre = one_at_a_time(structure_of, jax.lax.stop_gradient(problem), key)
+    handles = problem.handles
+    if gram is not None:
+        handles = eqx.tree_at(lambda h: h.gram, handles, gram)
+    problem = eqx.tree_at(lambda p: p.rest_preconditioner, problem.with_term(i, handles), pre,
+                          is_leaf=lambda x: x is None)  # fmt: skip
     return problem, jnp.min(problem.handles.binding.raw_sum)
 
 

@@ -27,13 +27,18 @@ class CliquePairs(eqx.Module):
     **Fields:** `pairs` `(Q, 2)` int, ``a <= b``; `index` `(L, K, K)` int, the pair of
     ``(l, p, q)`` (in either order); `nodes` `(h,)` int, the distinct nodes under some
     handle; `groups` `(G, m)` int, those nodes as the preconditioner inverts them
-    together (`handle_groups`), padded with -1.
+    together (`handle_groups`), padded with -1. Where the tables are padded to static
+    bounds (found under a trace), `filled` is the number of real pairs, which come first,
+    and `groups_filled` `(2,)` the rows and columns the groups fill, from the top left
+    (see `reddeform_jax._terms.term.over_filled`); else both are None.
     """
 
     pairs: Int[Array, "Q 2"]
     index: Int[Array, "L K K"]
     nodes: Int[Array, " h"]  # the distinct nodes that support some handle
     groups: Int[Array, "G m"]
+    filled: Int[Array, ""] | None = None
+    groups_filled: Int[Array, "2"] | None = None
 
     @classmethod
     def from_indices(cls, indices, positive=None) -> CliquePairs:
@@ -139,7 +144,7 @@ class HandleGram(eqx.Module):
     Each unordered pair is kept once, the block ``(b, a)`` being the transpose of ``(a,
     b)``: the sums run over both orders of every clique entry at half weight, so the
     points' part of ``J^T J`` is ``sum_q (C_q + C_q^T)`` (`reddeform_jax._terms.term.
-    RotatedGram`), a node's own block ``(a, a)`` included.
+    RotatedGram`), a node's own block ``(a, a)`` included. `filled`: as for `CliquePairs`.
     """
 
     a: Int[Array, " Q"]
@@ -148,6 +153,7 @@ class HandleGram(eqx.Module):
     da: Float[Array, "Q 3"]
     db: Float[Array, "Q 3"]
     m: Float[Array, "Q 3 3"]
+    filled: Int[Array, ""] | None = None
 
     @classmethod
     def build(cls, handles, nodes) -> HandleGram:
@@ -166,4 +172,4 @@ class HandleGram(eqx.Module):
         seg = lambda x: jax.ops.segment_sum(x, q, num)
         m = seg(cc[:, None, None] * da[:, :, None] * db[:, None, :])
         return cls(cl.pairs[:, 0], cl.pairs[:, 1], seg(cc), seg(cc[:, None] * da),
-                   seg(cc[:, None] * db), m)  # fmt: skip
+                   seg(cc[:, None] * db), m, cl.filled)  # fmt: skip

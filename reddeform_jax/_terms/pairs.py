@@ -122,7 +122,7 @@ class PairJacobian(AbstractTermJacobian):
         return self.block_diagonal(), coupling, False
 
     def coupled(self):
-        return self.j, self.k
+        return self.j, self.k, None
 
     def curvature_sums(self, rp):
         s = self.scale[:, None, None]

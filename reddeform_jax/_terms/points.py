@@ -35,6 +35,7 @@ from .term import (
     AbstractTerm,
     AbstractTermJacobian,
     RotatedGram,
+    over_filled,
     point_block,
     point_gram,
     projected_point_gram,
@@ -149,7 +150,8 @@ class PointTerm(AbstractTerm):
         """The nodes under the points in the groups of `CliquePairs` (with clique sums)."""
         if self.gram is None:
             return None
-        return jnp.where(self.cliques.groups < 0, num_nodes, self.cliques.groups)
+        groups = self.cliques.groups
+        return jnp.where(groups < 0, num_nodes, groups), self.cliques.groups_filled
 
     def prepared(self, nodes) -> PointTerm:
         """With the `HandleGram` (where there are `cliques` and no projector) and, in
@@ -221,13 +223,28 @@ def target_moments(points: PointTerm, nodes: Float[Array, "n 3"]) -> Float[Array
     return jax.ops.segment_sum(outer.reshape(-1, 3, 4), idx.reshape(-1), nodes.shape[0])
 
 
+def _gram_rows(g: HandleGram) -> tuple:
+    return g.a, g.b, g.w, g.da, g.db, g.m
+
+
 def rotated_gram(g: HandleGram, r) -> RotatedGram:
     """The points' ``J^T J`` at node rotations ``r`` `(n, 3, 3)` from its rest-frame sums:
-    ``ra = R_a da``, ``rb = R_b db``, ``mr = R_a m R_b^T``."""
+    ``ra = R_a da``, ``rb = R_b db``, ``mr = R_a m R_b^T``; of a padded table, its filled
+    rows turned and the padding left zero (`over_filled`)."""
+    if g.filled is not None:
+        size = g.w.shape[0]
+
+        def leading(s):
+            turned = rotated_gram(HandleGram(*(x[:s] for x in _gram_rows(g))), r)
+            pad = lambda x: jnp.concatenate([x, jnp.zeros((size - s,) + x.shape[1:], x.dtype)])
+            return tuple(pad(x) for x in (turned.ra, turned.rb, turned.mr))
+
+        ra, rb, mr = over_filled(leading, g.filled, size)
+        return RotatedGram(g.a, g.b, g.w, ra, rb, mr, g.filled)
     ra = jnp.einsum("qij,qj->qi", r[g.a], g.da)
     rb = jnp.einsum("qij,qj->qi", r[g.b], g.db)
     mr = jnp.einsum("qij,qjk,qlk->qil", r[g.a], g.m, r[g.b])
-    return RotatedGram(g.a, g.b, g.w, ra, rb, mr)
+    return RotatedGram(g.a, g.b, g.w, ra, rb, mr, g.filled)
 
 
 class PointJacobian(AbstractTermJacobian):
@@ -322,7 +339,9 @@ class PointJacobian(AbstractTermJacobian):
     def coupled(self):
         # Without clique sums the preconditioner's staleness is judged on the other
         # terms' couplings alone (the nodes under points turn with their neighbours).
-        return None if self.gram is None else (self.gram.a, self.gram.b)
+        if self.gram is None:
+            return None
+        return self.gram.a, self.gram.b, self.gram.filled
 
     def curvature_sums(self, r):
         if self.projector is not None:
@@ -356,16 +375,26 @@ def handle_sums(gram: RotatedGram, centres, rotation, moments) -> tuple:
     h_lk^T = sum_j X_j G_jk - B_k``: ``G`` the points' Gram sums (here turned into the
     pose, `gram`) and ``B`` the targets' `moments` `(n, 3, 4)` (`target_moments`)."""
     n = centres.shape[0]
+    if gram.filled is not None:
+        sums = over_filled(lambda s: _pair_sums(gram.leading(s), centres), gram.filled,
+                           gram.size)  # fmt: skip
+    else:
+        sums = _pair_sums(gram, centres)
+    force = sums[:, :3] - moments[:, :, 3]
+    moment = sums[:, 3:].reshape(n, 3, 3) - jnp.einsum("nac,nbc->nab", moments[:, :, :3], rotation)
+    return force, moment
+
+
+def _pair_sums(gram: RotatedGram, centres) -> Float[Array, "n 12"]:
+    """``sum_j X_j G_jk`` per node ``k`` of `handle_sums`, flattened: force, then moment."""
+    n = centres.shape[0]
     pa, pb = centres[gram.a], centres[gram.b]
     w = gram.w[:, None]
     outer = lambda p, q: p[:, :, None] * q[:, None, :]
     to_b = jnp.concatenate([gram.ra + w * pa, (gram.mr + outer(pa, gram.rb)).reshape(-1, 9)], 1)
     mr_t = jnp.swapaxes(gram.mr, -1, -2)
     to_a = jnp.concatenate([gram.rb + w * pb, (mr_t + outer(pb, gram.ra)).reshape(-1, 9)], 1)
-    sums = _seg(jnp.concatenate([to_b, to_a]), jnp.concatenate([gram.b, gram.a]), n)
-    force = sums[:, :3] - moments[:, :, 3]
-    moment = sums[:, 3:].reshape(n, 3, 3) - jnp.einsum("nac,nbc->nab", moments[:, :, :3], rotation)
-    return force, moment
+    return _seg(jnp.concatenate([to_b, to_a]), jnp.concatenate([gram.b, gram.a]), n)
 
 
 def handle_gradient(force, moment) -> Float[Array, "n 6"]:

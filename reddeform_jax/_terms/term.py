@@ -25,6 +25,8 @@ omega x (omega x a)``). A term gives its ``M_i`` (`AbstractTermJacobian.curvatur
 from __future__ import annotations
 
 import abc
+import functools
+from collections.abc import Callable
 from typing import ClassVar
 
 import equinox as eqx
@@ -36,6 +38,33 @@ from .._geometry.batched import matvec, rmatvec
 from .._geometry.rigid import RigidTransforms, skew
 
 _seg = jax.ops.segment_sum
+
+def filled_sizes(size: int, floor: int = 256) -> list[int]:
+    """The sizes `over_filled` cuts a padded table of `size` rows down to, largest first."""
+    sizes = [size]
+    while sizes[-1] > floor:
+        sizes.append(-(-sizes[-1] // 4))
+    return sizes
+
+
+def over_filled(fn: Callable, filled: Int[Array, ""] | None, size: int, floor: int = 256):
+    """``fn(s)``, where ``fn(s)`` computes from the first ``s`` of a table's `size` rows, for
+    the smallest ``s`` among ``size, ceil(size / 4), ceil(size / 16), ...`` (down to
+    `floor`) that holds its `filled` leading rows; every row after those is padding that
+    contributes nothing. The whole table where `filled` is None.
+
+    A table whose size is only known when the program runs (found on the host under a
+    trace) is padded to a static bound, which may be a hundred times its filled rows; one
+    branch per quartering (`jax.lax.switch`) keeps a product over it within four times
+    the cost of the filled rows (or of `floor` rows), where padding cost all of the
+    bound. Each branch is compiled: quarters rather than halves keep them few. Every
+    branch must return the same shapes."""
+    sizes = [size] if filled is None else filled_sizes(size, floor)
+    if len(sizes) == 1:
+        return fn(size)
+    filled = jnp.asarray(filled)
+    which = jnp.sum(jnp.asarray(sizes, filled.dtype) >= filled) - 1
+    return jax.lax.switch(which, [functools.partial(fn, s) for s in sizes])
 
 
 def dense_from_blocks(
@@ -85,7 +114,9 @@ class RotatedGram(eqx.Module):
     pair terms has this form (``[a]x [b]x = b a^T - (a . b) I``); terms give their
     couplings so (`AbstractTermJacobian.normal_parts`), and the assembled normal matrix
     applies all of them in one pass (`reddeform_jax._linear.jacobian.NormalBlocks`).
-    A block with ``a == b`` stands for its symmetric part on the diagonal.
+    A block with ``a == b`` stands for its symmetric part on the diagonal. `filled`: the
+    number of leading blocks that may be nonzero in a padded table (the rest are zero
+    blocks at ``(0, 0)``; see `over_filled`), or None for every block.
     """
 
     a: Int[Array, " Q"]
@@ -94,9 +125,21 @@ class RotatedGram(eqx.Module):
     ra: Float[Array, "Q 3"]
     rb: Float[Array, "Q 3"]
     mr: Float[Array, "Q 3 3"]
+    filled: Int[Array, ""] | None = None
+
+    @property
+    def size(self) -> int:
+        return self.w.shape[0]
+
+    def leading(self, s: int) -> RotatedGram:
+        """The first ``s`` blocks, as a table without padding."""
+        return RotatedGram(*(x[:s] for x in (self.a, self.b, self.w, self.ra, self.rb, self.mr)))
 
     def mv(self, x, num_nodes: int):
         """The product with ``x`` `(n, 6)`: both orientations of every block, one scatter."""
+        if self.filled is not None:
+            return over_filled(lambda s: self.leading(s).mv(x, num_nodes), self.filled,
+                               self.size)  # fmt: skip
         tr = jnp.trace(self.mr, axis1=-2, axis2=-1)[:, None]
         v, w = x[self.b, :3], x[self.b, 3:]
         out_v = self.w[:, None] * v + jnp.cross(w, self.rb)
@@ -124,6 +167,9 @@ class RotatedGram(eqx.Module):
         return rows, cols, jnp.concatenate([c, jnp.swapaxes(c, -1, -2)])
 
     def block_diagonal(self, num_nodes: int):
+        if self.filled is not None:
+            return over_filled(lambda s: self.leading(s).block_diagonal(num_nodes),
+                               self.filled, self.size)  # fmt: skip
         c = self.blocks()
         blocks = jnp.where((self.a == self.b)[:, None, None], c + jnp.swapaxes(c, -1, -2), 0.0)
         return _seg(blocks, self.a, num_nodes)
@@ -139,7 +185,7 @@ class RotatedGram(eqx.Module):
             self.mr + self.ra[:, :, None] * db[:, None, :] + da[:, :, None] * self.rb[:, None, :]
             + w[..., None] * da[:, :, None] * db[:, None, :]
         )  # fmt: skip
-        return RotatedGram(labels[self.a], labels[self.b], self.w, ra, rb, mr)
+        return RotatedGram(labels[self.a], labels[self.b], self.w, ra, rb, mr, self.filled)
 
 
 class AbstractTermJacobian(eqx.Module):
@@ -198,8 +244,9 @@ class AbstractTermJacobian(eqx.Module):
 
     @abc.abstractmethod
     def coupled(self):
-        """``(a, b)`` int arrays of node pairs this term couples (for deciding when a
-        preconditioner built at another pose is stale), or None."""
+        """``(a, b, filled)``: int arrays of the node pairs this term couples (for deciding
+        when a preconditioner built at another pose is stale) and, where they are padded
+        to a static bound, how many lead (`RotatedGram.filled`), else None; or None."""
 
     @abc.abstractmethod
     def curvature_sums(self, r: Array) -> Float[Array, "n 3 3"]:
@@ -239,9 +286,12 @@ class AbstractTerm(eqx.Module):
         """The same term in coordinates ``x -> (x - centre) / scale``, its residuals
         divided by ``scale`` (every term is quadratic in lengths)."""
 
-    def block_groups(self, num_nodes: int) -> Int[Array, "G m"] | None:
-        """Groups of nodes `(G, m)` (padded with ``num_nodes``) that this term couples so
-        stiffly that the preconditioner should invert them together, or None."""
+    def block_groups(self, num_nodes: int) -> tuple | None:
+        """``(groups, filled)``: groups of nodes `(G, m)` (padded with ``num_nodes``) that
+        this term couples so stiffly that the preconditioner should invert them together,
+        and, for a table padded to a static bound, its filled rows and columns `(2,)`
+        (the groups in its leading rows, each from the left; `over_filled`), else None.
+        None without groups."""
         return None
 
     def prepared(self, nodes: Float[Array, "n 3"]):

@@ -22,7 +22,7 @@ def test_a_preconditioner_is_stale_once_a_share_of_pairs_have_turned_apart():
     prepared = rd.prepare(model, src, linear_solver="cg")
     n = model.num_nodes
     jac = prepared.problem.jacobian(rd.RigidTransforms.identity(n))
-    pairs = np.concatenate([np.stack(p, 1) for p in (t.coupled() for t in jac.terms)
+    pairs = np.concatenate([np.stack(p[:2], 1) for p in (t.coupled() for t in jac.terms)
                             if p is not None])  # fmt: skip
     far = _turn_about_z(2 * REBUILD_ANGLE)
 

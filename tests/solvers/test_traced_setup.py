@@ -2,6 +2,9 @@
 structure (found on the host through a callback, padded to static sizes), so the traced
 solve takes the steps of the concrete one and gives its answer."""
 
+import functools
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -113,3 +116,74 @@ def test_set_up_outside_traces_keeps_the_callers_precision(x64):
         seen = []
         jax.jit(lambda x: seen.append(dtype_inside(x)) or x)(1.0)
     assert seen == [jnp.float64 if x64 else jnp.float32]
+
+
+def test_traced_cliques_count_what_they_fill():
+    """`filled` is the number of real pairs, and `groups_filled` the rows and columns that
+    hold every group's node (each row filled from the left)."""
+    _, model, src, _ = turned_bar()
+    indices = np.asarray(model.support_indices(src))[:, : model.k_support]
+    ref = CliquePairs.from_indices(indices)
+    got = jax.jit(lambda i: _solve.traced_cliques(i, model.num_nodes))(jnp.asarray(indices))
+    assert int(got.filled) == len(ref.pairs) < got.pairs.shape[0]
+    rows, cols = (int(x) for x in got.groups_filled)
+    groups = np.asarray(got.groups)
+    assert np.all(groups[rows:] == -1) and np.all(groups[:, cols:] == -1)
+    assert np.any(groups[rows - 1] >= 0) and np.any(groups[:, cols - 1] >= 0)
+
+
+@functools.cache
+def _padded_handles():
+    """The turned bar's prepared problem, its handles' Jacobian at a pose, and the same
+    with the handles' Gram table padded to 40 times its pairs (`RotatedGram.filled`)."""
+    _, model, src, _ = turned_bar()
+    problem = rd.prepare(model, src).problem
+    n = model.num_nodes
+    q = np.random.default_rng(1).normal(size=(n, 4)) * [1.0, 0.3, 0.3, 0.3]
+    pose = rd.RigidTransforms(jnp.asarray(q / np.linalg.norm(q, axis=1, keepdims=True)),
+                              jnp.asarray(0.01 * np.random.default_rng(2).normal(size=(n, 3))))
+    gram = problem.handles.gram
+    size = 40 * gram.w.shape[0]
+    pad = lambda x: jnp.concatenate([x, jnp.zeros((size - x.shape[0],) + x.shape[1:], x.dtype)])
+    padded = eqx.tree_at(lambda g: g.filled, jax.tree_util.tree_map(pad, gram),
+                         jnp.int32(gram.w.shape[0]), is_leaf=lambda x: x is None)  # fmt: skip
+    with_padded = problem.with_term(
+        problem.handle_index, eqx.tree_at(lambda h: h.gram, problem.handles, padded))
+    return problem, with_padded, problem.to_local(pose)
+
+
+def test_a_padded_gram_gives_the_products_of_the_unpadded_one():
+    """`J^T J x`, its diagonal blocks and the gradient (the Gram route's sums), over the
+    filled pairs of a padded table, are those of the table without padding."""
+    problem, padded, pose = _padded_handles()
+    x = jnp.asarray(np.random.default_rng(3).normal(size=(problem.nodes.shape[0], 6)))
+    ref, got = problem.jacobian(pose), padded.jacobian(pose)
+    assert got.terms[1].gram.filled is not None
+    np.testing.assert_allclose(got.assembled().mv(x), ref.assembled().mv(x), rtol=1e-12,
+                               atol=1e-12 * float(jnp.max(jnp.abs(ref.assembled().mv(x)))))
+    np.testing.assert_allclose(got.block_diagonal(), ref.block_diagonal(), rtol=1e-12,
+                               atol=1e-12 * float(jnp.max(jnp.abs(ref.block_diagonal()))))
+    g_ref, _ = problem.gradient(ref, pose, problem.residuals(pose))
+    g_got, _ = padded.gradient(got, pose, padded.residuals(pose))
+    scale = float(jnp.max(jnp.abs(g_ref)))
+    np.testing.assert_allclose(g_got, g_ref, rtol=1e-10, atol=1e-10 * scale)
+
+
+def test_a_padded_gram_counts_only_its_filled_pairs_for_staleness():
+    """Padding pairs a node with itself, which never turns: the share of turned pairs that
+    decides a rebuild is that of the real pairs (else a padded table was never stale)."""
+    from reddeform_jax._solvers.optimistix_gn import is_stale
+
+    problem, padded, pose = _padded_handles()
+    n = problem.nodes.shape[0]
+    ref, got = problem.jacobian(pose), padded.jacobian(pose)
+    rng = np.random.default_rng(4)
+    far = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    answers = []
+    for m in range(0, n, max(1, n // 12)):
+        turn = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+        turn[rng.permutation(n)[:m]] = far
+        answers.append((bool(is_stale(ref, jnp.asarray(turn))),
+                        bool(is_stale(got, jnp.asarray(turn)))))  # fmt: skip
+    assert [a for a, _ in answers] == [b for _, b in answers]
+    assert any(a for a, _ in answers) and not all(a for a, _ in answers)
