@@ -52,9 +52,10 @@ class _HostSearch:
 
     It keeps copies of its last inputs and result and answers a repeated query from them,
     so a compiled function with traced points skips the search while they do not change
-    (one copy of the last inputs and indices). Every answer is a fresh array: the buffers
-    it is handed are not its own, and the one it returns goes to XLA, which may keep it.
-    One instance belongs to one traced call site, never shared.
+    (one copy of the last inputs and indices). The buffers it is handed are not its own,
+    so it keeps copies; the indices it returns it may hand out again, since XLA copies a
+    callback's answer into a buffer of its own. One instance belongs to one traced call
+    site, never shared.
     """
 
     def __init__(self, k: int):
@@ -69,7 +70,7 @@ class _HostSearch:
             and np.array_equal(last[0], nodes)
             and np.array_equal(last[1], points)
         ):
-            return last[2].copy()
+            return last[2]
         out = self._search(nodes, points)
         self._last = (np.array(nodes), np.array(points), out.copy())
         return out

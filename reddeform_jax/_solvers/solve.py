@@ -654,8 +654,9 @@ class _Remembered:
     """A host function of arrays that answers a repeated query from its memory of the
     last one (a copy of its inputs and outputs), as the traced neighbour search does: a
     compiled solve called again with the same traced model and sources skips the host
-    work (the armadillo's cliques: ~30 ms per call). One instance per traced call site;
-    every answer is a fresh array, since XLA may keep the buffers it is handed."""
+    work (the armadillo's cliques: ~30 ms per call). One instance per traced call site.
+    It keeps copies of what it is handed (views of XLA's buffers) and hands out its own
+    arrays as they are: XLA copies a callback's answer into a buffer of its own."""
 
     def __init__(self, fn: Callable):
         self.fn = fn
@@ -667,7 +668,7 @@ class _Remembered:
         if last is not None and len(last[0]) == len(args) and all(
             np.array_equal(a, b) for a, b in zip(last[0], args)
         ):
-            return tuple(x.copy() for x in last[1])
+            return last[1]
         out = tuple(np.asarray(x) for x in self.fn(*args))
         self.calls += 1
         self._last = (tuple(np.array(a) for a in args), tuple(x.copy() for x in out))
@@ -772,7 +773,8 @@ def _prepare_traced(params: _Params, support, spec: _Spec, memo: _Memo):
 
         return remembered(build, key, memo)
 
-    key = (params.model, params.sources, params.weight, params.energy, support)
+    # The support is a function of the model and the sources: not part of the key.
+    key = (params.model, params.sources, params.weight, params.energy)
     key = jax.lax.stop_gradient(eqx.filter(key, eqx.is_array))
     gram, pre = one_at_a_time(structure_of, jax.lax.stop_gradient(problem), key)
     handles = problem.handles
@@ -785,8 +787,9 @@ def _prepare_traced(params: _Params, support, spec: _Spec, memo: _Memo):
 
 class _Memo:
     """The host side of `remembered`: one value and the key it was computed from (copies),
-    replaced whole. One instance per traced call site, never shared; ``stores`` counts
-    the values computed (for tests)."""
+    replaced whole, and handed out as they are (XLA copies a callback's answer). One
+    instance per traced call site, never shared; ``stores`` counts the values computed
+    (for tests)."""
 
     def __init__(self):
         self.stores = 0
@@ -797,7 +800,7 @@ class _Memo:
         if last is not None and len(last[0]) == len(key) and all(
             np.shape(a) == np.shape(b) and np.array_equal(a, b) for a, b in zip(last[0], key)
         ):
-            return (np.bool_(True), *(x.copy() for x in last[1]))
+            return (np.bool_(True), *last[1])
         return (np.bool_(False), *(np.zeros(x.shape, x.dtype) for x in shapes))
 
     def store(self, num_key, *arrays):
