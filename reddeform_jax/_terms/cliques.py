@@ -161,15 +161,26 @@ class HandleGram(eqx.Module):
         cl, idx = handles.cliques, handles.indices
         c = handles.scales
         d = handles.sources[:, None, :] - nodes[idx]
-        cc = 0.5 * (c[:, :, None] * c[:, None, :]).reshape(-1)
-        shape = idx.shape + idx.shape[-1:] + (3,)
-        dp = jnp.broadcast_to(d[:, :, None, :], shape).reshape(-1, 3)
-        dq = jnp.broadcast_to(d[:, None, :, :], shape).reshape(-1, 3)
-        # Entry (p, q) belongs to the pair (min, max) of its nodes.
-        swapped = (idx[:, :, None] > idx[:, None, :]).reshape(-1, 1)
-        da, db = jnp.where(swapped, dq, dp), jnp.where(swapped, dp, dq)
-        q, num = cl.index.reshape(-1), cl.pairs.shape[0]
-        seg = lambda x: jax.ops.segment_sum(x, q, num)
-        m = seg(cc[:, None, None] * da[:, :, None] * db[:, None, :])
-        return cls(cl.pairs[:, 0], cl.pairs[:, 1], seg(cc), seg(cc[:, None] * da),
-                   seg(cc[:, None] * db), m, cl.filled)  # fmt: skip
+        # The entries (p, q) and (q, p) of a clique add the same to their pair (each
+        # gives the arm of the smaller node index as `da`), so the entries p <= q are
+        # summed, those with p < q at full weight: half the scatter of all K^2.
+        p, q = np.triu_indices(idx.shape[-1])
+        half = np.where(p == q, 0.5, 1.0).astype(c.dtype)[:, None, None]
+        # Entries (p, q) first, points second: the gathers' own order (XLA's CPU backend
+        # transposed the other way at a third of the speed).
+        c, d, idx = c.T, jnp.swapaxes(d, 0, 1), idx.T
+        cc = half * (c[p] * c[q])[..., None]
+        dp, dq = d[p], d[q]
+        outer = (cc[..., None] * dp[..., :, None] * dq[..., None, :]).reshape(cc.shape[:2] + (9,))
+        rows = jnp.concatenate([cc, cc * dp, cc * dq, outer], -1).reshape(-1, 16)
+        # Entry (p, q) belongs to the pair (min, max) of its nodes, with the arms of p and q
+        # in that order or swapped: summed apart (one scatter) and swapped back after,
+        # which XLA's CPU backend runs in half the time of a select per entry.
+        swapped = (idx[p] > idx[q]).astype(cl.index.dtype)
+        num = cl.pairs.shape[0]
+        s = jax.ops.segment_sum(rows, (2 * cl.index[:, p, q].T + swapped).reshape(-1), 2 * num)
+        s = s.reshape(num, 2, 16)
+        m = s[:, 0, 7:].reshape(-1, 3, 3) + jnp.swapaxes(s[:, 1, 7:].reshape(-1, 3, 3), -1, -2)
+        return cls(cl.pairs[:, 0], cl.pairs[:, 1], s[:, 0, 0] + s[:, 1, 0],
+                   s[:, 0, 1:4] + s[:, 1, 4:7], s[:, 0, 4:7] + s[:, 1, 1:4], m,
+                   cl.filled)  # fmt: skip
