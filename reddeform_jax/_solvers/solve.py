@@ -699,11 +699,16 @@ def _repeated_sources(sources) -> StaticArray | None:
     if is_traced(sources):
         return None
     points = np.asarray(sources)
-    _, first, inverse = np.unique(points, axis=0, return_index=True, return_inverse=True)
-    rows = np.flatnonzero(first[inverse.reshape(-1)] != np.arange(len(points)))
-    if not len(rows):
+    # A stable sort of the rows keeps equal ones in their order, so a run's first is the
+    # earliest (`np.unique(axis=0)` took 2 ms for 2k rows).
+    order = np.lexsort(points.T[::-1])
+    ranked = points[order]
+    repeat = np.zeros(len(points), bool)
+    repeat[1:] = np.all(ranked[1:] == ranked[:-1], axis=1)
+    if not repeat.any():
         return None
-    return StaticArray(np.stack([rows, first[inverse.reshape(-1)][rows]]))
+    start = np.maximum.accumulate(np.where(repeat, 0, np.arange(len(points))))
+    return StaticArray(np.stack([order[repeat], order[start][repeat]]))
 
 
 def _check_repeated(repeated, targets) -> None:

@@ -71,14 +71,18 @@ def clique_tables(indices, positive=None) -> tuple[np.ndarray, np.ndarray, np.nd
         first = np.take_along_axis(idx, np.argmax(kept, axis=1)[:, None], axis=1)
         idx = np.where(kept, idx, first)
     n = int(idx.max(initial=0)) + 1
-    lo = np.minimum(idx[:, :, None], idx[:, None, :])
-    hi = np.maximum(idx[:, :, None], idx[:, None, :])
-    code = lo * n + hi  # (a, b) as one integer
+    # Entries (p, q) and (q, p) are the same pair: the upper triangle is searched, then
+    # mirrored.
+    p, q = np.triu_indices(idx.shape[1])
+    a, b = idx[:, p], idx[:, q]
+    code = np.minimum(a, b) * n + np.maximum(a, b)  # (a, b) as one integer
     # The distinct pairs are those of kept entries (the others file under them), and a
     # search among them is cheaper than the inverse of a sort of every entry.
-    codes = np.unique(code[kept[:, :, None] & kept[:, None, :]])
+    codes = np.unique(code[kept[:, p] & kept[:, q]])
     pairs = np.stack([codes // n, codes % n], axis=1)
-    return pairs, np.searchsorted(codes, code), np.unique(idx)
+    index = np.empty(idx.shape + idx.shape[1:], np.int64)
+    index[:, p, q] = index[:, q, p] = np.searchsorted(codes, code)
+    return pairs, index, np.unique(idx)
 
 
 # The nodes under handles are inverted exactly in groups (`BlockJacobian.grouped_block` of
