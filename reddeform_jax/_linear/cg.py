@@ -233,17 +233,23 @@ def _rotated(precondition, turn, r):
 def _with_block(fine, groups, block, filled, r):
     """Block Jacobi, except that each group of nodes `(G, m)` (padded with ``n``) is one
     block, solved by ``block``; of a padded table (`filled`: its filled rows and columns,
-    or None), only the columns that hold the groups (`over_filled`; the rows are few)."""
+    or None), only the rows and columns that hold the groups (`over_filled`)."""
     padded = jnp.concatenate([r, jnp.zeros_like(r[:1])])
     smooth = fine(r)
 
-    def leading(cols):
-        table = groups[:, :cols]
+    def leading(rows, cols):
+        table = groups[:rows, :cols]
         out = block(padded[table])
         return smooth.at[table.reshape(-1)].set(out.reshape(-1, 6), mode="drop")
 
-    return over_filled(leading, None if filled is None else filled[1], groups.shape[1],
-                       floor=GROUP_FLOOR)  # fmt: skip
+    num, m = groups.shape
+    if filled is None:
+        return leading(num, m)
+    return over_filled(
+        lambda rows: over_filled(lambda cols: leading(rows, cols), filled[1], m,
+                                 floor=GROUP_FLOOR),
+        filled[0], num, floor=1,
+    )  # fmt: skip
 
 
 def _additive(fine, coarse, r):

@@ -247,9 +247,11 @@ class NormalBlocks(eqx.Module):
         return out + [t.entries() for t in self.free]
 
 
-def _grouped(solvers: dict, r: Float[Array, "G w 6"]) -> Float[Array, "G w 6"]:
-    """The groups' blocks solved by ``solvers[w]``, for the groups' leading ``w`` slots."""
-    return solvers[r.shape[1]](r.reshape(r.shape[0], -1)).reshape(r.shape)
+def _grouped(solvers: dict, r: Float[Array, "g w 6"]) -> Float[Array, "g w 6"]:
+    """The first ``g`` groups' blocks solved by ``solvers[w]``, for their leading ``w``
+    slots."""
+    g, w = r.shape[:2]
+    return spd_leading(solvers[w], 6 * w, g)(r.reshape(g, -1)).reshape(r.shape)
 
 
 def curvature(jac: BlockJacobian, res, sums=None) -> Float[Array, "n 3 3"]:

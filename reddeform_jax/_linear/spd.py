@@ -108,13 +108,15 @@ def spd_solver(mats: Float[Array, "G d d"], precision: str = "single") -> Partia
     return Partial(_apply, inverses)
 
 
-def spd_leading(solver: Partial, dim: int) -> Partial:
-    """`spd_solver`'s solver of its matrices' leading `dim` rows and columns: theirs
-    exactly where the rows after `dim` are coupled to nothing before them (padding)."""
+def spd_leading(solver: Partial, dim: int, count: int | None = None) -> Partial:
+    """`spd_solver`'s solver of its first `count` matrices' (all by default) leading
+    `dim` rows and columns: theirs exactly where the rows after `dim` are coupled to
+    nothing before them (padding)."""
     inverse = solver.args[0]
-    if inverse.shape[-1] == dim:
+    count = inverse.shape[0] if count is None else count
+    if inverse.shape[0] == count and inverse.shape[-1] == dim:
         return solver
-    return Partial(_apply, inverse[:, :dim, :dim])
+    return Partial(_apply, inverse[:count, :dim, :dim])
 
 
 def _apply(inverse, r):

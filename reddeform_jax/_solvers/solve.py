@@ -43,7 +43,6 @@ from .._linear.jacobian import curvature
 from .._linear.linear_solvers import AbstractLinearSolver, as_linear_solver
 from .._model.model import ReducedModel
 from .._terms.cliques import (
-    MAX_HANDLE_BLOCK,
     CliquePairs,
     HandleGram,
     clique_tables,
@@ -588,6 +587,10 @@ def _handle_support(model: ReducedModel, sources) -> tuple:
     return indices, cliques
 
 
+# The width of a traced set-up's table of handle groups (`traced_cliques`).
+TRACED_GROUP_WIDTH = 32
+
+
 def traced_cliques(indices: Int[Array, "L K"], num_nodes: int,
                    positive: Bool[Array, "L K"] | None = None) -> CliquePairs:
     """`CliquePairs.from_indices` of traced handle indices, found on the host by a
@@ -598,15 +601,21 @@ def traced_cliques(indices: Int[Array, "L K"], num_nodes: int,
       first, then ``(0, 0)``, which no entry of `index` refers to, so that its Gram blocks
       are zero and every product is the unpadded one;
     - `index` `(L, K, K)` as is; `nodes` `(h_max,)`, ``h_max = min(n, L K)``, padded with -1;
-    - `groups` `(G_max, m)`, ``m = min(MAX_HANDLE_BLOCK, h_max)``, ``G_max = 2 h_max // m +
-      1``, padded with -1: the concrete groups row by row when they fit (the same
-      preconditioner), else those rows packed first-fit, largest first, into rows of
-      ``m`` (first fit leaves at most one row half empty, hence ``G_max``);
+    - `groups` `(G_max, m)`, ``m = min(TRACED_GROUP_WIDTH, h_max)``, ``G_max = 2 h_max //
+      m + 1``, padded with -1: the concrete groups row by row when they fit (the same
+      preconditioner), each cut into pieces of at most ``m`` neighbours where it is wider,
+      and those rows packed first-fit, largest first, into rows of ``m`` where they are too
+      many (first fit leaves at most one row half empty, hence ``G_max``);
     - `filled` and `groups_filled`: the real pairs, and the rows and columns the groups
       fill. The products, the gradient's sums and the groups' solves run over those
       (`reddeform_jax._terms.term.over_filled`): over the whole padded tables, the
       armadillo's 319 pairs padded to 45,150 and its three groups of 20 nodes to five of
       128 made the traced solve's steps 3 to 5 times dearer.
+
+    The table is narrower than the concrete groups may be (`MAX_HANDLE_BLOCK`): its
+    inverses are part of the solver's state, which XLA copies at every branch of a step,
+    and at the armadillo's 128 columns those copies made the traced solve 2.5 times the
+    concrete one; at 32, 1.1 times.
 
     Without this the traced set-up had no clique structure, and its solve used neither
     the handles' Gram sums nor their exact preconditioner blocks (armadillo, 300 nodes: 9
@@ -615,7 +624,7 @@ def traced_cliques(indices: Int[Array, "L K"], num_nodes: int,
     num, k = indices.shape
     q_max = min(num_nodes * (num_nodes + 1) // 2, num * k * (k + 1) // 2)
     h_max = min(num_nodes, num * k)
-    m = max(1, min(MAX_HANDLE_BLOCK, h_max))
+    m = max(1, min(TRACED_GROUP_WIDTH, h_max))
     g_max = 2 * h_max // m + 1
 
     def host(idx, *positive):
@@ -626,6 +635,9 @@ def traced_cliques(indices: Int[Array, "L K"], num_nodes: int,
         nodes = np.full(h_max, -1, np.int32)
         nodes[: len(distinct)] = distinct
         rows = [r[r >= 0] for r in handle_groups(found, distinct)]
+        # Rows wider than the table are cut into pieces of neighbours (reverse
+        # Cuthill-McKee order), as `handle_groups` cuts sets too large to invert whole.
+        rows = [piece for r in rows for piece in np.array_split(r, -(-len(r) // m) or 1)]
         if len(rows) > g_max or any(len(r) > m for r in rows):  # pack rows into rows of m
             packed: list[list] = []
             for r in sorted(rows, key=len, reverse=True):

@@ -187,3 +187,17 @@ def test_a_padded_gram_counts_only_its_filled_pairs_for_staleness():
                         bool(is_stale(got, jnp.asarray(turn)))))  # fmt: skip
     assert [a for a, _ in answers] == [b for _, b in answers]
     assert any(a for a, _ in answers) and not all(a for a, _ in answers)
+
+
+def test_traced_groups_wider_than_the_table_are_cut_into_neighbours(monkeypatch):
+    """A concrete group wider than the traced table (`TRACED_GROUP_WIDTH`) is cut into
+    pieces that fit: every node under a handle is in the table once, no row is wider."""
+    monkeypatch.setattr("reddeform_jax._solvers.solve.TRACED_GROUP_WIDTH", 3)
+    _, model, src, _ = turned_bar()
+    indices = np.asarray(model.support_indices(src))[:, : model.k_support]
+    ref = CliquePairs.from_indices(indices)
+    assert ref.groups.shape[1] > 3
+    got = jax.jit(lambda i: _solve.traced_cliques(i, model.num_nodes))(jnp.asarray(indices))
+    groups = np.asarray(got.groups)
+    assert groups.shape[1] == 3
+    np.testing.assert_array_equal(np.sort(groups[groups >= 0]), np.asarray(ref.nodes))
