@@ -223,12 +223,28 @@ def target_moments(points: PointTerm, nodes: Float[Array, "n 3"]) -> Float[Array
     return jax.ops.segment_sum(outer.reshape(-1, 3, 4), idx.reshape(-1), nodes.shape[0])
 
 
+def _gram_rows(g: HandleGram) -> tuple:
+    return g.a, g.b, g.w, g.da, g.db, g.m
+
+
 def rotated_gram(g: HandleGram, r) -> RotatedGram:
     """The points' ``J^T J`` at node rotations ``r`` `(n, 3, 3)` from its rest-frame sums:
-    ``ra = R_a da``, ``rb = R_b db``, ``mr = R_a m R_b^T``; of a padded table, the sums
-    with the rotations, turned only where read (`RotatedGram.turn`)."""
-    lazy = RotatedGram(g.a, g.b, g.w, g.da, g.db, g.m, g.filled, r)
-    return lazy if g.filled is not None else lazy.leading(lazy.size)
+    ``ra = R_a da``, ``rb = R_b db``, ``mr = R_a m R_b^T``; of a padded table, its filled
+    rows turned and the padding left zero (`over_filled`)."""
+    if g.filled is not None:
+        size = g.w.shape[0]
+
+        def leading(s):
+            turned = rotated_gram(HandleGram(*(x[:s] for x in _gram_rows(g))), r)
+            pad = lambda x: jnp.concatenate([x, jnp.zeros((size - s,) + x.shape[1:], x.dtype)])
+            return tuple(pad(x) for x in (turned.ra, turned.rb, turned.mr))
+
+        ra, rb, mr = over_filled(leading, g.filled, size)
+        return RotatedGram(g.a, g.b, g.w, ra, rb, mr, g.filled)
+    ra = jnp.einsum("qij,qj->qi", r[g.a], g.da)
+    rb = jnp.einsum("qij,qj->qi", r[g.b], g.db)
+    mr = jnp.einsum("qij,qjk,qlk->qil", r[g.a], g.m, r[g.b])
+    return RotatedGram(g.a, g.b, g.w, ra, rb, mr, g.filled)
 
 
 class PointJacobian(AbstractTermJacobian):

@@ -25,7 +25,6 @@ omega x (omega x a)``). A term gives its ``M_i`` (`AbstractTermJacobian.curvatur
 from __future__ import annotations
 
 import abc
-import dataclasses
 import functools
 from collections.abc import Callable
 from typing import ClassVar
@@ -40,26 +39,28 @@ from .._geometry.rigid import RigidTransforms, skew
 
 _seg = jax.ops.segment_sum
 
-def filled_sizes(size: int, floor: int = 256) -> list[int]:
-    """The sizes `over_filled` cuts a padded table of `size` rows down to, largest first."""
+def filled_sizes(size: int, floor: int = 1024) -> list[int]:
+    """The sizes `over_filled` cuts a padded table of `size` rows down to, largest first:
+    eighths, down to the first at most `floor`."""
     sizes = [size]
     while sizes[-1] > floor:
-        sizes.append(-(-sizes[-1] // 4))
+        sizes.append(-(-sizes[-1] // 8))
     return sizes
 
 
-def over_filled(fn: Callable, filled: Int[Array, ""] | None, size: int, floor: int = 256):
+def over_filled(fn: Callable, filled: Int[Array, ""] | None, size: int, floor: int = 1024):
     """``fn(s)``, where ``fn(s)`` computes from the first ``s`` of a table's `size` rows, for
-    the smallest ``s`` among ``size, ceil(size / 4), ceil(size / 16), ...`` (down to
-    `floor`) that holds its `filled` leading rows; every row after those is padding that
+    the smallest ``s`` among ``size, ceil(size / 8), ceil(size / 64), ...`` (`filled_sizes`)
+    that holds its `filled` leading rows; every row after those is padding that
     contributes nothing. The whole table where `filled` is None.
 
     A table whose size is only known when the program runs (found on the host under a
     trace) is padded to a static bound, which may be a hundred times its filled rows; one
-    branch per quartering (`jax.lax.switch`) keeps a product over it within four times
-    the cost of the filled rows (or of `floor` rows), where padding cost all of the
-    bound. Each branch is compiled: quarters rather than halves keep them few. Every
-    branch must return the same shapes."""
+    branch per cut (`jax.lax.switch`) keeps a product over it within eight times the cost
+    of the filled rows (or of `floor` rows), where padding cost all of the bound. Each
+    branch is compiled, so the cuts are few: on the armadillo's traced solve, cuts by
+    quarters down to 256 rows compiled in 15-17 s, by eighths down to 1024 in 13-14 s,
+    none in 11 s. Every branch must return the same shapes."""
     sizes = [size] if filled is None else filled_sizes(size, floor)
     if len(sizes) == 1:
         return fn(size)
@@ -117,10 +118,7 @@ class RotatedGram(eqx.Module):
     applies all of them in one pass (`reddeform_jax._linear.jacobian.NormalBlocks`).
     A block with ``a == b`` stands for its symmetric part on the diagonal. `filled`: the
     number of leading blocks that may be nonzero in a padded table (the rest are zero
-    blocks at ``(0, 0)``; see `over_filled`), or None for every block. `turn`: node
-    rotations `(n, 3, 3)` not yet applied, or None: then ``ra, rb, mr`` are the rest
-    frame's ``da, db, m``, and each use turns only the blocks it reads (``ra = R_a da``,
-    ``rb = R_b db``, ``mr = R_a m R_b^T``), so that a padded table is never turned whole.
+    blocks at ``(0, 0)``; see `over_filled`), or None for every block.
     """
 
     a: Int[Array, " Q"]
@@ -130,35 +128,20 @@ class RotatedGram(eqx.Module):
     rb: Float[Array, "Q 3"]
     mr: Float[Array, "Q 3 3"]
     filled: Int[Array, ""] | None = None
-    turn: Float[Array, "n 3 3"] | None = None
 
     @property
     def size(self) -> int:
         return self.w.shape[0]
 
     def leading(self, s: int) -> RotatedGram:
-        """The first ``s`` blocks, turned, as a table without padding."""
-        a, b, w, ra, rb, mr = (x[:s] for x in (self.a, self.b, self.w, self.ra, self.rb, self.mr))
-        if self.turn is not None:
-            r = self.turn
-            ra = jnp.einsum("qij,qj->qi", r[a], ra)
-            rb = jnp.einsum("qij,qj->qi", r[b], rb)
-            mr = jnp.einsum("qij,qjk,qlk->qil", r[a], mr, r[b])
-        return RotatedGram(a, b, w, ra, rb, mr)
-
-    def _turned(self) -> RotatedGram:
-        """Every block turned (`turn` applied), `filled` kept."""
-        if self.turn is None:
-            return self
-        return dataclasses.replace(self.leading(self.size), filled=self.filled)
+        """The first ``s`` blocks, as a table without padding."""
+        return RotatedGram(*(x[:s] for x in (self.a, self.b, self.w, self.ra, self.rb, self.mr)))
 
     def mv(self, x, num_nodes: int):
         """The product with ``x`` `(n, 6)`: both orientations of every block, one scatter."""
         if self.filled is not None:
             return over_filled(lambda s: self.leading(s).mv(x, num_nodes), self.filled,
                                self.size)  # fmt: skip
-        if self.turn is not None:
-            return self._turned().mv(x, num_nodes)
         tr = jnp.trace(self.mr, axis1=-2, axis2=-1)[:, None]
         v, w = x[self.b, :3], x[self.b, 3:]
         out_v = self.w[:, None] * v + jnp.cross(w, self.rb)
@@ -172,8 +155,6 @@ class RotatedGram(eqx.Module):
 
     def blocks(self) -> Float[Array, "Q 6 6"]:
         """The blocks ``C_q`` `(Q, 6, 6)`, node ``a`` (rows) by node ``b`` (columns)."""
-        if self.turn is not None:
-            return self._turned().blocks()
         eye = jnp.eye(3, dtype=self.w.dtype)
         tr = jnp.trace(self.mr, axis1=-2, axis2=-1)[:, None, None]
         top = jnp.concatenate([self.w[:, None, None] * eye, -skew(self.rb)], -1)
@@ -199,8 +180,6 @@ class RotatedGram(eqx.Module):
         """The same blocks between clusters (`reddeform_jax._linear.coarse`): node ``i``
         becomes cluster ``labels[i]``, and its arms are measured from the cluster's centre,
         ``offset[i]`` away."""
-        if self.turn is not None:
-            return self._turned().coarsened(labels, offset)
         da, db = offset[self.a], offset[self.b]
         w = self.w[:, None]
         ra, rb = self.ra + w * da, self.rb + w * db
