@@ -32,7 +32,7 @@ from .spd import spd_leading, spd_solver
 
 _seg = jax.ops.segment_sum
 
-# The fewest columns `over_filled` cuts a padded table of node groups down to.
+# Where `over_filled` stops cutting a padded table of node groups (columns).
 GROUP_FLOOR = 16
 
 # `BlockJacobian.regularisation`'s share of the energy's stiffness (at least 1e6 eps).
