@@ -359,10 +359,12 @@ def solve(
     enclosing program holds only the iterations. With the model or the sources traced
     (arguments of the enclosing jit), the set-up is part of the traced program and runs on
     every call: the handles' clique structure is found on the host and padded to static
-    sizes (the same steps, dearer products), and its dearest parts (the host work, the
+    sizes (the same steps; every pass over a padded table runs over its filled part,
+    `traced_cliques`), and its dearest parts (the host work, the handles' Gram sums, the
     rest preconditioner's factorisations) are remembered on the host by content, so a
-    call with the same model and sources as the last skips them. For an interactive
-    loop, `prepare` once and `PreparedSolve.solve` per update is the plainest.
+    call with the same model and sources as the last skips them (the armadillo at 300
+    nodes: about 3x `PreparedSolve.solve`). For an interactive loop, `prepare` once and
+    `PreparedSolve.solve` per update is the plainest.
     """
     prepared = prepare(model, sources, energy, solver, constraint_weight, **options)
     # The caller's `init`, checked here as at every entry point.
