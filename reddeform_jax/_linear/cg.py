@@ -248,7 +248,7 @@ def _with_block(fine, groups, block, filled, r):
     return over_filled(
         lambda rows: over_filled(lambda cols: leading(rows, cols), filled[1], m,
                                  floor=GROUP_FLOOR),
-        filled[0], num, floor=1,
+        filled[0], num, floor=4,
     )  # fmt: skip
 
 

@@ -32,8 +32,9 @@ from .spd import spd_leading, spd_solver
 
 _seg = jax.ops.segment_sum
 
-# Where `over_filled` stops cutting a padded table of node groups (columns).
-GROUP_FLOOR = 16
+# Where `over_filled` stops cutting a padded table of node groups (columns): no cut of a
+# traced table (`TRACED_GROUP_WIDTH` columns), whose width costs little.
+GROUP_FLOOR = 32
 
 # `BlockJacobian.regularisation`'s share of the energy's stiffness (at least 1e6 eps).
 REGULARISATION = 1e-10

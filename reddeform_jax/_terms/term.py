@@ -39,7 +39,7 @@ from .._geometry.rigid import RigidTransforms, skew
 
 _seg = jax.ops.segment_sum
 
-def filled_sizes(size: int, floor: int = 1024) -> list[int]:
+def filled_sizes(size: int, floor: int = 4096) -> list[int]:
     """The sizes `over_filled` cuts a padded table of `size` rows down to, largest first:
     eighths, down to the first at most `floor`."""
     sizes = [size]
@@ -48,7 +48,7 @@ def filled_sizes(size: int, floor: int = 1024) -> list[int]:
     return sizes
 
 
-def over_filled(fn: Callable, filled: Int[Array, ""] | None, size: int, floor: int = 1024):
+def over_filled(fn: Callable, filled: Int[Array, ""] | None, size: int, floor: int = 4096):
     """``fn(s)``, where ``fn(s)`` computes from the first ``s`` of a table's `size` rows, for
     the smallest ``s`` among ``size, ceil(size / 8), ceil(size / 64), ...`` (`filled_sizes`)
     that holds its `filled` leading rows; every row after those is padding that
@@ -58,9 +58,10 @@ def over_filled(fn: Callable, filled: Int[Array, ""] | None, size: int, floor: i
     trace) is padded to a static bound, which may be a hundred times its filled rows; one
     branch per cut (`jax.lax.switch`) keeps a product over it within eight times the cost
     of the filled rows (or of `floor` rows), where padding cost all of the bound. Each
-    branch is compiled, so the cuts are few: on the armadillo's traced solve, cuts by
-    quarters down to 256 rows compiled in 15-17 s, by eighths down to 1024 in 13-14 s,
-    none in 11 s. Every branch must return the same shapes."""
+    branch is compiled, so the cuts are few, and a table of at most `floor` rows is not
+    cut at all: on the armadillo's traced solve, cuts by quarters down to 256 rows
+    compiled in 15-17 s, by eighths (45150, 5644, 706) in 13-14 s, none in 11 s. Every
+    branch must return the same shapes."""
     sizes = [size] if filled is None else filled_sizes(size, floor)
     if len(sizes) == 1:
         return fn(size)

@@ -134,8 +134,8 @@ def test_traced_cliques_count_what_they_fill():
 
 @functools.cache
 def _padded_handles():
-    """The turned bar's prepared problem, its handles' Jacobian at a pose, and the same
-    with the handles' Gram table padded to 40 times its pairs (`RotatedGram.filled`)."""
+    """The turned bar's prepared problem, a pose, and the same problem with the handles'
+    Gram table padded past the size `over_filled` cuts (`RotatedGram.filled`)."""
     _, model, src, _ = turned_bar()
     problem = rd.prepare(model, src).problem
     n = model.num_nodes
@@ -143,7 +143,10 @@ def _padded_handles():
     pose = rd.RigidTransforms(jnp.asarray(q / np.linalg.norm(q, axis=1, keepdims=True)),
                               jnp.asarray(0.01 * np.random.default_rng(2).normal(size=(n, 3))))
     gram = problem.handles.gram
-    size = 40 * gram.w.shape[0]
+    from reddeform_jax._terms.term import filled_sizes
+
+    size = 40 * gram.w.shape[0] + 8192
+    assert len(filled_sizes(size)) > 1
     pad = lambda x: jnp.concatenate([x, jnp.zeros((size - x.shape[0],) + x.shape[1:], x.dtype)])
     padded = eqx.tree_at(lambda g: g.filled, jax.tree_util.tree_map(pad, gram),
                          jnp.int32(gram.w.shape[0]), is_leaf=lambda x: x is None)  # fmt: skip

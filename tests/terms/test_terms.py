@@ -325,8 +325,8 @@ def test_dense_normal_of_a_point_term_is_jt_j(setup, kind, rows, monkeypatch):
 @pytest.mark.parametrize("filled", [0, 1, 705, 706, 707, 5644, 5645, 45150])
 def test_over_filled_takes_the_smallest_cut_that_holds_the_filled_rows(filled):
     """Of a table of 45,150 rows, the sizes are 45150, 5644, 706 (eighths, down to the
-    floor of 1024); the branch taken is the smallest of them at least `filled`, also with
-    `filled` traced."""
+    first at most the floor of 4096); the branch taken is the smallest of them at least
+    `filled`, also with `filled` traced."""
     from reddeform_jax._terms.term import filled_sizes, over_filled
 
     sizes = filled_sizes(45150)
