@@ -388,6 +388,17 @@ def bar_scene(edge: float = 0.1) -> Scene:
     return make_scene(f"bar ({len(v)} v)", v, f)
 
 
+def libigl_arap(scene: Scene) -> np.ndarray:
+    """libigl's ARAP solution `(N, 3)` of a mesh scene: its handle vertices sent to their
+    targets, from the rest pose (`igl.arap_precomputation` then one `igl.arap_solve`)."""
+    import igl
+
+    data = igl.ARAPData()
+    igl.arap_precomputation(scene.vertices, scene.faces, 3,
+                            scene.handle_indices.astype(np.int32), data)  # fmt: skip
+    return igl.arap_solve(scene.targets, data, scene.vertices.copy())
+
+
 def mesh_scene(filename: str) -> Scene | None:
     """A scene on ``../shared/meshes/filename``; None when the folder or file is absent."""
     path = MESH_DIR / filename

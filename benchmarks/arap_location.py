@@ -23,7 +23,6 @@ def main(argv=None) -> int:
     p.add_argument("nodes", type=int)
     args = p.parse_args(argv)
 
-    import igl
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -36,9 +35,7 @@ def main(argv=None) -> int:
         print(f"{args.mesh} not found under {C.MESH_DIR}")
         return 2
     v, f = scene.vertices, scene.faces
-    data = igl.ARAPData()
-    igl.arap_precomputation(v, f, 3, scene.handle_indices.astype(np.int32), data)
-    outputs = {"libigl ARAP": igl.arap_solve(scene.targets, data, v.copy())}
+    outputs = {"libigl ARAP": C.libigl_arap(scene)}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # a support budget or precision note is not the point
         routes = {

@@ -56,9 +56,7 @@ def main(argv=None) -> int:
         print(f"{args.mesh} not found under {C.MESH_DIR}")
         return 2
     v, f = scene.vertices, scene.faces
-    data = igl.ARAPData()
-    igl.arap_precomputation(v, f, 3, scene.handle_indices.astype(np.int32), data)
-    e_igl = C.arap_spokes_energy(v, igl.arap_solve(scene.targets, data, v.copy()), f)
+    e_igl = C.arap_spokes_energy(v, C.libigl_arap(scene), f)
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # a support budget or precision note is not the point
