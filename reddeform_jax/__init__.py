@@ -14,6 +14,7 @@ from ._energy.generalized import Generalized as Generalized
 from ._energy.generalized_neighbor import GeneralizedNeighbor as GeneralizedNeighbor
 from ._energy.registry import ENERGIES as ENERGIES
 from ._energy.sumner import Sumner as Sumner
+from ._geometry.compiled import compile_options as compile_options
 from ._geometry.rigid import RigidTransforms as RigidTransforms, project_twist as project_twist
 from ._linear.linear_solvers import (
     CG as CG,

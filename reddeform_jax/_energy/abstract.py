@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .._geometry.compiled import jit
 from .._geometry.rigid import RigidTransforms
 from .._geometry.static import StaticArray
 from .._weights.box import face_weight
@@ -214,7 +215,7 @@ class AbstractEnergy(eqx.Module):
 
 # One program wherever it is called: called eagerly, its array operations would each
 # compile a program of their own (36 for the Gaussian generalised energy).
-@eqx.filter_jit
+@jit
 def _moments(energy: AbstractEnergy, model, pairs: StaticArray) -> PairMoments:
     p = pairs.array
     return energy.pair_moments(model, p, energy.pair_coefficient(model, p[:, 0], p[:, 1]))

@@ -35,12 +35,12 @@ without closed forms is integrated by quadrature, one not integrable over R^3 by
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import scipy.spatial
 from jaxtyping import Array, Float
 
+from .._geometry.compiled import jit
 from .._geometry.rigid import RigidTransforms
 from .._geometry.static import StaticArray
 from .._weights.density import PairMoments, pair_residuals
@@ -152,7 +152,7 @@ def energy(
     return _energy_jit(model, transforms, e, key)
 
 
-@eqx.filter_jit
+@jit
 def _energy_jit(model, transforms, energy: AbstractEnergy, neighbors):
     nb = None if neighbors is None else neighbors.array
     return jnp.sum(energy.residuals(model, transforms, nb) ** 2)

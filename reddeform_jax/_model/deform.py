@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from .._geometry.compiled import jit
 from .._geometry.rigid import RigidTransforms
 from .._geometry.validate import check_points, is_traced
 from .._weights.families import Binding
@@ -41,7 +42,7 @@ def blend(nodes, transforms: RigidTransforms, points, binding: Binding):
 
 # Compiled once per shape: called outside a trace, the blend op by op took 30x the
 # compiled time (43k points, K = 8: 31 ms against 1 ms); inside one, this inlines.
-_compiled_blend = jax.jit(blend)
+_compiled_blend = jit(blend)
 
 
 def deform(

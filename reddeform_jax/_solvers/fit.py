@@ -43,6 +43,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .._energy.abstract import AbstractEnergy
 from .._energy.registry import as_energy
+from .._geometry.compiled import jit
 from .._geometry.correspondence import closest_points
 from .._geometry.rigid import RigidTransforms
 from .._geometry.validate import check_choice, is_concrete, is_traced
@@ -573,7 +574,7 @@ def _fit_argmin_bwd(solution, grad_out, perturbed, params, builder, init):
     return jax.tree_util.tree_map(lambda g, p: g if p else None, theta_bar, perturbed)
 
 
-@eqx.filter_jit
+@jit
 def _fit_jit(params: _Params, support: _Support, spec: _Spec, init: RigidTransforms):
     last, binding, diagonal = _loop(params, support, spec, init)
     t0 = jax.lax.stop_gradient(last.t)

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import jaxlie
 from jaxtyping import Array, Float
 
+from .._geometry.compiled import jit
 from .._geometry.rigid import (
     RigidTransforms,
     quat_wxyz_multiply,
@@ -157,7 +158,7 @@ class Problem(eqx.Module):
 # The set-up runs as one program wherever it is called. Called eagerly (a test, an advanced
 # user), its few hundred array operations would otherwise each compile a program of their
 # own, the first time their shapes are seen: 12 s and 16 s for the two on a bar of 24 nodes.
-@eqx.filter_jit
+@jit
 def _normalised_problem(cls, nodes, terms, num_clusters, sigma, pinned) -> Problem:
     # The normalisation does not change the minimiser, so it carries no gradient.
     centre = jax.lax.stop_gradient(jnp.mean(nodes, axis=0))
@@ -172,7 +173,7 @@ def _normalised_problem(cls, nodes, terms, num_clusters, sigma, pinned) -> Probl
     return cls(terms, nodes, centre, scale, clusters, pinned=pinned)
 
 
-@eqx.filter_jit
+@jit
 def _rest_preconditioner(problem: Problem, precision: str):
     n = problem.nodes.shape[0]
     jac = problem.jacobian(RigidTransforms.identity(n, problem.nodes.dtype))

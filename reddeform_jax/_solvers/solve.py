@@ -35,6 +35,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .._energy.abstract import AbstractEnergy
 from .._energy.registry import as_energy
+from .._geometry.compiled import jit
 from .._geometry.rigid import RigidTransforms
 from .._geometry.static import StaticArray
 from .._geometry.validate import check_choice, check_points, is_concrete, is_traced, outside_traces
@@ -755,7 +756,7 @@ def _check_init(init: object, model: ReducedModel) -> RigidTransforms:
     return RigidTransforms(init.quat_wxyz.astype(dtype), init.translation.astype(dtype))
 
 
-@eqx.filter_jit
+@jit
 def _prepare_jit(params: _Params, support, spec: _Spec):
     problem = _problem(params, support, spec)
     dense = spec.linear.use_dense(params.model.num_nodes)
@@ -942,7 +943,7 @@ class SetupCache:
 SETUP_CACHE = SetupCache()
 
 
-@eqx.filter_jit
+@jit
 def _solve_jit(params: _Params, support, init: RigidTransforms, spec: _Spec, problem) -> Solution:
     problem = problem.with_targets(params.targets)
     fixed = jax.lax.stop_gradient(problem)

@@ -17,6 +17,7 @@ import numpy as np
 import scipy.spatial
 from jaxtyping import Array, Float, Int
 
+from .._geometry.compiled import jit
 from .._geometry.neighbours import nearest_nodes
 
 
@@ -118,7 +119,7 @@ def positive_first(positive: np.ndarray) -> np.ndarray | None:
 
 # One program wherever it is called: called eagerly, its array operations would each
 # compile a program of their own (about 30 per family and shape).
-@eqx.filter_jit
+@jit
 def _bound(family, nodes, sigma, points, indices, k: int) -> Binding:
     idx = indices[:, :k]
     d_max = None
@@ -171,6 +172,6 @@ def needed_support(family, nodes, sigma, points) -> np.ndarray:
     return need
 
 
-@eqx.filter_jit
+@jit
 def _weights(family, offsets, sigma):
     return family.weight(offsets, sigma)

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from .._geometry.compiled import jit
 from .._geometry.rigid import RigidTransforms
 
 
@@ -44,7 +45,7 @@ class PairMoments(eqx.Module):
         return self.mass.shape[0]
 
 
-@eqx.filter_jit  # one program when called eagerly, not one per array operation
+@jit  # one program when called eagerly, not one per array operation
 def pair_residuals(
     moments: PairMoments, nodes: Float[Array, "n 3"], transforms: RigidTransforms
 ) -> Float[Array, "T 12"]:

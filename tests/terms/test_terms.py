@@ -86,12 +86,14 @@ def test_point_term_jacobian_blocks_equal_autodiff(setup, autodiff_jacobian, kin
 @pytest.mark.parametrize("kind", POINT_TERMS)
 def test_point_jacobian_products_are_those_of_the_autodiff_jacobian(setup, autodiff_jacobian,
                                                                      kind):
-    """`PointJacobian`'s mv, rmv, normal_mv, block diagonal and entries."""
+    """`PointJacobian`'s mv, rmv, normal_mv, block diagonal and entries (the products of a
+    projected term from its rows, the others' from the arms)."""
     model, *_, pose = setup
     n = model.num_nodes
     auto = autodiff_jacobian(kind)
     term = _variants(setup)[kind]
     jac = term.jacobian(model.nodes, pose)
+    assert (jac.rows is None) == (term.projector is None)
     rng = np.random.default_rng(2)
     x = jnp.asarray(rng.normal(size=(n, 6)))
     r = jnp.asarray(rng.normal(size=auto.shape[0]))
