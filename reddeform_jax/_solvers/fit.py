@@ -6,7 +6,8 @@ A fit alternates, for at most ``max_iterations`` rounds:
    normals with the blended rotations;
 2. re-associate: each ``x_i`` pairs with its nearest target point ``t_c(i)``
    (`reddeform_jax._geometry.correspondence.closest_points`), kept when within
-   ``max_distance`` and when the normals agree within ``max_angle`` degrees;
+   ``max_distance``, when the normals agree within ``max_angle`` degrees, and when within
+   ``distance_gate`` times the median distance of the pairs kept so far;
 3. weigh the kept pairs by a robust kernel of their residuals (IRLS: ``w = rho'(r) / r``,
    held fixed for the round), the scale annealed geometrically from wide to final;
 4. a few Gauss-Newton steps (the structured solver with PCG, `optimistix_gn`) on
@@ -147,6 +148,7 @@ class _Spec(eqx.Module):
     max_iterations: int = eqx.field(static=True)
     anneal_rounds: int = eqx.field(static=True)
     max_angle: object = eqx.field(static=True)
+    distance_gate: object = eqx.field(static=True)  # a float or None
     oriented: bool = eqx.field(static=True)
     search: str = eqx.field(static=True)
     correspondence_tol: float = eqx.field(static=True)
@@ -243,10 +245,29 @@ def _scale_at(spec: _Spec, support: _Support, k, r, valid, diagonal):
         final = jnp.maximum(2.5 * mad_scale(r, valid), _SCALE_FLOOR * diagonal)
     # The widest scale that means anything is the distance gate's: a median can be small
     # while a part of the shape is still far off (most of it already fitted).
-    start = jnp.maximum(start, final)
+    return _annealed(spec, k, jnp.maximum(start, final), final)
+
+
+def _annealed(spec: _Spec, k, start, final):
+    """Geometric from `start` at round 0 to `final` at round ``anneal_rounds - 1``."""
     steps = max(spec.anneal_rounds, 1)
     t = jnp.clip(k / max(steps - 1, 1), 0.0, 1.0) if steps > 1 else 1.0
     return jnp.exp((1.0 - t) * jnp.log(start) + t * jnp.log(final))
+
+
+def _adaptive_gate(spec: _Spec, support: _Support, k, distances, valid, diagonal):
+    """Round ``k``'s adaptive distance gate (world units): `distance_gate` times the
+    median distance of the pairs that passed the other gates (at least `_SCALE_FLOOR` of
+    the diagonal), reached from `max_distance` over `anneal_rounds` as the robust scale
+    is: early on a median is small while a part of the shape is still far off. Point-to-
+    plane residuals do not see how far a partner is: a scan point off the surface (an
+    outlier) whose plane passes near a source point the scan does not show pairs with it
+    at a small residual, which the robust weights then keep."""
+    from .._terms.robust import mad_scale
+
+    median = mad_scale(distances, valid) / 1.4826
+    final = jnp.maximum(spec.distance_gate * median, _SCALE_FLOOR * diagonal)
+    return _annealed(spec, k, jnp.maximum(support.max_distance, final), final)
 
 
 def _associate(params, support, spec, binding, t, k, diagonal):
@@ -261,6 +282,9 @@ def _associate(params, support, spec, binding, t, k, diagonal):
     tn = params.normals[corr.indices]
     r = _residuals(spec, moved, params.targets[corr.indices], tn, sn)
     valid = corr.valid & jnp.isfinite(r)
+    if spec.distance_gate is not None:
+        gate = _adaptive_gate(spec, support, k, corr.distances, valid, diagonal)
+        valid = valid & (corr.distances <= gate)
     scale = _scale_at(spec, support, k, r, valid, diagonal)
     if spec.robust is None:
         w = jnp.ones_like(r)
@@ -616,6 +640,7 @@ def fit(
     max_iterations: int = 20,
     max_distance: float | None = None,
     max_angle: float | None = 60.0,
+    distance_gate: float | None = 3.0,
     oriented: bool = True,
     search: str = "auto",
     anneal_rounds: int = 5,
@@ -654,7 +679,16 @@ def fit(
       pairs changed in a round and the nodes moved under `xtol` of their diagonal.
     - `max_distance`: pairs farther apart are dropped (world units; default 10% of the
       sources' diagonal); `max_angle`: pairs whose normals differ by more (degrees) are
-      dropped (None: no normal gate); `oriented=False` ignores the normals' signs.
+      dropped (None: no normal gate); `oriented=False` ignores the normals' signs;
+      `distance_gate`: pairs farther apart than this many times the round's median pair
+      distance (of those that passed the other gates) are dropped too, an adaptive gate
+      (at least 0.2% of the sources' diagonal, reached from `max_distance` over
+      `anneal_rounds`; None: `max_distance` alone) of the plane-based data terms. Point-to-plane
+      residuals do not see how far off a partner is: without it, source points that a
+      partial scan does not show pair with outliers whose planes pass near them (the
+      bunny's partial scan with 10% outliers: 0.93% -> 0.38% of the diagonal, mean
+      vertex error; least squares 4.0% -> 0.77%). Point-to-point residuals are the
+      distances, which a robust kernel sees: no gate there.
     - `search`: how each round finds the closest scan points, `closest_points`'
       ``method``: ``"auto"`` (a KD-tree, through a host callback on CPU) or
       ``"brute_force"`` (in the program, O(N M) per round, no host callback: a fit that
@@ -704,6 +738,10 @@ def fit(
         _positive(value, name)
     if max_distance is not None:
         _positive(max_distance, "max_distance")
+    if distance_gate is not None and (isinstance(distance_gate, bool)
+                                      or not isinstance(distance_gate, (int, float))
+                                      or not np.isfinite(distance_gate) or distance_gate < 1):
+        raise ValueError(f"distance_gate must be None or a number >= 1, got {distance_gate!r}")
     if robust_scale is not None:
         _positive(robust_scale, "robust_scale")
 
@@ -728,8 +766,11 @@ def fit(
     # exact Newton steps, which converge quadratically where Gauss-Newton's are linear).
     final_options = SolverOptions(max_steps=50, rtol=max(1e-12, floor), xtol=max(1e-10, floor),
                                   linear=linear)  # fmt: skip
-    spec = _Spec(data, robust, robust_scale is None, max_iterations,
-                 anneal_rounds, max_angle, oriented, search, correspondence_tol, round_options,
+    # Point-to-point residuals are the distances, which the kernel sees: no gate there
+    # (on the tests' bent bar it took point-to-point's mean error 0.08 -> 0.14).
+    gate = None if distance_gate is None or data == "point_to_point" else float(distance_gate)
+    spec = _Spec(data, robust, robust_scale is None, max_iterations, anneal_rounds, max_angle,
+                 gate, oriented, search, correspondence_tol, round_options,
                  final_options)  # fmt: skip
     # The points as the caller gave them: inside a trace `sources` is a tracer even for
     # a closed-over constant.

@@ -68,6 +68,28 @@ def test_a_robust_kernel_is_not_pulled_by_outliers(bar):
 
 
 @pytest.mark.slow
+def test_the_distance_gate_drops_outliers_that_point_to_plane_residuals_keep(bar):
+    """A scan of the top and front faces only, with 10% outliers in the padded box: the
+    source points it does not show pair with outliers whose planes pass near them. The
+    adaptive gate drops most of those pairs."""
+    model, pts, truth, scan, normals = bar
+    keep = normals @ np.array([0.0, 1.0, 1.0]) > 0.1
+    scan, normals = scan[keep], normals[keep]
+    rng = np.random.default_rng(0)
+    lo, hi = truth.min(0) - 0.1 * np.ptp(truth, 0), truth.max(0) + 0.1 * np.ptp(truth, 0)
+    out = rng.uniform(lo, hi, (len(scan) // 10, 3))
+    nrm = rng.normal(size=out.shape)
+    tp = np.concatenate([scan, out])
+    tn = np.concatenate([normals, nrm / np.linalg.norm(nrm, axis=1, keepdims=True)])
+    fits = {gate: rd.fit(model, pts, tp, target_normals=tn, robust="welsch", distance_gate=gate)
+            for gate in (None, 3.0)}  # fmt: skip
+    to_outliers = {g: int(np.sum(np.asarray(f.valid) & (np.asarray(f.partners) >= len(scan))))
+                   for g, f in fits.items()}  # fmt: skip
+    assert to_outliers[3.0] <= 0.5 * to_outliers[None]
+    assert _error(fits[3.0], truth) < float(np.mean(np.linalg.norm(pts - truth, axis=1)))
+
+
+@pytest.mark.slow
 def test_landmarks_take_a_fit_whose_scan_is_far_off(bar):
     """The bar moved by more than half its width."""
     model, pts, truth, scan, normals = bar
@@ -91,6 +113,7 @@ def test_landmarks_take_a_fit_whose_scan_is_far_off(bar):
         ({"robust": "cauchy"}, "robust"),
         ({"energy_weight": -1.0}, "energy_weight"),
         ({"max_iterations": 0}, "max_iterations"),
+        ({"distance_gate": 0.5}, "distance_gate"),
     ],
 )
 def test_bad_input_raises_value_error(bar, kwargs, message):
