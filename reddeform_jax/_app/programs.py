@@ -31,6 +31,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from .._geometry.compiled import compile_options
+
 OPTIONS = "compiler_options"  # the facts' entry of a program's XLA compile options
 _TRACED_BY = ("jax", "jaxlib", "equinox", "lineax", "optimistix", "jaxopt", "numpy", "scipy")
 
@@ -148,13 +150,15 @@ def _numpy(run: Callable) -> Callable:
 def build(fn: Callable, args: tuple, facts: dict, store: ProgramStore | None = None,
           key: str | None = None, options: dict | None = None) -> Program:  # fmt: skip
     """``fn`` (a function of the arrays ``args`` returning a dict of arrays) as a `Program`
-    compiled with the XLA compile ``options`` (kept in its facts), stored under ``key``
+    compiled with the library's `compile_options` and the XLA compile ``options`` (both
+    kept in its facts), stored under ``key``
     when a `store` is given.
 
     ``fn`` is traced here, so that the errors of the computation itself (bad input) are
     raised as they are. A program that cannot be exported (one with a host callback) is
     run without being stored, with a warning."""
-    facts = {**facts, OPTIONS: dict(options or {})}
+    options = {**compile_options(), **(options or {})}  # the library's, then the command's
+    facts = {**facts, OPTIONS: options}
     jitted = jax.jit(fn, compiler_options=options or None)
     specs = tuple(jax.ShapeDtypeStruct(np.shape(a), np.asarray(a).dtype) for a in args)
     jitted.trace(*specs)

@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import reddeform_jax as rd
 from reddeform_jax._app.programs import OPTIONS, ProgramStore, build
 
 
@@ -25,7 +26,7 @@ def test_a_stored_program_gives_what_it_was_built_from(tmp_path):
     built = build(_function(2.0), (x,), {"nodes": 7, "warnings": ["w"]}, store, key)
     loaded = store.load(key)
     assert loaded is not None
-    assert loaded.facts == {"nodes": 7, "warnings": ["w"], OPTIONS: {}}
+    assert loaded.facts == {"nodes": 7, "warnings": ["w"], OPTIONS: rd.compile_options()}
     expected = _function(2.0)(x)
     for program in (built, loaded):
         out = program.run(x)
@@ -45,7 +46,7 @@ def test_a_program_compiles_with_its_options_built_stored_or_loaded(tmp_path):
     x = np.ones((2, 2))
     built = build(_function(1.0), (x,), {}, store, key, options=bogus)
     loaded = store.load(key)
-    assert loaded.facts[OPTIONS] == bogus
+    assert loaded.facts[OPTIONS] == {**rd.compile_options(), **bogus}  # the library's too
     for program in (built, loaded, build(_function(1.0), (x,), {}, None, options=bogus)):
         with pytest.raises(Exception, match="No such compile option"):
             program.run(x)
