@@ -35,9 +35,11 @@ def is_concrete(*xs) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in xs)
 
 
-def host_nearest(nodes: np.ndarray, points: np.ndarray, k: int) -> np.ndarray:
-    """KD-tree query on the host: `(n, 3)`, `(N, 3)` -> `(N, k)` int32, nearest first."""
-    tree = scipy.spatial.cKDTree(np.asarray(nodes, dtype=np.float64))
+def host_nearest(nodes: np.ndarray, points: np.ndarray, k: int, tree=None) -> np.ndarray:
+    """KD-tree query on the host: `(n, 3)`, `(N, 3)` -> `(N, k)` int32, nearest first;
+    `tree`, when given, is `nodes`' own `scipy.spatial.cKDTree`."""
+    if tree is None:
+        tree = scipy.spatial.cKDTree(np.asarray(nodes, dtype=np.float64))
     # Every core: the query is per point (43k points, 300 nodes, 2 cores: 1.4x faster).
     _, idx = tree.query(np.asarray(points, dtype=np.float64), k=k, workers=-1)
     return np.asarray(idx, dtype=np.int32).reshape(len(points), k)
@@ -52,7 +54,9 @@ class _HostSearch:
 
     It keeps copies of its last inputs and result and answers a repeated query from them,
     so a compiled function with traced points skips the search while they do not change
-    (one copy of the last inputs and indices). The buffers it is handed are not its own,
+    (one copy of the last inputs and indices), and the tree of its last unbatched nodes,
+    so that new points against the same nodes (a fit's rounds against one scan) skip
+    building it (8.9k scan points: 2.5-3 ms a round). The buffers it is handed are not its own,
     so it keeps copies; the indices it returns it may hand out again, since XLA copies a
     callback's answer into a buffer of its own. One instance belongs to one traced call
     site, never shared.
@@ -61,6 +65,7 @@ class _HostSearch:
     def __init__(self, k: int):
         self.k = k
         self._last = None  # (nodes, points, indices); replaced whole, so reads are atomic
+        self._tree = None  # (nodes, their tree): a fit's rounds query one target cloud
 
     def __call__(self, nodes: ArrayLike, points: ArrayLike) -> np.ndarray:
         nodes, points = np.asarray(nodes), np.asarray(points)  # the callback's are jax's
@@ -80,9 +85,12 @@ class _HostSearch:
         n_pts = points.shape[-2]
         if nodes.ndim == 2 or all(s == 1 for s in nodes.shape[:-2]):
             flat = np.broadcast_to(points, batch + points.shape[-2:]).reshape(-1, 3)
-            return host_nearest(nodes.reshape(-1, 3), flat, self.k).reshape(
-                batch + (n_pts, self.k)
-            )
+            nodes = nodes.reshape(-1, 3)
+            kept = self._tree
+            if kept is None or not np.array_equal(kept[0], nodes):
+                kept = (np.array(nodes), scipy.spatial.cKDTree(np.asarray(nodes, np.float64)))
+                self._tree = kept
+            return host_nearest(nodes, flat, self.k, kept[1]).reshape(batch + (n_pts, self.k))
         nodes_b = np.broadcast_to(nodes, batch + nodes.shape[-2:]).reshape((-1,) + nodes.shape[-2:])
         points_b = np.broadcast_to(points, batch + points.shape[-2:]).reshape(-1, n_pts, 3)
         out = [host_nearest(g, x, self.k) for g, x in zip(nodes_b, points_b)]

@@ -181,6 +181,24 @@ def test_a_repeated_query_is_answered_from_memory_and_a_new_one_is_not(monkeypat
         assert len(calls) == queries
 
 
+def test_new_points_against_the_same_nodes_reuse_their_tree(monkeypatch):
+    """A fit's rounds: one target cloud, new points each round; the tree is built once
+    and rebuilt for new nodes, and every answer is a fresh search's."""
+    import scipy.spatial
+
+    nodes, other = jnp.asarray(_random(N_NODES, 1)), jnp.asarray(_random(N_NODES, 4))
+    built = []
+    real = scipy.spatial.cKDTree
+    monkeypatch.setattr(_neighbours.scipy.spatial, "cKDTree",
+                        lambda x: built.append(1) or real(x))  # fmt: skip
+    f = jax.jit(lambda g, x: _weights.nearest_nodes(g, x, K))
+    for seed, g, trees in ((2, nodes, 1), (3, nodes, 1), (5, nodes, 1), (6, other, 2)):
+        x = jnp.asarray(_random(N_POINTS, seed))
+        expected = real(np.asarray(g)).query(np.asarray(x), k=K)[1]
+        np.testing.assert_array_equal(f(g, x), expected)
+        assert len(built) == trees
+
+
 def test_bad_methods_are_refused():
     nodes, pts = jnp.asarray(_random(N_NODES, 1)), jnp.asarray(_random(10, 2))
     with pytest.raises(ValueError, match="method must be one of"):
