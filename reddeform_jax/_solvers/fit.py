@@ -51,6 +51,7 @@ from .._geometry.validate import check_choice, is_concrete, is_traced
 from .._io.scan import as_scan, estimate_normals
 from .._linear.cg import LinearSolverConfig, normal_preconditioner, pcg, rotation_mv
 from .._linear.jacobian import curvature
+from .._linear.linear_solvers import CG, Auto, as_linear_solver
 from .._model.deform import blend
 from .._model.model import ReducedModel
 from .._terms.pairs import PairTerm
@@ -71,6 +72,7 @@ RESULT_NAMES = ("converged", "max_iterations", "no_correspondences", "not_finite
                 "indefinite_hessian")  # fmt: skip
 
 _SCALE_FLOOR = 2e-3  # of the source diagonal: no adaptive kernel scale below it
+ROUND_CG_RTOL = 1e-2  # the rounds' PCG tolerance, unless the linear solver's own is looser
 
 
 class FitResult(eqx.Module):
@@ -758,9 +760,14 @@ def fit(
     # A round's few steps aim at a minimiser that the next association moves: Gauss-Newton
     # steps serve, where the exact Hessian, often indefinite at an early round's large
     # residuals, cost a refused CG solve before the fallback (bunny, 150 nodes: the warm
-    # fit 0.87 s -> 0.65 s, the same error).
+    # fit 0.87 s -> 0.65 s, the same error). For the same reason their PCG stops at a
+    # relative residual of `ROUND_CG_RTOL` (the fit suite's scenes: the same rounds and
+    # errors, 2-11% less time than at 1e-3).
+    round_linear = linear
+    if isinstance(linear, (CG, Auto)):
+        round_linear = as_linear_solver(linear, cg_rtol=max(linear.cg_rtol, ROUND_CG_RTOL))
     round_options = SolverOptions(max_steps=steps_per_round, rtol=max(1e-6, floor),
-                                  xtol=max(xtol, floor), linear=linear,
+                                  xtol=max(xtol, floor), linear=round_linear,
                                   exact_hessian=False)  # fmt: skip
     # The last solve is the one differentiated: its minimiser must be met closely (with
     # exact Newton steps, which converge quadratically where Gauss-Newton's are linear).
