@@ -1,2 +1,2 @@
 """Foundations: rigid transforms, batched products, neighbour search, surface distances,
-graphs, sampling, input checks."""
+graphs, sampling, input checks, the library's `jit` and compile options."""

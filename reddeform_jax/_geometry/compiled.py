@@ -3,11 +3,12 @@
 By default XLA's CPU backend hands fused element-wise and reduction kernels to YNNPACK
 (``xla_cpu_experimental_ynn_fusion_type``), and dots too. This library's inner loops are
 gathers of node increments at each point's nodes, a few products and sums per point and a
-scatter back; as YNNPACK kernels those ran slower than XLA's own loop fusions. One CG
-product of a fit's data term (the bunny's 3,485 points on 9 of 150 nodes) took 0.42-0.50
-against 0.18-0.19 ms, a warm fit about 0.7x the time, the armadillo's tuned re-solve 0.85-0.9x
-(``python -m benchmarks.ynn_fusions``). So the library's programs leave YNNPACK the dots
-alone. Where the installed XLA has no such option, they compile with its defaults.
+scatter back; as YNNPACK kernels those ran slower than XLA's own loop fusions. With
+YNNPACK kept to dots, in one process (``python -m benchmarks.ynn_fusions``), a CG product
+of a fit's data term (the bunny's 3,485 points on 9 of 150 nodes) took 0.41-0.56x the
+time, a warm fit 0.59-0.77x, the armadillo's tuned re-solve 0.93-1.00x. So the library's
+programs leave YNNPACK the dots alone. Where the installed XLA has no such option, they
+compile with its defaults.
 
 Under a caller's own `jax.jit` the caller's options apply (a jitted function called inside
 a trace is inlined into the enclosing program): `compile_options` gives ours for it.
