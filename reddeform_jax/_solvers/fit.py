@@ -34,6 +34,7 @@ weights too) and the transforms solve the stationarity condition, so
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from collections.abc import Callable
 
 import equinox as eqx
@@ -261,13 +262,13 @@ def _adaptive_gate(spec: _Spec, support: _Support, k, distances, valid, diagonal
     """Round ``k``'s adaptive distance gate (world units): `distance_gate` times the
     median distance of the pairs that passed the other gates (at least `_SCALE_FLOOR` of
     the diagonal), reached from `max_distance` over `anneal_rounds` as the robust scale
-    is: early on a median is small while a part of the shape is still far off. Point-to-
-    plane residuals do not see how far a partner is: a scan point off the surface (an
-    outlier) whose plane passes near a source point the scan does not show pairs with it
-    at a small residual, which the robust weights then keep."""
-    from .._terms.robust import mad_scale
+    is: early on, a median is small while a part of the shape is still far off.
 
-    median = mad_scale(distances, valid) / 1.4826
+    Point-to-plane residuals do not see how far a partner is: a scan point off the
+    surface (an outlier) whose plane passes near a source point the scan does not show
+    pairs with it at a small residual, which the robust weights then keep."""
+    median = jnp.nanmedian(jnp.where(valid, distances, jnp.nan))
+    median = jnp.where(jnp.isnan(median), 0.0, median)  # no pair passed
     final = jnp.maximum(spec.distance_gate * median, _SCALE_FLOOR * diagonal)
     return _annealed(spec, k, jnp.maximum(support.max_distance, final), final)
 
@@ -682,11 +683,11 @@ def fit(
     - `max_distance`: pairs farther apart are dropped (world units; default 10% of the
       sources' diagonal); `max_angle`: pairs whose normals differ by more (degrees) are
       dropped (None: no normal gate); `oriented=False` ignores the normals' signs;
-      `distance_gate`: pairs farther apart than this many times the round's median pair
-      distance (of those that passed the other gates) are dropped too, an adaptive gate
-      (at least 0.2% of the sources' diagonal, reached from `max_distance` over
-      `anneal_rounds`; None: `max_distance` alone) of the plane-based data terms. Point-to-plane
-      residuals do not see how far off a partner is: without it, source points that a
+      `distance_gate`: with a plane-based data term, pairs farther apart than this many
+      times the round's median pair distance (of those that passed the other gates) are
+      dropped too: an adaptive gate, at least 0.2% of the sources' diagonal, reached from
+      `max_distance` over `anneal_rounds` (None: `max_distance` alone). Plane residuals
+      do not see how far off a partner is: without the gate, source points that a
       partial scan does not show pair with outliers whose planes pass near them (the
       bunny's partial scan with 10% outliers: 0.93% -> 0.38% of the diagonal, mean
       vertex error; least squares 4.0% -> 0.77%). Point-to-point residuals are the
@@ -741,7 +742,7 @@ def fit(
     if max_distance is not None:
         _positive(max_distance, "max_distance")
     if distance_gate is not None and (isinstance(distance_gate, bool)
-                                      or not isinstance(distance_gate, (int, float))
+                                      or not isinstance(distance_gate, numbers.Real)
                                       or not np.isfinite(distance_gate) or distance_gate < 1):
         raise ValueError(f"distance_gate must be None or a number >= 1, got {distance_gate!r}")
     if robust_scale is not None:
