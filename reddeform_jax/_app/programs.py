@@ -151,8 +151,7 @@ def build(fn: Callable, args: tuple, facts: dict, store: ProgramStore | None = N
           key: str | None = None, options: dict | None = None) -> Program:  # fmt: skip
     """``fn`` (a function of the arrays ``args`` returning a dict of arrays) as a `Program`
     compiled with the library's `compile_options` and the XLA compile ``options`` (both
-    kept in its facts), stored under ``key``
-    when a `store` is given.
+    kept in its facts), stored under ``key`` when a `store` is given.
 
     ``fn`` is traced here, so that the errors of the computation itself (bad input) are
     raised as they are. A program that cannot be exported (one with a host callback) is

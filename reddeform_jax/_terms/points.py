@@ -258,8 +258,9 @@ class PointJacobian(AbstractTermJacobian):
     """A `PointTerm`'s Jacobian: per (point, node) the scale ``c_lk`` and the arm
     ``a_lk``, the projectors, (with clique sums) ``J^T J`` as a `RotatedGram`, and (with
     projectors) the Jacobian's rows ``d r_lm / d(increment of node k)`` `(L, K, m, 6)`,
-    which the products take: a product over them cost a fit's CG (the bunny, 3,485
-    points, 9 nodes each, point-to-plane) 0.18 ms against 0.28 ms from the arms."""
+    which the products take: one ``J^T J z`` of a fit's data term (the bunny's 3,485
+    points on 9 nodes each, point-to-plane) took 0.18 ms over them against 0.26 ms from
+    the arms, and 0.27 against 0.50 ms with XLA's default compile options."""
 
     nodes: Int[Array, "L K"]
     scale: Float[Array, "L K"]
@@ -284,8 +285,10 @@ class PointJacobian(AbstractTermJacobian):
 
     def rmv(self, r):
         if self.rows is not None:
-            g = self.rows[:, :, 0] * r[:, None, :1] if r.shape[-1] == 1 else \
-                jnp.sum(self.rows * r[:, None, :, None], axis=2)
+            if r.shape[-1] == 1:
+                g = self.rows[:, :, 0] * r[:, None, :1]
+            else:
+                g = jnp.sum(self.rows * r[:, None, :, None], axis=2)
             return _seg(g.reshape(-1, 6), self.nodes.reshape(-1), self.num_nodes)
         if self.projector is not None:
             r = jnp.einsum("lma,lm->la", self.projector, r)
