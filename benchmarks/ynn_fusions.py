@@ -7,7 +7,8 @@ alone), then timed in turns (``REPEATS`` each, default 7), so that a shared mach
 falls on both alike:
 
 - 100 CG products ``J^T W J z`` of a fit's point-to-plane data term (the bunny's vertices
-  on 150 nodes, random normals and pose);
+  on 150 nodes, bound to the 9 slots a fit keeps, random normals and pose), over the
+  Jacobian's rows as a fit runs them and from the arms (as before the rows were formed);
 - a warm `rd.fit` of the fit suite's first scene (the bunny posed by libigl ARAP, an 8k
   point noisy scan, 150 nodes, Welsch), its program as `rd.fit` calls it;
 - the armadillo's tuned re-solve (300 nodes, the `natural` suite's nudged handles),
@@ -49,6 +50,7 @@ def _report(label: str, times: dict, per: float = 1.0) -> None:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    import equinox as eqx
     import jax
     import jax.numpy as jnp
 
@@ -73,9 +75,8 @@ def main(argv=None) -> int:
     model = rd.ReducedModel.from_points(scene.vertices, num_nodes=150, seed=0)
     rng = np.random.default_rng(0)
     src = jnp.asarray(scene.vertices)
-    k = min(model.k_support, model.num_nodes)
-    binding = bind(model.family, model.nodes, model.sigma, src, k,
-                   model.support_indices(src))  # fmt: skip
+    indices, slots = F._support_indices(model, np.asarray(scene.vertices))  # as a fit binds
+    binding = bind(model.family, model.nodes, model.sigma, src, slots, indices)
     normals = rng.normal(size=src.shape)
     normals = jnp.asarray(normals / np.linalg.norm(normals, axis=1, keepdims=True))
     term = PointTerm(src, src, binding, 1.0, None, None, normals[:, None, :])
@@ -85,13 +86,17 @@ def main(argv=None) -> int:
                            jnp.asarray(0.01 * rng.normal(size=(model.num_nodes, 3))))
     z0 = jnp.asarray(rng.normal(size=(model.num_nodes, 6)))
 
-    def products(z):
+    def products(z, rows):
         jac = term.jacobian(model.nodes, pose)
+        if not rows:  # the products from the arms, as for an unprojected term
+            jac = eqx.tree_at(lambda j: j.rows, jac, None)
         return jax.lax.fori_loop(0, 100, lambda i, y: 1e-3 * jac.normal_mv(y) + z, z)
 
-    fns = {n: jax.jit(products, compiler_options=o) for n, o in variants.items()}
-    _report("100 data-term CG products, per product",
-            _timed({n: (lambda f=f: f(z0)) for n, f in fns.items()}, repeats), per=100)
+    for rows, label in ((True, "over the Jacobian's rows"), (False, "from the arms")):
+        fns = {n: jax.jit(lambda z, rows=rows: products(z, rows), compiler_options=o)
+               for n, o in variants.items()}  # fmt: skip
+        _report(f"100 data-term CG products {label}, per product",
+                _timed({n: (lambda f=f: f(z0)) for n, f in fns.items()}, repeats), per=100)
 
     ctx = C.Context(quick=False, smoke=False, repeats=1, device="cpu", rows=())
     fit_scene = S.make_scenes(ctx)[0]

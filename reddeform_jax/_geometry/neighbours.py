@@ -56,10 +56,10 @@ class _HostSearch:
     so a compiled function with traced points skips the search while they do not change
     (one copy of the last inputs and indices), and the tree of its last unbatched nodes,
     so that new points against the same nodes (a fit's rounds against one scan) skip
-    building it (8.9k scan points: 2.5-3 ms a round). The buffers it is handed are not its own,
-    so it keeps copies; the indices it returns it may hand out again, since XLA copies a
-    callback's answer into a buffer of its own. One instance belongs to one traced call
-    site, never shared.
+    building it (8.9k scan points: 2.5-3 ms a round). The buffers it is handed are not
+    its own, so it keeps copies; the indices it returns it may hand out again, since XLA
+    copies a callback's answer into a buffer of its own. One instance belongs to one
+    traced call site, never shared.
     """
 
     def __init__(self, k: int):

@@ -24,7 +24,7 @@ def in_a_staging_trace() -> bool:
     """Whether the caller runs inside a trace that stages operations out (`jax.jit`,
     `jax.vmap` of traced values, `jax.eval_shape`...): a new constant array is a tracer
     there and concrete everywhere else (eagerly, and under eager `jax.grad`)."""
-    return is_traced(jnp.zeros((), jnp.int32))
+    return is_traced(jnp.asarray(0))  # 27 us a call, jnp.zeros 70 us
 
 
 def outside_traces(fn: Callable, *args):

@@ -118,13 +118,10 @@ class PointTerm(AbstractTerm):
         idx = self.indices
         arm = matvec(r[idx], self.sources[:, None, :] - nodes[idx])
         gram = None if self.gram is None else rotated_gram(self.gram, r)
+        # A projected term's rows, formed once for every product of a linear solve.
         rows = None
         if self.projector is not None and gram is None:
-            # The projected rows ``c_lk P_l [I | -[a_lk]x] = c_lk [P_l | a_lk x P_l]``,
-            # formed once for every product of a linear solve.
-            p = jnp.broadcast_to(self.projector[:, None], arm.shape[:2] + self.projector.shape[1:])
-            turned = jnp.cross(arm[:, :, None, :], p)
-            rows = self.scales[..., None, None] * jnp.concatenate([p, turned], axis=-1)
+            rows = _point_blocks(self.scales, arm, self.projector)
         return PointJacobian(idx, self.scales, arm, self.projector, gram, nodes.shape[0], rows)
 
     def jacobian_blocks(self, nodes, transforms: RigidTransforms, *, frame: str = "node"):
@@ -142,10 +139,7 @@ class PointTerm(AbstractTerm):
             arm = moved
         else:
             raise ValueError(f"frame must be 'node' or 'world', got {frame!r}")
-        blocks = point_block(self.scales, arm)
-        if self.projector is not None:
-            blocks = jnp.einsum("lma,lkab->lkmb", self.projector, blocks)
-        return blocks
+        return _point_blocks(self.scales, arm, self.projector)
 
     def normalised(self, centre, scale) -> PointTerm:
         to = lambda x: (x - centre) / scale
@@ -254,13 +248,25 @@ def rotated_gram(g: HandleGram, r) -> RotatedGram:
     return RotatedGram(g.a, g.b, g.w, ra, rb, mr, g.filled)
 
 
+def _point_blocks(c: Float[Array, "L K"], arm: Float[Array, "L K 3"],
+                  projector: Float[Array, "L m 3"] | None) -> Float[Array, "L K m 6"]:
+    """A point term's Jacobian blocks ``c_lk P_l [I | -[a_lk]x]``: without a projector
+    `point_block`, with one ``c_lk [P_l | a_lk x P_l]`` (each row ``p`` of ``P_l`` gives
+    ``-p^T [a]x = (a x p)^T``), formed without the unprojected blocks."""
+    if projector is None:
+        return point_block(c, arm)
+    p = jnp.broadcast_to(projector[:, None], arm.shape[:2] + projector.shape[1:])
+    return c[..., None, None] * jnp.concatenate([p, jnp.cross(arm[:, :, None, :], p)], -1)
+
+
 class PointJacobian(AbstractTermJacobian):
     """A `PointTerm`'s Jacobian: per (point, node) the scale ``c_lk`` and the arm
     ``a_lk``, the projectors, (with clique sums) ``J^T J`` as a `RotatedGram`, and (with
     projectors) the Jacobian's rows ``d r_lm / d(increment of node k)`` `(L, K, m, 6)`,
     which the products take: one ``J^T J z`` of a fit's data term (the bunny's 3,485
-    points on 9 nodes each, point-to-plane) took 0.18 ms over them against 0.26 ms from
-    the arms, and 0.27 against 0.50 ms with XLA's default compile options."""
+    points on 9 nodes each, point-to-plane) took 0.18 ms over them against 0.27-0.28 ms
+    from the arms, and 0.27-0.29 against 0.51-0.53 ms with XLA's default compile options
+    (``python -m benchmarks.ynn_fusions``)."""
 
     nodes: Int[Array, "L K"]
     scale: Float[Array, "L K"]
@@ -269,6 +275,12 @@ class PointJacobian(AbstractTermJacobian):
     gram: RotatedGram | None
     num_nodes: int = eqx.field(static=True)
     rows: Float[Array, "L K m 6"] | None = None
+
+    def blocks(self) -> Float[Array, "L K m 6"]:
+        """``d r_l / d(increment of node nodes[l, k])`` (`m = 3` unprojected)."""
+        if self.rows is not None:
+            return self.rows
+        return _point_blocks(self.scale, self.arm, self.projector)
 
     def mv(self, x):
         h = self.nodes
@@ -285,7 +297,8 @@ class PointJacobian(AbstractTermJacobian):
 
     def rmv(self, r):
         if self.rows is not None:
-            if r.shape[-1] == 1:
+            if r.shape[-1] == 1:  # no sum over one row: under XLA's default options
+                # (a caller's jit) that sum doubled the product's time
                 g = self.rows[:, :, 0] * r[:, None, :1]
             else:
                 g = jnp.sum(self.rows * r[:, None, :, None], axis=2)
@@ -321,9 +334,7 @@ class PointJacobian(AbstractTermJacobian):
     def entries(self):
         if self.gram is not None:
             return super().entries()
-        blocks = point_block(self.scale, self.arm)  # (L, K, 3, 6)
-        if self.projector is not None:
-            blocks = jnp.einsum("lma,lkab->lkmb", self.projector, blocks)
+        blocks = self.blocks()
         h = self.nodes
         pairs = jnp.einsum("lpab,lqac->lpqbc", blocks, blocks)
         rows = jnp.broadcast_to(h[:, :, None], pairs.shape[:3]).reshape(-1)
@@ -337,9 +348,7 @@ class PointJacobian(AbstractTermJacobian):
         (the fit's coarse level), against a few milliseconds."""
         if self.gram is not None:
             return super().dense_normal()
-        blocks = point_block(self.scale, self.arm)  # (L, K, 3, 6)
-        if self.projector is not None:
-            blocks = jnp.einsum("lma,lkab->lkmb", self.projector, blocks)
+        blocks = self.blocks()
         num, k, m, _ = blocks.shape
         n = self.num_nodes
         chunk = max(1, min(num, DENSE_ROWS // (m * 6 * n)))
