@@ -76,13 +76,24 @@ def clique_tables(indices, positive=None) -> tuple[np.ndarray, np.ndarray, np.nd
     p, q = np.triu_indices(idx.shape[1])
     a, b = idx[:, p], idx[:, q]
     code = np.minimum(a, b) * n + np.maximum(a, b)  # (a, b) as one integer
-    # The distinct pairs are those of kept entries (the others file under them), and a
-    # search among them is cheaper than the inverse of a sort of every entry.
-    codes = np.unique(code[kept[:, p] & kept[:, q]])
+    # The distinct pairs are those of kept entries (the others file under them). Where
+    # the n^2 codes are few against the entries, a table of them ranks every entry in
+    # O(n^2 + entries); else a search among the distinct codes is cheaper than the
+    # inverse of a sort of every entry (250 nodes, 2268 handles on 12: 0.6 ms against
+    # 6 ms for the unique codes and the search).
+    ours = code[kept[:, p] & kept[:, q]]
+    if n * n <= 4 * max(code.size, 2**16):
+        seen = np.zeros(n * n, bool)
+        seen[ours] = True
+        codes = np.flatnonzero(seen)
+        found = (np.cumsum(seen, dtype=np.int64) - 1)[code]
+    else:
+        codes = np.unique(ours)
+        found = np.searchsorted(codes, code)
     pairs = np.stack([codes // n, codes % n], axis=1)
     index = np.empty(idx.shape + idx.shape[1:], np.int64)
-    index[:, p, q] = index[:, q, p] = np.searchsorted(codes, code)
-    return pairs, index, np.unique(idx)
+    index[:, p, q] = index[:, q, p] = found
+    return pairs, index, np.flatnonzero(np.bincount(idx.reshape(-1), minlength=n))
 
 
 # The nodes under handles are inverted exactly in groups (`BlockJacobian.grouped_block` of
@@ -137,6 +148,12 @@ def handle_groups(pairs: np.ndarray, nodes: np.ndarray) -> np.ndarray:
     return out
 
 
+# The symmetric 3x3 products d_i d_j by their upper triangle (i <= j), and where each of
+# the nine entries of the matrix finds its product.
+_SYM = np.triu_indices(3)
+_SYM_INDEX = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])
+
+
 class HandleGram(eqx.Module):
     """Per distinct pair ``q = (a, b)`` of `CliquePairs`, the sums over the points that
     share it, with ``c_lk = sqrt(lambda w_l) phi_lk`` (`PointTerm.scales`) and ``d_lk =
@@ -165,26 +182,26 @@ class HandleGram(eqx.Module):
         cl, idx = handles.cliques, handles.indices
         c = handles.scales
         d = handles.sources[:, None, :] - nodes[idx]
-        # The entries (p, q) and (q, p) of a clique add the same to their pair (each
-        # gives the arm of the smaller node index as `da`), so the entries p <= q are
-        # summed, those with p < q at full weight: half the scatter of all K^2.
-        p, q = np.triu_indices(idx.shape[-1])
-        half = np.where(p == q, 0.5, 1.0).astype(c.dtype)[:, None, None]
-        # Entries (p, q) first, points second: the gathers' own order (XLA's CPU backend
+        # Each entry (p, q), p <= q, of a clique adds to its pair (a, b), a <= b, its
+        # weight c_lp c_lq (half where p = q: one order of two) times 1, d_la and
+        # d_la d_la^T, with d_la the arm of the smaller node; d_lb = d_la + g_a - g_b
+        # gives db and m from those after the sum. That is 10 numbers per entry where
+        # the sums themselves take 16, and one scatter over the pairs where filing swapped
+        # arms apart took two (2268 handles on 13 nodes: 21 -> 6 ms; on 11: 3.7 -> 3.3).
+        # Entries first, points second: the gathers' own order (XLA's CPU backend
         # transposed the other way at a third of the speed).
-        c, d, idx = c.T, jnp.swapaxes(d, 0, 1), idx.T
-        cc = half * (c[p] * c[q])[..., None]
-        dp, dq = d[p], d[q]
-        outer = (cc[..., None] * dp[..., :, None] * dq[..., None, :]).reshape(cc.shape[:2] + (9,))
-        rows = jnp.concatenate([cc, cc * dp, cc * dq, outer], -1).reshape(-1, 16)
-        # Entry (p, q) belongs to the pair (min, max) of its nodes, with the arms of p and q
-        # in that order or swapped: summed apart (one scatter) and swapped back after,
-        # which XLA's CPU backend runs in half the time of a select per entry.
-        swapped = (idx[p] > idx[q]).astype(cl.index.dtype)
+        p, q = np.triu_indices(idx.shape[-1])
+        half = np.where(p == q, 0.5, 1.0).astype(c.dtype)[:, None]
+        i, j = _SYM
+        moments = jnp.swapaxes(jnp.concatenate([d, d[..., i] * d[..., j]], -1), 0, 1)
+        c, idx = c.T, idx.T  # (K, L)
+        weight = (half * (c[p] * c[q]))[..., None]
+        arm = jnp.where((idx[p] <= idx[q])[..., None], moments[p], moments[q])
+        rows = jnp.concatenate([weight, weight * arm], -1).reshape(-1, 10)
         num = cl.pairs.shape[0]
-        s = jax.ops.segment_sum(rows, (2 * cl.index[:, p, q].T + swapped).reshape(-1), 2 * num)
-        s = s.reshape(num, 2, 16)
-        m = s[:, 0, 7:].reshape(-1, 3, 3) + jnp.swapaxes(s[:, 1, 7:].reshape(-1, 3, 3), -1, -2)
-        return cls(cl.pairs[:, 0], cl.pairs[:, 1], s[:, 0, 0] + s[:, 1, 0],
-                   s[:, 0, 1:4] + s[:, 1, 4:7], s[:, 0, 4:7] + s[:, 1, 1:4], m,
+        s = jax.ops.segment_sum(rows, cl.index[:, p, q].T.reshape(-1), num)
+        w, da = s[:, 0], s[:, 1:4]
+        gap = nodes[cl.pairs[:, 0]] - nodes[cl.pairs[:, 1]]
+        m = s[:, 4 + _SYM_INDEX] + da[:, :, None] * gap[:, None, :]
+        return cls(cl.pairs[:, 0], cl.pairs[:, 1], w, da, da + w[:, None] * gap, m,
                    cl.filled)  # fmt: skip

@@ -58,6 +58,21 @@ def test_every_entry_of_positive_weight_is_filed_under_its_own_pair(tapered):
     np.testing.assert_array_equal(pairs[index][both], np.stack([lo, hi], -1)[both])
 
 
+def test_the_table_of_codes_and_the_search_among_them_agree(tapered):
+    """Few nodes take a table of every pair code, many a search among the distinct ones:
+    the same indices spread over 1000 times the node numbers take the search, and give
+    the same tables, relabelled."""
+    _, _, _, binding, positive, _ = tapered
+    idx = np.asarray(binding.indices)
+    table = clique_tables(idx, positive)
+    search = clique_tables(1000 * idx, positive)
+    entries = max(len(idx) * idx.shape[1] * (idx.shape[1] + 1) // 2, 2**16)
+    assert (idx.max() + 1) ** 2 <= 4 * entries < (1000 * idx.max() + 1) ** 2  # each path
+    np.testing.assert_array_equal(search[0], 1000 * table[0])
+    np.testing.assert_array_equal(search[1], table[1])
+    np.testing.assert_array_equal(search[2], 1000 * table[2])
+
+
 @pytest.fixture(scope="module")
 def pruned(tapered):
     """The handles' term summed over its points, and on the Gram route with pruned cliques:
