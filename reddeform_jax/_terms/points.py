@@ -38,7 +38,6 @@ from .term import (
     over_filled,
     point_block,
     point_gram,
-    projected_point_gram,
 )
 
 _seg = jax.ops.segment_sum
@@ -191,8 +190,8 @@ class PointTerm(AbstractTerm):
     def motion_gram(self, nodes, transforms, r, centre):
         # A global motion moves every D(u_l) by v + omega x (D(u_l) - c).
         roots = jnp.broadcast_to(self.roots, self.sources.shape[:1])
-        c2 = roots**2
         if self.projector is None:  # D(u_l) from the residual itself
+            c2 = roots**2
             safe = jnp.where(roots > 0, roots, 1.0)[:, None]
             arm = jnp.where(roots[:, None] > 0, r / safe, 0.0) + self.targets - centre
             eye = jnp.eye(3, dtype=arm.dtype)
@@ -201,8 +200,8 @@ class PointTerm(AbstractTerm):
             turned = jnp.sum(ca * arm) * eye - ca.T @ arm
             return jnp.block([[jnp.sum(c2) * eye, cross], [cross.T, turned]])
         arm = blend(nodes, transforms, self.sources, self.binding) - centre
-        g = jnp.einsum("lma,lmb->lab", self.projector, self.projector)
-        return jnp.sum(projected_point_gram(c2, arm, g), axis=0)
+        rows = _point_blocks(roots[:, None], arm[:, None], self.projector).reshape(-1, 6)
+        return rows.T @ rows
 
 
 def _sums_gradient(term: PointTerm, nodes) -> bool:
@@ -318,12 +317,11 @@ class PointJacobian(AbstractTermJacobian):
         n = self.num_nodes
         if self.gram is not None:
             return self.gram.block_diagonal(n)
-        c2 = self.scale**2
         if self.projector is None:
-            blocks = point_gram(c2, self.arm)
-        else:
-            g = jnp.einsum("lma,lmb->lab", self.projector, self.projector)[:, None]
-            blocks = projected_point_gram(c2, self.arm, g)
+            blocks = point_gram(self.scale**2, self.arm)
+        else:  # products of the rows, not XLA's CPU dots over (L, K) batches of 6 x 3
+            b = self.blocks()
+            blocks = jnp.sum(b[..., :, None] * b[..., None, :], axis=-3)
         return _seg(blocks.reshape(-1, 6, 6), self.nodes.reshape(-1), n)
 
     def normal_parts(self):

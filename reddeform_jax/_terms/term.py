@@ -99,14 +99,6 @@ def point_gram(c2, a):
     return c2[..., None, None] * jnp.concatenate([top, jnp.concatenate([k, rr], -1)], -2)
 
 
-def projected_point_gram(c2, a, g):
-    """``c^2 [I; [a]x] G [I, -[a]x]``: the Gram block of ``c P [I | -[a]x]`` with ``G =
-    P^T P`` `(..., 3, 3)` (`point_gram` is ``G = I``)."""
-    k = skew(a)
-    left = jnp.concatenate([jnp.broadcast_to(jnp.eye(3, dtype=a.dtype), k.shape), k], -2)
-    return c2[..., None, None] * (left @ g @ jnp.swapaxes(left, -1, -2))
-
-
 class RotatedGram(eqx.Module):
     """A symmetric block matrix ``sum_q (C_q + C_q^T)``, block ``C_q`` at ``(a, b)``, each
     in 16 numbers: ``C = [w I, -[rb]x; [ra]x, tr(mr) I - mr^T]``. It maps node ``b``'s
