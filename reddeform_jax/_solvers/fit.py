@@ -678,8 +678,9 @@ def fit(
       its weight ``alpha`` against the data (larger: stiffer). Over `anneal_rounds` the
       energy weight falls from 4 alpha to alpha.
     - `max_iterations`: rounds at most (re-association + `steps_per_round` Gauss-Newton
-      steps each); `correspondence_tol`, `xtol`: stop once under this fraction of the
-      pairs changed in a round and the nodes moved under `xtol` of their diagonal.
+      steps each); `correspondence_tol`, `xtol`: once annealed, stop when under this
+      fraction of the pairs changed in a round or the nodes moved under `xtol` of their
+      diagonal.
     - `max_distance`: pairs farther apart are dropped (world units; default 10% of the
       sources' diagonal); `max_angle`: pairs whose normals differ by more (degrees) are
       dropped (None: no normal gate); `oriented=False` ignores the normals' signs;
