@@ -311,12 +311,12 @@ def run(ctx: C.Context, methods: dict | None = None):
                 continue
             targets.append(C.target(
                 f"{scene.name}: {name} error", "<= 0.5 x nricp_sumner's mean vertex error",
-                f"{row['error_ratio_vs_sumner']:.3g} x ({row['mean_error_pct']:.3g}% vs "
-                f"{ref['mean_error_pct']:.3g}% of the diagonal)",
+                f"{C.fmt_ratio(row['error_ratio_vs_sumner'], 0.5)} x "
+                f"({row['mean_error_pct']:.3g}% vs {ref['mean_error_pct']:.3g}% of the diagonal)",
                 row["error_ratio_vs_sumner"] <= 0.5))
             targets.append(C.target(
                 f"{scene.name}: {name} time", "<= 0.1 x nricp_sumner's time",
-                f"{row['time_ratio_vs_sumner']:.3g} x ({C.fmt_t(_time(row))} vs "
+                f"{C.fmt_ratio(row['time_ratio_vs_sumner'], 0.1)} x ({C.fmt_t(_time(row))} vs "
                 f"{C.fmt_t(_time(ref))})", row["time_ratio_vs_sumner"] <= 0.1))
     if all(name in BASELINES for name in methods):
         targets.append(C.target(
