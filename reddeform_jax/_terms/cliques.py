@@ -79,8 +79,8 @@ def clique_tables(indices, positive=None) -> tuple[np.ndarray, np.ndarray, np.nd
     # The distinct pairs are those of kept entries (the others file under them). Where
     # the n^2 codes are few against the entries, a table of them ranks every entry in
     # O(n^2 + entries); else a search among the distinct codes is cheaper than the
-    # inverse of a sort of every entry (250 nodes, 2268 handles on 12: 0.6 ms against
-    # 6 ms for the unique codes and the search).
+    # inverse of a sort of every entry (2268 handles on 11 slots: the unique codes and
+    # the search 4.5 ms, the table 0.3 ms at 250 nodes and 5.1 ms at 1000).
     ours = code[kept[:, p] & kept[:, q]]
     if n * n <= 4 * max(code.size, 2**16):
         seen = np.zeros(n * n, bool)
@@ -187,7 +187,7 @@ class HandleGram(eqx.Module):
         # d_la d_la^T, with d_la the arm of the smaller node; d_lb = d_la + g_a - g_b
         # gives db and m from those after the sum. That is 10 numbers per entry where
         # the sums themselves take 16, and one scatter over the pairs where filing swapped
-        # arms apart took two (2268 handles on 13 nodes: 21 -> 6 ms; on 11: 3.7 -> 3.3).
+        # arms apart took two (2268 handles on 13 slots: 21 -> 6 ms; on 11: 3.7 -> 3.3).
         # Entries first, points second: the gathers' own order (XLA's CPU backend
         # transposed the other way at a third of the speed).
         p, q = np.triu_indices(idx.shape[-1])
