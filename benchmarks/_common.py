@@ -93,7 +93,8 @@ def without_setup_cache(fn: Callable) -> Callable:
 
 def fmt_ratio(ratio: float, goal: float) -> str:
     """``ratio`` to 3 significant digits, or as many more (up to 6) as it takes not to
-    print a ratio that misses ``goal`` as the goal itself (0.10002 is not "0.1")."""
+    print a ratio that misses ``goal`` as the goal itself (0.10002 is not "0.1"): for the
+    targets' "measured" column."""
     for digits in range(3, 7):
         text = f"{ratio:.{digits}g}"
         if (float(text) == goal) == (ratio == goal):

@@ -99,14 +99,15 @@ def run(ctx: C.Context):
                 targets.append(C.target(
                     f"interactive re-solve, {num_nodes} nodes, armadillo ({label})",
                     "<= 0.05 x libigl arap_solve",
-                    f"{r:.3g} x ({C.fmt_t(row['interactive_median_s'])} vs "
+                    f"{C.fmt_ratio(r, 0.05)} x ({C.fmt_t(row['interactive_median_s'])} vs "
                     f"{C.fmt_t(igl_row['interactive_median_s'])})", r <= 0.05))
             if nodes == QUALITY_NODES and scene.name in MESHES:
                 r = row["arap_ratio_vs_igl"]
                 targets.append(C.target(
                     f"ARAP spokes energy, {nodes} nodes, {scene.name} ({row['config']})",
                     f"<= {QUALITY_GOAL:g} x libigl (ambition {QUALITY_AMBITION:g} x)",
-                    f"{r:.3g} x ({row['arap_energy']:.3g} vs {igl_row['arap_energy']:.3g})",
+                    f"{C.fmt_ratio(r, QUALITY_GOAL)} x ({row['arap_energy']:.3g} vs "
+                    f"{igl_row['arap_energy']:.3g})",
                     r <= QUALITY_GOAL))
     if not any(r["mesh"] == "armadillo.obj" for r in rows):
         targets.append(C.target(f"interactive re-solve, {num_nodes} nodes, armadillo",

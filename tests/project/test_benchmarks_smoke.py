@@ -57,3 +57,14 @@ def test_timed_solves_pay_their_set_up(monkeypatch):
     timed()
     assert len(builds) == 3
     assert [k[0] for k in cache._entries] == ["num_terms", "prepare"]
+
+
+@pytest.mark.parametrize(
+    "ratio, goal, text",
+    [(0.10002, 0.1, "0.10002"), (0.0999996, 0.1, "0.0999996"), (0.1, 0.1, "0.1"),
+     (0.0832, 0.1, "0.0832"), (1.995, 2.0, "1.995"), (1.9949, 2.0, "1.99")],
+)  # fmt: skip
+def test_a_ratio_that_misses_its_goal_is_never_printed_as_the_goal(ratio, goal, text):
+    from benchmarks._common import fmt_ratio
+
+    assert fmt_ratio(ratio, goal) == text
