@@ -30,7 +30,10 @@ class CliquePairs(eqx.Module):
     together (`handle_groups`), padded with -1. Where the tables are padded to static
     bounds (found under a trace), `filled` is the number of real pairs, which come first,
     and `groups_filled` `(2,)` the rows and columns the groups fill, from the top left
-    (see `reddeform_jax._terms.term.over_filled`); else both are None.
+    (see `reddeform_jax._terms.term.over_filled`); else both are None. `entries` `(E,
+    4)` int, where found from concrete indices: the entries ``(l, p, q)``, ``p <= q``,
+    that may add to a pair (both of positive weight, `clique_tables`), each with its
+    pair; `HandleGram.build` sums those alone. None: every entry of `index`.
     """
 
     pairs: Int[Array, "Q 2"]
@@ -39,6 +42,7 @@ class CliquePairs(eqx.Module):
     groups: Int[Array, "G m"]
     filled: Int[Array, ""] | None = None
     groups_filled: Int[Array, "2"] | None = None
+    entries: Int[Array, "E 4"] | None = None
 
     @classmethod
     def from_indices(cls, indices, positive=None) -> CliquePairs:
@@ -46,9 +50,17 @@ class CliquePairs(eqx.Module):
         `positive` `(L, K)` bool, where given, marks the entries of positive weight, and
         the others couple nothing (`clique_tables`)."""
         pairs, index, nodes = clique_tables(indices, positive)
+        # Entries of weight 0 add 0 wherever they are filed: a binding sized for ball
+        # supports pads every handle to the fullest one's slots, and at 500 nodes 72% of
+        # the scaling box's entries are such (13 slots, 6.4 of positive weight on average).
+        kept = _kept(np.asarray(indices), positive)
+        p, q = np.triu_indices(index.shape[-1])
+        point, e = np.nonzero(kept[:, p] & kept[:, q])
+        entries = np.stack([point, p[e], q[e], index[point, p[e], q[e]]], axis=1)
         return cls(
             jnp.asarray(pairs, jnp.int32), jnp.asarray(index, jnp.int32),
             jnp.asarray(nodes, jnp.int32), jnp.asarray(handle_groups(pairs, nodes), jnp.int32),
+            entries=jnp.asarray(entries, jnp.int32),
         )  # fmt: skip
 
 
@@ -65,9 +77,8 @@ def clique_tables(indices, positive=None) -> tuple[np.ndarray, np.ndarray, np.nd
     weights and their first derivatives vanish together, as they do outside a tapered
     support; a row with no positive entry is kept whole."""
     idx = np.asarray(indices, dtype=np.int64)
-    kept = np.ones(idx.shape, dtype=bool)
+    kept = _kept(idx, positive)
     if positive is not None and idx.size:
-        kept = np.asarray(positive, dtype=bool) | ~np.any(positive, axis=1, keepdims=True)
         first = np.take_along_axis(idx, np.argmax(kept, axis=1)[:, None], axis=1)
         idx = np.where(kept, idx, first)
     n = int(idx.max(initial=0)) + 1
@@ -94,6 +105,15 @@ def clique_tables(indices, positive=None) -> tuple[np.ndarray, np.ndarray, np.nd
     index = np.empty(idx.shape + idx.shape[1:], np.int64)
     index[:, p, q] = index[:, q, p] = found
     return pairs, index, np.flatnonzero(np.bincount(idx.reshape(-1), minlength=n))
+
+
+def _kept(idx: np.ndarray, positive) -> np.ndarray:
+    """The entries `(L, K)` that cliques count: those of positive weight, and every entry
+    of a row that has none (`clique_tables`); all of them without `positive`."""
+    if positive is None or not idx.size:
+        return np.ones(idx.shape, dtype=bool)
+    positive = np.asarray(positive, dtype=bool)
+    return positive | ~np.any(positive, axis=1, keepdims=True)
 
 
 # The nodes under handles are inverted exactly in groups (`BlockJacobian.grouped_block` of
@@ -188,18 +208,25 @@ class HandleGram(eqx.Module):
         # gives db and m from those after the sum. That is 10 numbers per entry where
         # the sums themselves take 16, and one scatter over the pairs where filing swapped
         # arms apart took two (2268 handles on 13 slots: 21 -> 6 ms; on 11: 3.7 -> 3.3).
-        # Entries first, points second: the gathers' own order (XLA's CPU backend
-        # transposed the other way at a third of the speed).
-        p, q = np.triu_indices(idx.shape[-1])
-        half = np.where(p == q, 0.5, 1.0).astype(c.dtype)[:, None]
         i, j = _SYM
-        moments = jnp.swapaxes(jnp.concatenate([d, d[..., i] * d[..., j]], -1), 0, 1)
-        c, idx = c.T, idx.T  # (K, L)
-        weight = (half * (c[p] * c[q]))[..., None]
-        arm = jnp.where((idx[p] <= idx[q])[..., None], moments[p], moments[q])
+        moments = jnp.concatenate([d, d[..., i] * d[..., j]], -1)  # (L, K, 9)
+        if cl.entries is not None:  # the entries that may add anything, listed
+            point, p, q, pair = cl.entries.T
+            half = jnp.where(p == q, 0.5, 1.0).astype(c.dtype)
+            weight = (half * c[point, p] * c[point, q])[:, None]
+            arm = moments[point, jnp.where(idx[point, p] <= idx[point, q], p, q)]
+        else:  # every entry of the table, entries first and points second: the gathers'
+            # own order (XLA's CPU backend transposed the other way at a third of the speed)
+            p, q = np.triu_indices(idx.shape[-1])
+            half = np.where(p == q, 0.5, 1.0).astype(c.dtype)[:, None]
+            moments = jnp.swapaxes(moments, 0, 1)
+            c, idx = c.T, idx.T  # (K, L)
+            weight = (half * (c[p] * c[q]))[..., None]
+            arm = jnp.where((idx[p] <= idx[q])[..., None], moments[p], moments[q])
+            pair = cl.index[:, p, q].T
         rows = jnp.concatenate([weight, weight * arm], -1).reshape(-1, 10)
         num = cl.pairs.shape[0]
-        s = jax.ops.segment_sum(rows, cl.index[:, p, q].T.reshape(-1), num)
+        s = jax.ops.segment_sum(rows, pair.reshape(-1), num)
         w, da = s[:, 0], s[:, 1:4]
         gap = nodes[cl.pairs[:, 0]] - nodes[cl.pairs[:, 1]]
         m = s[:, 4 + _SYM_INDEX] + da[:, :, None] * gap[:, None, :]

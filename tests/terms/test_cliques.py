@@ -1,13 +1,14 @@
 """Clique structure of point terms: entries of zero weight couple nothing, so leaving them
 out of the pairs changes no product of the handles' ``J^T J``."""
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import turned_bar
 
 import reddeform_jax as rd
-from reddeform_jax._terms.cliques import CliquePairs, clique_tables
+from reddeform_jax._terms.cliques import CliquePairs, HandleGram, clique_tables
 from reddeform_jax._terms.points import PointTerm
 from reddeform_jax._weights.families import bind
 
@@ -100,6 +101,21 @@ def test_pruned_cliques_give_the_same_normal_products(tapered, pruned):
     grad, sums = pruned.gradient(model.nodes, pose, jac, r)
     np.testing.assert_allclose(grad, ref.rmv(r), atol=1e-12 * scale)
     np.testing.assert_allclose(sums, ref.curvature_sums(r), atol=1e-12 * scale)
+
+
+def test_the_listed_entries_give_the_gram_sums_of_the_whole_table(tapered, pruned):
+    """Concrete cliques list the entries that may add to a pair, fewer than the table's;
+    the Gram sums over them equal those over every entry of the table (traced cliques)."""
+    model, _, _, binding, _, _ = tapered
+    term = pruned[1]
+    listed = term.cliques.entries
+    k = binding.indices.shape[1]
+    assert listed is not None and len(listed) < len(binding.indices) * k * (k + 1) // 2
+    table = eqx.tree_at(lambda t: t.cliques.entries, term, None)
+    a, b = HandleGram.build(term, model.nodes), HandleGram.build(table, model.nodes)
+    for name in ("w", "da", "db", "m"):
+        want = np.asarray(getattr(b, name))
+        np.testing.assert_allclose(getattr(a, name), want, atol=1e-13 * np.max(np.abs(want)))
 
 
 def test_the_preconditioners_groups_hold_the_nodes_under_positive_weight_only(tapered, pruned):
