@@ -8,8 +8,7 @@ YNNPACK kept to dots, in one process (``python -m benchmarks.ynn_fusions``), a C
 of a fit's data term (the bunny's 3,485 points on 9 of 150 nodes) took 0.63-0.66x the
 time (0.53x in the form it had before its rows were formed), a warm fit 0.91-0.93x, the
 armadillo's tuned re-solve 0.96-0.99x. So the library's programs leave YNNPACK the dots
-alone. Where the installed XLA has no such option, they
-compile with its defaults.
+alone. Where the installed XLA has no such option, they compile with its defaults.
 
 Under a caller's own `jax.jit` the caller's options apply (a jitted function called inside
 a trace is inlined into the enclosing program): `compile_options` gives ours for it.

@@ -49,14 +49,7 @@ class CliquePairs(eqx.Module):
         """From concrete `(L, K)` handle indices (numpy work, at the Python boundary);
         `positive` `(L, K)` bool, where given, marks the entries of positive weight, and
         the others couple nothing (`clique_tables`)."""
-        pairs, index, nodes = clique_tables(indices, positive)
-        # Entries of weight 0 add 0 wherever they are filed: a binding sized for ball
-        # supports pads every handle to the fullest one's slots, and at 500 nodes 72% of
-        # the scaling box's entries are such (13 slots, 6.4 of positive weight on average).
-        kept = _kept(np.asarray(indices), positive)
-        p, q = np.triu_indices(index.shape[-1])
-        point, e = np.nonzero(kept[:, p] & kept[:, q])
-        entries = np.stack([point, p[e], q[e], index[point, p[e], q[e]]], axis=1)
+        pairs, index, nodes, entries = _clique_tables(indices, positive)
         return cls(
             jnp.asarray(pairs, jnp.int32), jnp.asarray(index, jnp.int32),
             jnp.asarray(nodes, jnp.int32), jnp.asarray(handle_groups(pairs, nodes), jnp.int32),
@@ -76,9 +69,16 @@ def clique_tables(indices, positive=None) -> tuple[np.ndarray, np.ndarray, np.nd
     groups (the prepared solve there 0.40 -> 0.30 s without them). Valid where the
     weights and their first derivatives vanish together, as they do outside a tapered
     support; a row with no positive entry is kept whole."""
+    return _clique_tables(indices, positive)[:3]
+
+
+def _clique_tables(indices, positive) -> tuple[np.ndarray, ...]:
+    """`clique_tables` and the `entries` `(E, 4)` of `CliquePairs`: the kept entries
+    ``(l, p, q)``, ``p <= q``, each with its pair."""
     idx = np.asarray(indices, dtype=np.int64)
-    kept = _kept(idx, positive)
+    kept = np.ones(idx.shape, dtype=bool)
     if positive is not None and idx.size:
+        kept = np.asarray(positive, dtype=bool) | ~np.any(positive, axis=1, keepdims=True)
         first = np.take_along_axis(idx, np.argmax(kept, axis=1)[:, None], axis=1)
         idx = np.where(kept, idx, first)
     n = int(idx.max(initial=0)) + 1
@@ -92,7 +92,8 @@ def clique_tables(indices, positive=None) -> tuple[np.ndarray, np.ndarray, np.nd
     # O(n^2 + entries); else a search among the distinct codes is cheaper than the
     # inverse of a sort of every entry (2268 handles on 11 slots: the unique codes and
     # the search 4.5 ms, the table 0.3 ms at 250 nodes and 5.1 ms at 1000).
-    ours = code[kept[:, p] & kept[:, q]]
+    both = kept[:, p] & kept[:, q]
+    ours = code[both]
     if n * n <= 4 * max(code.size, 2**16):
         seen = np.zeros(n * n, bool)
         seen[ours] = True
@@ -104,16 +105,13 @@ def clique_tables(indices, positive=None) -> tuple[np.ndarray, np.ndarray, np.nd
     pairs = np.stack([codes // n, codes % n], axis=1)
     index = np.empty(idx.shape + idx.shape[1:], np.int64)
     index[:, p, q] = index[:, q, p] = found
-    return pairs, index, np.flatnonzero(np.bincount(idx.reshape(-1), minlength=n))
-
-
-def _kept(idx: np.ndarray, positive) -> np.ndarray:
-    """The entries `(L, K)` that cliques count: those of positive weight, and every entry
-    of a row that has none (`clique_tables`); all of them without `positive`."""
-    if positive is None or not idx.size:
-        return np.ones(idx.shape, dtype=bool)
-    positive = np.asarray(positive, dtype=bool)
-    return positive | ~np.any(positive, axis=1, keepdims=True)
+    # Entries of weight 0 add 0 wherever they are filed, and a binding sized for ball
+    # supports pads every handle to the fullest one's slots: at 500 nodes 72% of the
+    # scaling box's entries are such (13 slots, 6.4 of positive weight on average).
+    point, e = np.nonzero(both)
+    entries = np.stack([point, p[e], q[e], found[point, e]], axis=1)
+    nodes = np.flatnonzero(np.bincount(idx.reshape(-1), minlength=n))
+    return pairs, index, nodes, entries
 
 
 # The nodes under handles are inverted exactly in groups (`BlockJacobian.grouped_block` of
@@ -207,7 +205,8 @@ class HandleGram(eqx.Module):
         # d_la d_la^T, with d_la the arm of the smaller node; d_lb = d_la + g_a - g_b
         # gives db and m from those after the sum. That is 10 numbers per entry where
         # the sums themselves take 16, and one scatter over the pairs where filing swapped
-        # arms apart took two (2268 handles on 13 slots: 21 -> 6 ms; on 11: 3.7 -> 3.3).
+        # arms apart took two (over the whole table of 2268 handles on 13 slots: 21 ->
+        # 6 ms; on 11: 3.7 -> 3.3).
         i, j = _SYM
         moments = jnp.concatenate([d, d[..., i] * d[..., j]], -1)  # (L, K, 9)
         if cl.entries is not None:  # the entries that may add anything, listed
