@@ -118,24 +118,31 @@ class CoarseLevel(eqx.Module):
             damping * self.gram()
         )
         mat = mat + jnp.transpose(damp, (0, 2, 1, 3)).reshape(6 * num, 6 * num)
-        mat = mat + self._rigid_floor(jac)
+        mat = mat + self._rigid_floor(jac, mat)
         # Clusters that nothing constrains (or a rank-deficient cluster) keep it invertible.
         scale = jnp.trace(mat) / mat.shape[0]
         eye = jnp.eye(6 * num, dtype=mat.dtype)
         mat = mat + (1e-10 * scale + jnp.finfo(mat.dtype).tiny) * eye
         return Partial(_correct, self, spd_solver(mat[None], precision))
 
-    def _rigid_floor(self, jac: BlockJacobian) -> Float[Array, "dof dof"]:
-        """``nu Q Q^T`` for ``Q`` an orthonormal basis of the global rigid motions in the
-        coarse space and ``nu`` `RIGID_FLOOR` of a cluster's energy stiffness.
+    def _rigid_floor(
+        self, jac: BlockJacobian, mat: Float[Array, "dof dof"]
+    ) -> Float[Array, "dof dof"]:
+        """``Q U diag(max(nu - s, 0)) U^T Q^T``, for ``Q`` an orthonormal basis of the
+        global rigid motions in the coarse space, ``Q^T mat Q = U diag(s) U^T`` the
+        stiffness of the coarse matrix ``mat`` along them and ``nu`` `RIGID_FLOOR` of a
+        cluster's energy stiffness: it lifts every rigid motion stiffer than ``nu`` by
+        nothing and the others to ``nu``.
 
         Handles that pin fewer than three independent points leave some global rigid
         motions free: the coarse matrix is singular there but for the steps' tiny
         regularisation, and its inverse, stored in single precision (`spd_solver`),
         would round every other mode away against the ``1 / mu`` of those. Lifting them
-        to about the energy's stiffness keeps the inverse accurate; where the handles pin
-        them their stiffness is far above ``nu`` and the floor changes little. The rhs
-        of a step has no component along a free motion, so CG need not resolve it."""
+        to about the energy's stiffness keeps the inverse accurate. Where the handles pin
+        the rigid motions the floor is zero and the preconditioner that of the plain
+        coarse matrix: a floor of ``nu`` on every rigid motion, pinned or not, cost CG
+        iterations (the scaling box at 500 nodes: 97 -> 114 in one solve). The rhs of a
+        step has no component along a free motion, so CG need not resolve it."""
         num, dtype = self.clusters.num, self.offset.dtype
         eye = jnp.eye(3, dtype=dtype)
         c = self.centre - jnp.mean(self.centre, axis=0)
@@ -146,7 +153,11 @@ class CoarseLevel(eqx.Module):
         turn = jnp.concatenate([arms, eyes], 1)
         q, _ = jnp.linalg.qr(jnp.concatenate([move, turn], -1).reshape(6 * num, 6))
         nu = RIGID_FLOOR * jac.stiffness() * (jac.num_nodes / num)
-        return nu * (q @ q.T)
+        # A preconditioner's part: never differentiated (and eigh's derivative is not
+        # defined where the pinned stiffnesses coincide).
+        s, u = jnp.linalg.eigh(q.T @ jax.lax.stop_gradient(mat) @ q)
+        lifted = q @ u
+        return (lifted * jnp.maximum(nu - s, 0.0)) @ lifted.T
 
 
 def _correct(level: CoarseLevel, solver, r):

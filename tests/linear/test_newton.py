@@ -224,33 +224,76 @@ def test_the_coarse_correction_solves_the_coarse_system_with_its_rigid_floor(set
     a = np.asarray(jac.dense_normal()) + damping * np.eye(6 * n)
     x = np.asarray(apply(r)).reshape(-1)
     xc = np.linalg.lstsq(p, x, rcond=None)[0]
-    floor = np.asarray(level._rigid_floor(jac))
+    floor = np.asarray(level._rigid_floor(jac, jnp.asarray(p.T @ a @ p)))
     np.testing.assert_allclose(
         p.T @ a @ x + floor @ xc, p.T @ np.asarray(r).reshape(-1), rtol=1e-7
     )
 
 
-def test_coarse_floor_lifts_exactly_the_global_rigid_motions(setup):
-    """`CoarseLevel._rigid_floor` is ``nu`` on the coarse images of global rigid motions
-    (prolonged, they move every node rigidly with the shape) and zero on their complement."""
-    model, _, _, pose, jac = setup
-    clusters = Clusters.farthest_point(model.nodes, 3)
-    centres = model.nodes + pose.translation
-    level = CoarseLevel.build(clusters, centres)
-    floor = np.asarray(level._rigid_floor(jac))
-    value, vector = np.linalg.eigh(floor)
-    lifted = vector[:, value > 1e-9 * value.max()]
-    assert lifted.shape[1] == 6
-    nu = value.max()
-    np.testing.assert_allclose(value[value > 1e-9 * nu], nu, rtol=1e-10)
-    # Each lifted coarse vector prolongs to one rigid motion of all the nodes:
-    # (v + omega x (p_i - c), omega) with the same (v, omega) everywhere.
-    for xc in lifted.T:
+def _rigid_coarse_motions(level, centres, vectors):
+    """Assert that each coarse vector (columns) prolongs to one rigid motion of all the
+    nodes: ``(v + omega x p_i, omega)`` with the same ``(v, omega)`` everywhere."""
+    for xc in vectors.T:
         x = np.asarray(level.prolong(jnp.asarray(xc.reshape(3, 6))))
         omega = x[:, 3:]
         np.testing.assert_allclose(omega, np.broadcast_to(omega[0], omega.shape), atol=1e-12)
         v = x[:, :3] - np.cross(omega, np.asarray(centres))
         np.testing.assert_allclose(v, np.broadcast_to(v[0], v.shape), atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def floor_level(setup):
+    model, _, _, pose, jac = setup
+    centres = model.nodes + pose.translation
+    level = CoarseLevel.build(Clusters.farthest_point(model.nodes, 3), centres)
+    return level, centres, jac
+
+
+def test_coarse_floor_lifts_exactly_the_global_rigid_motions(floor_level):
+    """Where nothing holds them (a zero coarse matrix), `CoarseLevel._rigid_floor` is
+    ``nu`` on the coarse images of global rigid motions (prolonged, they move every node
+    rigidly with the shape) and zero on their complement."""
+    level, centres, jac = floor_level
+    floor = np.asarray(level._rigid_floor(jac, jnp.zeros((18, 18))))
+    value, vector = np.linalg.eigh(floor)
+    lifted = vector[:, value > 1e-9 * value.max()]
+    assert lifted.shape[1] == 6
+    nu = value.max()
+    np.testing.assert_allclose(value[value > 1e-9 * nu], nu, rtol=1e-10)
+    _rigid_coarse_motions(level, centres, lifted)
+
+
+def test_coarse_floor_is_zero_where_the_rigid_motions_are_held(floor_level):
+    """A coarse matrix at least ``nu`` stiff along every global rigid motion gets no floor
+    at all: pinned motions keep the preconditioner of the plain coarse matrix."""
+    level, _, jac = floor_level
+    nu = np.linalg.eigvalsh(np.asarray(level._rigid_floor(jac, jnp.zeros((18, 18))))).max()
+    mat = 2.0 * nu * np.eye(18) + np.random.default_rng(3).normal(size=(18, 18)) * 1e-3 * nu
+    mat = mat @ mat.T / (2.0 * nu)  # symmetric, every eigenvalue near 2 nu
+    np.testing.assert_array_equal(np.asarray(level._rigid_floor(jac, jnp.asarray(mat))), 0.0)
+
+
+def test_coarse_floor_lifts_only_the_free_rigid_motions(floor_level):
+    """Of a matrix that holds all but two rigid motions (an energy: rigid-invariant, plus
+    a stiff spring on four of the six), the floor lifts those two to ``nu`` and nothing
+    else: it is zero on every vector orthogonal to them, and the floored matrix is at
+    least ``nu`` stiff along every rigid motion."""
+    level, centres, jac = floor_level
+    zero = np.asarray(level._rigid_floor(jac, jnp.zeros((18, 18))))
+    value, vector = np.linalg.eigh(zero)
+    nu, rigid = value.max(), vector[:, value > 1e-9 * value.max()]
+    rng = np.random.default_rng(4)
+    basis = np.linalg.qr(rng.normal(size=(18, 18)))[0]
+    soft = basis - rigid @ (rigid.T @ basis)  # the complement of the rigid motions
+    energy = soft @ np.diag(rng.uniform(1.0, 3.0, 18)) @ soft.T
+    turn = np.linalg.qr(rng.normal(size=(6, 6)))[0]
+    held, free = rigid @ turn[:, :4], rigid @ turn[:, 4:]
+    mat = energy + 50.0 * nu * held @ held.T
+    floor = np.asarray(level._rigid_floor(jac, jnp.asarray(mat)))
+    np.testing.assert_allclose(floor, nu * free @ free.T, atol=1e-9 * nu)
+    _rigid_coarse_motions(level, centres, free)
+    stiffness = np.linalg.eigvalsh(rigid.T @ (mat + floor) @ rigid)
+    assert stiffness.min() >= nu * (1 - 1e-9)
 
 
 @pytest.mark.slow
