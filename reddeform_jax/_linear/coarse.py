@@ -140,9 +140,10 @@ class CoarseLevel(eqx.Module):
         would round every other mode away against the ``1 / mu`` of those. Lifting them
         to about the energy's stiffness keeps the inverse accurate. Where the handles pin
         the rigid motions the floor is zero and the preconditioner that of the plain
-        coarse matrix: a floor of ``nu`` on every rigid motion, pinned or not, cost CG
-        iterations (the scaling box at 500 nodes: 97 -> 114 in one solve). The rhs of a
-        step has no component along a free motion, so CG need not resolve it."""
+        coarse matrix: a floor of ``nu`` on every rigid motion, pinned or not, spoilt the
+        inverse of the soft modes that overlap them (the scaling box at 500 nodes: 111
+        CG iterations per solve against 138 with it). The rhs of a step has no component
+        along a free motion, so CG need not resolve it."""
         num, dtype = self.clusters.num, self.offset.dtype
         eye = jnp.eye(3, dtype=dtype)
         c = self.centre - jnp.mean(self.centre, axis=0)
