@@ -528,14 +528,19 @@ def run(ctx: C.Context):
         rows.append(row)
     by_name = {r["call"]: r for r in rows}
     targets = []
-    for name in ("deform: jit closing over model and numpy points",
-                 "deform: jit, points traced (same points each call)",
-                 "deform: jit, model traced, points closed over"):
+    # The goals of the issue that asked for these rows: 1.5x where only the transforms are
+    # traced, 2x with the points or the model traced too (their weights are evaluated per
+    # call, which the tuned call's binding holds already).
+    for name, goal in (("deform: jit closing over model and numpy points", 1.5),
+                       ("deform: jit, points traced (same points each call)", 2.0),
+                       ("deform: jit, model traced, points closed over", 2.0),
+                       ("deform: jax.jit(rd.deform), model and points traced", 2.0)):
         r = by_name.get(name)
         if r is None:  # not run (--rows)
             continue
-        targets.append(C.target(f"{name} vs binding given", "<= 1.5x",
-                                f"{r['ratio_vs_tuned']:.2f}x", r["ratio_vs_tuned"] <= 1.5))
+        targets.append(C.target(f"{name} vs binding given", f"<= {goal:g}x",
+                                f"{C.fmt_ratio(r['ratio_vs_tuned'], goal)}x",
+                                r["ratio_vs_tuned"] <= goal))
     for name, goal in (("solve: jit closing over model and numpy sources", 1.5),
                        ("solve: plain rd.solve per update", 1.5),
                        ("solve: jit, model and sources traced", 2.0),
@@ -547,7 +552,8 @@ def run(ctx: C.Context):
         if r is None:
             continue
         targets.append(C.target(f"{name} vs {r['tuned']}", f"<= {goal:g}x",
-                                f"{r['ratio_vs_tuned']:.2f}x", r["ratio_vs_tuned"] <= goal))
+                                f"{C.fmt_ratio(r['ratio_vs_tuned'], goal)}x",
+                                r["ratio_vs_tuned"] <= goal))
     notes = (f"{mesh}: {len(fx.points)} vertices, {fx.model.num_nodes} nodes, K = "
              f"{fx.model.k_support}, float64; per-call medians of {repeats} warm calls, "
              "interleaved one by one with those of the row's tuned call. max_diff: largest "
