@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Float
 
 from .._geometry.compiled import jit
@@ -27,17 +28,62 @@ def blend(nodes, transforms: RigidTransforms, points, binding: Binding):
     # T_k(x) - x = (R_k - I)(x - c) + b'_k, with b'_k = (R_k - I)(c - g_k) + t_k.
     turn = r - jnp.eye(3, dtype=r.dtype)
     shift = jnp.einsum("...ij,...j->...i", turn, centre - nodes) + transforms.translation
-    table = jnp.concatenate([turn.reshape(turn.shape[0], 9), shift], axis=-1)  # (n, 12)
-    idx, phi = binding.indices, binding.weights
-    # One gathered row per support slot and the sums (over K, and the matrix product's
-    # over 3) written out: XLA's CPU backend fuses that into one pass, where an einsum
-    # over the gathered `(N, K, 3, 3)` materialises it first and small reductions run
-    # slowly (43k points, K = 8: 4.9 -> 0.9 ms).
-    blended = sum(phi[:, k, None] * table[idx[:, k]] for k in range(idx.shape[1]))
-    rel = points - centre
+    # Row i of node k's affine part [M_k - I | b'_k] `(3, 4)`, flattened: `(n, 12)`.
+    table = jnp.concatenate([turn, shift[..., None]], axis=-1).reshape(turn.shape[0], 12)
+    return points + _mix(table, binding.indices, binding.weights, points - centre)
+
+
+@jax.custom_jvp
+def _mix(table, idx, phi, rel):
+    """``sum_k phi_k A_{idx_k} [rel; 1]`` for the `(3, 4)` rows ``A_j`` of ``table``
+    `(n, 12)`: `(N, 3)`.
+
+    One gathered row per support slot and the sums (over K, and the matrix product's
+    over 4) written out: XLA's CPU backend fuses that into one pass, where an einsum
+    over the gathered `(N, K, 3, 3)` materialises it first and small reductions run
+    slowly (43k points, K = 8: 4.9 -> 0.9 ms).
+    """
+    blended = _gathered(table, idx, phi)
     x, y, z = rel[:, 0:1], rel[:, 1:2], rel[:, 2:3]
-    moved = blended[:, 0:9:3] * x + blended[:, 1:9:3] * y + blended[:, 2:9:3] * z
-    return points + (moved + blended[:, 9:])
+    return blended[:, 0::4] * x + blended[:, 1::4] * y + blended[:, 2::4] * z + blended[:, 3::4]
+
+
+def _gathered(table, idx, phi):
+    """``sum_k phi_k table[idx_k]``: `(N, 12)`."""
+    return sum(phi[:, k, None] * table[idx[:, k]] for k in range(idx.shape[1]))
+
+
+def _times(rows, factors):
+    """Per point, each group of four of ``rows`` `(N, 12)` dotted with ``factors`` `(N, 4)`:
+    `(N, 3)`, as a product with a constant `(12, 3)` matrix of ones, whose transpose
+    (reverse mode) is a product too."""
+    ones = np.kron(np.eye(3), np.ones((4, 1)))
+    return (rows * jnp.tile(factors, 3)) @ jnp.asarray(ones, rows.dtype)
+
+
+def _mix_jvp(primals, tangents):
+    # Reverse mode transposes this tangent. Autodiff of `_mix`'s forward pass transposed
+    # its strided slices into pads, which XLA's CPU backend runs slowly; here every part
+    # is a product and a scatter per slot (value_and_grad w.r.t. the transforms of a loss
+    # of the deformed armadillo, 43k points on 300 nodes: 55-66 -> 33-43 ms, the forward
+    # pass unchanged). Held inputs come as symbolic zeros and cost nothing.
+    table, idx, phi, rel = primals
+    d_table, _, d_phi, d_rel = (None if isinstance(t, SymbolicZero) else t for t in tangents)
+    out = _mix(table, idx, phi, rel)
+    rel1 = jnp.concatenate([rel, jnp.ones_like(rel[:, :1])], axis=-1)
+    parts = []
+    if d_table is not None:
+        parts.append(_times(_gathered(d_table, idx, phi), rel1))
+    if d_phi is not None:
+        parts.append(sum(d_phi[:, k, None] * _times(table[idx[:, k]], rel1)
+                         for k in range(idx.shape[1])))  # fmt: skip
+    if d_rel is not None:
+        d_rel1 = jnp.concatenate([d_rel, jnp.zeros_like(d_rel[:, :1])], axis=-1)
+        parts.append(_times(_gathered(table, idx, phi), d_rel1))
+    return out, sum(parts) if parts else jnp.zeros_like(out)
+
+
+_mix.defjvp(_mix_jvp, symbolic_zeros=True)
 
 
 # Compiled once per shape: called outside a trace, the blend op by op took 30x the

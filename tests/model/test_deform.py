@@ -136,6 +136,53 @@ def test_grad_through_quaternions_and_points(setup):
     assert float(jnp.sum(g * d)) == pytest.approx(float(fd), rel=1e-6)
 
 
+@pytest.mark.parametrize("perturbed", [("table",), ("phi",), ("rel",), ("table", "phi", "rel")])
+def test_the_blends_tangent_rule_is_autodiff_of_the_blend(setup, perturbed):
+    """The blend's hand-written tangents (`_mix`'s rule, products whose transposes are
+    cheap) equal autodiff of its own forward pass, in forward and in reverse mode, for
+    each input alone (the others held, symbolic zeros) and for all at once."""
+    from reddeform_jax._model.deform import _mix
+
+    model, pts = setup
+    b = model.bind(pts)
+    rng = np.random.default_rng(3)
+    given = {"table": jnp.asarray(rng.normal(size=(model.num_nodes, 12))),
+             "phi": b.weights, "rel": jnp.asarray(pts) - jnp.mean(model.nodes, axis=0)}
+
+    def as_function(mix):
+        def f(*args):
+            full = dict(given, **dict(zip(perturbed, args)))
+            return mix(full["table"], b.indices, full["phi"], full["rel"])
+        return f
+
+    args = tuple(given[name] for name in perturbed)
+    tangents = tuple(jnp.asarray(rng.normal(size=a.shape)) for a in args)
+    out, d_out = jax.jvp(as_function(_mix), args, tangents)
+    ref, d_ref = jax.jvp(as_function(_mix.fun), args, tangents)
+    np.testing.assert_allclose(out, ref, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(d_out, d_ref, rtol=1e-12, atol=1e-12)
+    cotangent = jnp.asarray(rng.normal(size=out.shape))
+    mine = jax.vjp(as_function(_mix), *args)[1](cotangent)
+    theirs = jax.vjp(as_function(_mix.fun), *args)[1](cotangent)
+    for a, c in zip(mine, theirs):
+        np.testing.assert_allclose(a, c, rtol=1e-12, atol=1e-12)
+
+
+def test_jacobians_of_deform_in_the_points_agree_forward_and_reverse(setup):
+    """`jax.jacfwd` and `jax.jacrev` of `deform` in the points (binding included) agree,
+    and match central differences along a random direction."""
+    model, pts = setup
+    T = _random_transforms(model.num_nodes, 8)
+    x = jnp.asarray(pts[:5])
+    f = lambda x: rd.deform(model, T, x)
+    fwd, rev = jax.jacfwd(f)(x), jax.jacrev(f)(x)
+    np.testing.assert_allclose(fwd, rev, rtol=1e-10, atol=1e-12)
+    d = jnp.asarray(np.random.default_rng(2).normal(size=x.shape))
+    h = 1e-6
+    fd = (f(x + h * d) - f(x - h * d)) / (2 * h)
+    np.testing.assert_allclose(jnp.einsum("naib,ib->na", fwd, d), fd, rtol=1e-6, atol=1e-8)
+
+
 def test_wrong_number_of_transforms_is_refused(setup):
     model, pts = setup
     with pytest.raises(ValueError, match="transforms are for 3 nodes"):
