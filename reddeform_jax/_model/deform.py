@@ -75,8 +75,7 @@ def _mix_jvp(primals, tangents):
     if d_table is not None:
         parts.append(_times(_gathered(d_table, idx, phi), rel1))
     if d_phi is not None:
-        parts.append(sum(d_phi[:, k, None] * _times(table[idx[:, k]], rel1)
-                         for k in range(idx.shape[1])))  # fmt: skip
+        parts.append(_times(_gathered(table, idx, d_phi), rel1))
     if d_rel is not None:
         d_rel1 = jnp.concatenate([d_rel, jnp.zeros_like(d_rel[:, :1])], axis=-1)
         parts.append(_times(_gathered(table, idx, phi), d_rel1))
