@@ -69,13 +69,16 @@ def _mix_jvp(primals, tangents):
     # pass unchanged). Held inputs come as symbolic zeros and cost nothing.
     table, idx, phi, rel = primals
     d_table, _, d_phi, d_rel = (None if isinstance(t, SymbolicZero) else t for t in tangents)
+    # `_mix` itself for the value, so that higher derivatives take this rule again.
     out = _mix(table, idx, phi, rel)
-    rel1 = jnp.concatenate([rel, jnp.ones_like(rel[:, :1])], axis=-1)
-    parts = []
-    if d_table is not None:
-        parts.append(_times(_gathered(d_table, idx, phi), rel1))
+    # The blended rows' tangent, then one product with [rel; 1]; the points' own part.
+    d_rows = [_gathered(d_table, idx, phi)] if d_table is not None else []
     if d_phi is not None:
-        parts.append(_times(_gathered(table, idx, d_phi), rel1))
+        d_rows.append(_gathered(table, idx, d_phi))
+    parts = []
+    if d_rows:
+        rel1 = jnp.concatenate([rel, jnp.ones_like(rel[:, :1])], axis=-1)
+        parts.append(_times(sum(d_rows), rel1))
     if d_rel is not None:
         d_rel1 = jnp.concatenate([d_rel, jnp.zeros_like(d_rel[:, :1])], axis=-1)
         parts.append(_times(_gathered(table, idx, phi), d_rel1))
