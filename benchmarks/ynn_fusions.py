@@ -75,7 +75,7 @@ def main(argv=None) -> int:
     model = rd.ReducedModel.from_points(scene.vertices, num_nodes=150, seed=0)
     rng = np.random.default_rng(0)
     src = jnp.asarray(scene.vertices)
-    indices, slots = F._support_indices(model, np.asarray(scene.vertices))  # as a fit binds
+    indices, slots, _ = F._support_indices(model, np.asarray(scene.vertices))  # as a fit binds
     binding = bind(model.family, model.nodes, model.sigma, src, slots, indices)
     normals = rng.normal(size=src.shape)
     normals = jnp.asarray(normals / np.linalg.norm(normals, axis=1, keepdims=True))

@@ -14,11 +14,14 @@ from jaxtyping import Array, Float
 from .._geometry import geodesic as _geodesic, graph as _graph, sampling as _sampling
 from .._geometry.neighbours import nearest_nodes
 from .._geometry.static import StaticArray
+from .._geometry.triangles import FaceSearch, closest_faces
 from .._geometry.validate import check_choice, check_points, check_positive_int, is_traced
 from .._weights.binding import (
     Binding,
+    SurfaceSupport,
     bind,
     compacted,
+    face_node_sets,
     has_ball_support,
     needed_support,
     support_size,
@@ -68,27 +71,65 @@ def _check_resolution(points: np.ndarray, dtype, stacklevel: int = 3) -> None:
 
 
 class _Surface:
-    """What a geodesic model binds through: the surface's distinct vertices `(V, 3)` and
-    each one's nodes `(V, k)`, nearest along the surface first (static, hashed once).
+    """What a geodesic model binds through (static, hashed once): the surface's distinct
+    vertices `(V, 3)` and each one's nodes `(V, k)`, nearest along the surface first, and
+    for a mesh its faces `(F, 3)` with their node sets (`face_node_sets`: `(F, U)` and
+    which corners hold them, `(F, U, 3)`) and the search for a point's closest face.
 
     ``k`` is `reddeform_jax._weights.binding.support_size`: one more than K for `embedded`,
     whose ``d_max`` is the distance to the last of them, and for families with ball
     supports, whose binding checks the last one.
     """
 
-    __slots__ = ("vertices", "support", "_hash")
+    __slots__ = ("vertices", "support", "faces", "face_nodes", "face_member", "far",
+                 "every_node_bound", "search", "_hash")  # fmt: skip
 
-    def __init__(self, vertices: np.ndarray, support: np.ndarray):
+    def __init__(self, vertices: np.ndarray, support: np.ndarray, faces: np.ndarray,
+                 k_support: int, num_nodes: int):  # fmt: skip
         self.vertices = StaticArray(vertices)
         self.support = StaticArray(support.astype(np.int32))
-        self._hash = hash((self.vertices, self.support))
+        self.faces = self.face_nodes = self.face_member = self.far = self.search = None
+        self.every_node_bound = support.shape[1] <= k_support
+        if len(faces):
+            self.faces = StaticArray(faces.astype(np.int32))
+            nodes, member = face_node_sets(faces, support[:, :k_support], num_nodes)
+            self.face_nodes, self.face_member = StaticArray(nodes), StaticArray(member)
+            self.far = StaticArray(support[:, -1].astype(np.int32))
+            self.search = FaceSearch(vertices, faces)
+        self._hash = hash((self.vertices, self.support, self.faces))
+
+    @property
+    def slots(self) -> int | None:
+        """``U``, the slots of a point on a mesh (None for a point cloud)."""
+        return None if self.faces is None else self.face_nodes.array.shape[1]
+
+    def bound_through_faces(self, points, dtype):
+        """``points`` `(N, 3)` on a mesh: their nodes `(N, U)` and `SurfaceSupport`,
+        concrete for concrete points (numpy gathers), else gathered in the trace."""
+        face = closest_faces(self.search, points)
+        concrete = not is_traced(face)
+        xp = np if concrete else jnp
+        face = np.asarray(face) if concrete else face
+        tables = (self.face_nodes, self.face_member, self.faces)
+        nodes, member, corners = (xp.asarray(t.array)[face] for t in tables)
+        far = None
+        if self.far is not None:
+            far = xp.asarray(self.far.array)[corners]
+        corners = xp.asarray(self.vertices.array)[corners]
+        with jax.ensure_compile_time_eval():
+            surface = SurfaceSupport(jnp.asarray(member, dtype), jnp.asarray(corners, dtype),
+                                     None if far is None else jnp.asarray(far),
+                                     self.every_node_bound)  # fmt: skip
+            return jnp.asarray(nodes), surface
 
     def __hash__(self):
         return self._hash
 
     def __eq__(self, other):
         return isinstance(other, _Surface) and (
-            other is self or (self.vertices == other.vertices and self.support == other.support)
+            other is self
+            or (self.vertices == other.vertices and self.support == other.support
+                and self.faces == other.faces)
         )
 
     def __repr__(self):
@@ -332,10 +373,11 @@ class ReducedModel(eqx.Module):
             used[inverse[tri].reshape(-1)] = True
             renumber = np.cumsum(used) - 1
             surface_pts = unique[used]
-            graph = _geodesic.edge_graph(surface_pts, renumber[inverse[tri]])
+            surface_tri = renumber[inverse[tri]]
+            graph = _geodesic.edge_graph(surface_pts, surface_tri)
             unused = int(np.sum(~used))
         else:
-            surface_pts = unique
+            surface_pts, surface_tri = unique, tri
             graph = _geodesic.knn_graph(surface_pts, k_graph)
             unused = 0
         check_positive_int(
@@ -416,7 +458,8 @@ class ReducedModel(eqx.Module):
             )
         return cls._assemble(
             checked, pts, nodes, widths, pairs, family, k_support, k_neighbors, None,
-            _Surface(surface_pts, support), note, derive=False,
+            _Surface(surface_pts, support, surface_tri, min(k_support, n), n), note,
+            derive=False,
         )
 
     @classmethod
@@ -465,10 +508,8 @@ class ReducedModel(eqx.Module):
         (`reddeform_jax._weights.binding.compacted`); a traced one has `k_support`.
         """
         points = check_points(points, "points", dtype=self.nodes.dtype)
-        b = bind(
-            self.family, self.nodes, self.sigma, points, self.k_support,
-            None if self._surface is None else self.support_indices(points),
-        )
+        indices, surface = self.support(points)
+        b = bind(self.family, self.nodes, self.sigma, points, self.slots, indices, surface)
         if not (is_traced(b.raw_sum)):
             outside = np.flatnonzero(~(np.asarray(b.raw_sum) > 0))
             if len(outside):
@@ -492,18 +533,49 @@ class ReducedModel(eqx.Module):
         ok = jnp.all(b.raw_sum > 0)
         return eqx.error_if(b, ~ok, "some points lie outside every node's support")
 
+    @property
+    def slots(self) -> int:
+        """How many nodes a bound point holds: `k_support`, or for a model of a mesh
+        (`from_mesh` with faces) ``U``, the most nodes the union of a face's corners'
+        sets holds (`support`)."""
+        if self._surface is None or self._surface.slots is None:
+            return self.k_support
+        return self._surface.slots
+
+    def support(self, points) -> tuple[Array, SurfaceSupport | None]:
+        """The nodes that ``points`` `(N, 3)` bind to, and for a model of a mesh how each
+        point shares them out: `(support_indices, None)`, or for a mesh ``(N, U)`` nodes
+        (`slots`) and their `SurfaceSupport`. Pass both to
+        `reddeform_jax._weights.binding.bind`, with ``k_support = slots``.
+
+        A point on a mesh binds through its closest face: to the union of the node sets
+        of the face's three corners, each node weighted by the share of the corners that
+        hold it, interpolated barycentrically at the face's closest point. At a vertex
+        that is the vertex's own set; along the surface it is continuous (on a shared
+        edge both faces give the same shares), and off it, it jumps only where the
+        closest face jumps (across the surface's medial axis). Concrete for concrete
+        points (also inside a trace); traced points find their face by a host callback.
+        """
+        surface = self._surface
+        if surface is None or surface.faces is None:
+            return self.support_indices(points), None
+        return surface.bound_through_faces(points, self.nodes.dtype)
+
     def support_indices(self, points) -> Array:
         """The nodes `(N, k)` int32 that ``points`` `(N, 3)` bind to, nearest first, with
         ``k = support_size(...)``: the ``indices`` argument of
         `reddeform_jax._weights.binding.bind`.
 
-        Euclidean models: the k nearest nodes in space. Geodesic ones (`from_mesh`): the
-        node set of each point's nearest surface vertex. Concrete for concrete points
-        (also inside a trace); traced points take `nearest_nodes`' traced search.
+        Euclidean models: the k nearest nodes in space. Geodesic ones (`from_mesh`): for a
+        point cloud, the node set of each point's nearest surface vertex; for a mesh, the
+        ``(N, U)`` nodes of `support` (which also gives their shares). Concrete for
+        concrete points (also inside a trace); traced points take a traced search.
         """
         if self._surface is None:
             k = support_size(self.family, self.k_support, self.num_nodes)
             return nearest_nodes(self.nodes, points, k)
+        if self._surface.faces is not None:
+            return self.support(points)[0]
         # The surface's table holds K nodes (and embedded's d_max node): no budget check.
         table = self._surface.support.array
         vertex = nearest_nodes(self._surface.vertices.array, points, 1)[:, 0]

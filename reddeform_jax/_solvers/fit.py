@@ -58,7 +58,7 @@ from .._model.model import ReducedModel
 from .._terms.pairs import PairTerm
 from .._terms.points import PointTerm
 from .._terms.robust import KERNELS, robust_kernel
-from .._weights.binding import compacted_support, has_ball_support
+from .._weights.binding import SurfaceSupport, compacted_support, has_ball_support
 from .._weights.families import Binding, bind
 from .common import ProgressChannel, SolverOptions, run_with_progress
 from .optimistix_gn import gauss_newton
@@ -140,6 +140,7 @@ class _Support(eqx.Module):
     scale_start: Float[Array, ""]
     scale_final: Float[Array, ""]
     slots: int = eqx.field(static=True)  # the sources' weight slots, `indices`' first
+    surface: SurfaceSupport | None = None  # a mesh model's shares (`ReducedModel.support`)
 
 
 class _Spec(eqx.Module):
@@ -172,7 +173,8 @@ class _Pairs(eqx.Module):
 
 def _bindings(params: _Params, support: _Support):
     m = params.model
-    return bind(m.family, m.nodes, m.sigma, params.sources, support.slots, support.indices)
+    return bind(m.family, m.nodes, m.sigma, params.sources, support.slots, support.indices,
+                support.surface)  # fmt: skip
 
 
 def _sub_binding(binding: Binding, rows) -> Binding:
@@ -783,12 +785,12 @@ def fit(
                  final_options)  # fmt: skip
     # The points as the caller gave them: inside a trace `sources` is a tracer even for
     # a closed-over constant.
-    indices, slots = _support_indices(model, sources if is_traced(source_points)
-                                      else np.asarray(source_points, dtype))  # fmt: skip
+    indices, slots, surface = _support_indices(
+        model, sources if is_traced(source_points) else np.asarray(source_points, dtype))
     support = _Support(
         indices, lm_rows, source_normals,
         jnp.asarray(max_distance, dtype),
-        jnp.asarray(max_distance, dtype), jnp.asarray(scale_final, dtype), slots,
+        jnp.asarray(max_distance, dtype), jnp.asarray(scale_final, dtype), slots, surface,
     )  # fmt: skip
     weights = jnp.asarray(energy_weight, dtype), jnp.asarray(landmark_weight, dtype)
     params = _Params(model, sources, targets, target_normals, lm_targets, *weights, energy)
@@ -896,19 +898,21 @@ def _landmarks(landmarks, num: int, dtype):
 
 
 def _support_indices(model: ReducedModel, sources) -> tuple:
-    """The sources' nearest nodes (host, when concrete), fixed for the whole fit, and how
-    many of their columns are weight slots. Concrete, for ball supports, only as many
-    slots as some source has nodes of positive weight (`compacted_support`; the bunny's
-    3,485 vertices on 150 Gaussian nodes: 9 of 12), which every product of the data term
-    runs over."""
-    slots = min(model.k_support, model.num_nodes)
+    """The sources' nodes (host, when concrete), fixed for the whole fit, how many of
+    their columns are weight slots, and a mesh model's `SurfaceSupport` (else None).
+    Concrete, for ball supports, only as many slots as some source has nodes of positive
+    weight (`compacted_support`; the bunny's 3,485 vertices on 150 Gaussian nodes: 9 of
+    12), which every product of the data term runs over."""
+    slots = min(model.slots, model.num_nodes)
     if is_traced(sources) or is_traced(model.nodes):
-        sources = jax.lax.stop_gradient(sources)
-        return jax.lax.stop_gradient(model.support_indices(sources)), slots
+        indices, surface = model.support(jax.lax.stop_gradient(sources))
+        return jax.lax.stop_gradient(indices), slots, surface
     with jax.ensure_compile_time_eval():
-        indices = model.support_indices(sources)
+        indices, surface = model.support(sources)
         if has_ball_support(model.family) and not is_traced(model.sigma):
-            indices, positive = compacted_support(model.family, model.nodes, model.sigma,
-                                                  sources, model.k_support, indices)  # fmt: skip
+            indices, positive, *rest = compacted_support(
+                model.family, model.nodes, model.sigma, sources, model.slots, indices,
+                surface)  # fmt: skip
+            surface = rest[0] if rest else None
             slots = positive.shape[1]
-    return indices, slots
+    return indices, slots, surface

@@ -50,7 +50,7 @@ from .._terms.cliques import (
     handle_groups,
 )
 from .._terms.handles import Handles, fitted_start
-from .._weights.binding import bind, compacted_support, has_ball_support, support_size
+from .._weights.binding import bind, compacted_support, has_ball_support
 from .common import (
     AbstractSolver,
     ProgressChannel,
@@ -155,11 +155,11 @@ class _Params(eqx.Module):
 def _problem(params: _Params, support, spec: _Spec) -> Problem:
     m = params.model
     moments = params.energy.moments(m)
-    indices, cliques = support
-    # The slots the cliques were found for: `k_support`, or fewer for a concrete set-up
-    # of ball supports (`_prepare`).
+    indices, cliques, surface = support
+    # The slots the cliques were found for: `slots`, or fewer for a concrete set-up of
+    # ball supports (`_prepare`).
     slots = cliques.index.shape[-1]
-    binding = bind(m.family, m.nodes, m.sigma, params.sources, slots, indices)
+    binding = bind(m.family, m.nodes, m.sigma, params.sources, slots, indices, surface)
     handles = Handles(params.sources, params.targets, binding, params.weight, cliques)
     num_clusters = spec.linear.num_clusters(m.num_nodes)
     return Problem.build(m.nodes, moments, handles, num_clusters, m.sigma, spec.pinned)
@@ -522,7 +522,7 @@ def _prepare(model, sources, energy: AbstractEnergy, solver: AbstractSolver, con
             f"constraint_weight must be positive and finite, got {constraint_weight!r}"
         )
 
-    indices, cliques = _handle_support(model, sources)
+    indices, cliques, surface = _handle_support(model, sources)
     sources_value = _primal(sources)
 
     # Tolerances below the working precision cannot be met (float32 has eps ~ 1e-7).
@@ -536,7 +536,7 @@ def _prepare(model, sources, energy: AbstractEnergy, solver: AbstractSolver, con
     weight = jnp.asarray(constraint_weight, model.nodes.dtype)
     # The targets are filled in by each solve; nothing prepared depends on them.
     params = _Params(model, sources, sources, weight, energy)
-    support = (indices, cliques)
+    support = (indices, cliques, surface)
     if is_traced(indices):  # a jit-traced model or sources
         problem, support_min = _prepare_traced(params, support, spec, _Memo())
     else:
@@ -552,21 +552,21 @@ def _prepare(model, sources, energy: AbstractEnergy, solver: AbstractSolver, con
 
 def _handle_support(model: ReducedModel, sources) -> tuple:
     """The handles' `support`: the nodes `(L, k)` they bind to (their slots, then the
-    budget column of ball supports) and their `CliquePairs`. Concrete where the model's
-    nodes and widths and the sources are (also their primals under eager autodiff);
-    else traced, with the cliques found by a host callback (`traced_cliques`)."""
-    k = support_size(model.family, model.k_support, model.num_nodes)
+    budget column of ball supports), their `CliquePairs`, and for a model of a mesh their
+    `SurfaceSupport` (else None). Concrete where the model's nodes and widths and the
+    sources are (also their primals under eager autodiff); else traced, with the cliques
+    found by a host callback (`traced_cliques`)."""
     # The indices are piecewise constant: under eager autodiff they come from the values
     # being differentiated, and the clique structure with them. A `from_mesh` model binds
-    # along the surface (`ReducedModel.support_indices`).
+    # along the surface (`ReducedModel.support`); its shares stay differentiable.
     nodes_value, sources_value = _primal(model.nodes), _primal(sources)
     if nodes_value is not None and sources_value is not None:
         with jax.ensure_compile_time_eval():
             primal = eqx.tree_at(lambda m: m.nodes, model, nodes_value)
-            indices = primal.support_indices(sources_value)
+            indices, surface = primal.support(sources_value)
     else:
-        indices = model.support_indices(sources)
-    clique_columns = min(model.k_support, k)
+        indices, surface = model.support(sources)
+    clique_columns = min(model.slots, model.num_nodes)
     # Handles sharing node pairs are summed per pair; entries of weight 0 couple nothing
     # (ball supports, whose weights vanish with their derivatives: `clique_tables`).
     ball = has_ball_support(model.family)
@@ -577,17 +577,19 @@ def _handle_support(model: ReducedModel, sources) -> tuple:
             # Only as many slots as some handle has nodes of positive weight, as a
             # concrete `ReducedModel.bind` keeps; the budget column stays last.
             with jax.ensure_compile_time_eval():
-                indices, positive = compacted_support(
-                    model.family, nodes_value, sigma_value, sources_value, model.k_support,
-                    indices)  # fmt: skip
+                indices, positive, *rest = compacted_support(
+                    model.family, nodes_value, sigma_value, sources_value, model.slots,
+                    indices, surface)  # fmt: skip
+                surface = rest[0] if rest else None
             clique_columns = positive.shape[1]
         cliques = CliquePairs.from_indices(np.asarray(indices)[:, :clique_columns], positive)
     else:
         if ball:
-            w = bind(model.family, model.nodes, model.sigma, sources, model.k_support, indices)
+            w = bind(model.family, model.nodes, model.sigma, sources, model.slots, indices,
+                     surface)  # fmt: skip
             positive = jax.lax.stop_gradient(w.weights) > 0
         cliques = traced_cliques(indices[:, :clique_columns], model.num_nodes, positive)
-    return indices, cliques
+    return indices, cliques, surface
 
 
 # The width of a traced set-up's table of handle groups (`traced_cliques`).

@@ -19,6 +19,7 @@ from jaxtyping import Array, Float, Int
 
 from .._geometry.compiled import jit
 from .._geometry.neighbours import nearest_nodes
+from .._geometry.triangles import closest_barycentric
 
 
 class Binding(eqx.Module):
@@ -44,6 +45,38 @@ class Binding(eqx.Module):
     dropped: Float[Array, " N"]
 
 
+class SurfaceSupport(eqx.Module):
+    """How the points of a mesh model weigh their nodes: each point lies nearest to one
+    face, and binds to the union of its three corners' node sets, a node counted with
+    the share ``m_j(x) = sum_v beta_v(x) [j in S_v]`` of the corners whose set holds it,
+    ``beta`` the barycentric coordinates of the face's point closest to ``x``. Its weight
+    is ``m_j(x) w_j(x)`` before normalisation.
+
+    **Fields:**
+    - `member`: `(N, U, 3)` float, 1 where the slot's node is in that corner's set.
+    - `corners`: `(N, 3, 3)` the corners of each point's face.
+    - `far`: `(N, 3)` int, each corner's first node beyond its set (for families with
+      `extra_lookup`, whose reach is then ``sum_v beta_v reach_v``), or None;
+      `every_node_bound` (static): the sets hold every node, and `far` is their last.
+    """
+
+    member: Float[Array, "N U 3"]
+    corners: Float[Array, "N 3 3"]
+    far: Int[Array, "N 3"] | None = None
+    every_node_bound: bool = eqx.field(static=True, default=False)
+
+    def shares(self, points) -> tuple[Float[Array, "N U"], Float[Array, "N 3"]]:
+        """``m_j(x)`` `(N, U)` of every slot, and the barycentric coordinates `(N, 3)`."""
+        beta = closest_barycentric(self.corners, points)
+        return jnp.einsum("nuv,nv->nu", self.member, beta), beta
+
+    def reordered(self, order: np.ndarray) -> SurfaceSupport:
+        """The slots taken in ``order`` `(N, U')` (concrete)."""
+        member = np.take_along_axis(np.asarray(self.member), order[..., None], axis=1)
+        return SurfaceSupport(jnp.asarray(member), self.corners, self.far,
+                              self.every_node_bound)
+
+
 def has_ball_support(family) -> bool:
     """Whether the family's weights vanish outside a ball about each node."""
     return family.support_radius(np.ones(1)) is not None
@@ -57,19 +90,21 @@ def support_size(family, k_support: int, num_nodes: int) -> int:
     return min(k + extra, num_nodes)
 
 
-def bind(family, nodes, sigma, points, k_support: int, indices=None) -> Binding:
+def bind(family, nodes, sigma, points, k_support: int, indices=None,
+         surface: SurfaceSupport | None = None) -> Binding:
     """Bind ``points`` `(N, 3)` to their ``k_support`` nearest nodes with normalised weights.
 
     ``family`` is an `AbstractWeightFamily`. Cost O(N K) to evaluate (plus the neighbour
     search, skipped when ``indices`` `(N, k)` from `nearest_nodes` with
     ``k = support_size(...)`` are given); the result is reused by every deformation of
-    the same points.
+    the same points. With ``surface`` (a mesh model's `SurfaceSupport`), ``indices`` are
+    its ``U = k_support`` slots and each weight is multiplied by the slot's share.
     """
     n = nodes.shape[0]
     k = min(k_support, n)
     if indices is None:
         indices = nearest_nodes(nodes, points, support_size(family, k_support, n))
-    return _bound(family, nodes, sigma, points, indices, k)
+    return _bound(family, nodes, sigma, points, indices, k, surface)
 
 
 def compacted(binding: Binding) -> Binding:
@@ -88,23 +123,27 @@ def compacted(binding: Binding) -> Binding:
     return Binding(take(binding.indices), take(w), binding.raw_sum, binding.dropped)
 
 
-def compacted_support(family, nodes, sigma, points, k_support: int, indices):
+def compacted_support(family, nodes, sigma, points, k_support: int, indices, surface=None):
     """For concrete arguments: the support table ``indices`` `(N, k)` (as
     `reddeform_jax._model.model.ReducedModel.support_indices` gives it) with its first
     ``K = min(k_support, num_nodes)`` columns cut to ``K' <= K`` slots as `compacted`
     cuts a binding (each row's nodes of positive weight first), the columns after them
     (the budget column of ball supports) kept after the slots; and the mask `(N, K')` of
     positive weights in the slots. Binding with ``k_support = K'`` gives the same blend.
-    Host code, for ball-support families (elsewhere no weight is exactly 0)."""
-    positive = np.asarray(bind(family, nodes, sigma, points, k_support, indices).weights) > 0
+    Host code, for ball-support families (elsewhere no weight is exactly 0). With a
+    ``surface`` (whose slots are all the columns), returns its slots reordered too, as a
+    third value."""
+    b = bind(family, nodes, sigma, points, k_support, indices, surface)
+    positive = np.asarray(b.weights) > 0
     order = positive_first(positive)
     if order is None:
-        return indices, positive
+        return (indices, positive) if surface is None else (indices, positive, surface)
     table = np.asarray(indices)
     slots = positive.shape[1]
     head = np.take_along_axis(table[:, :slots], order, axis=1)
-    return (jnp.asarray(np.concatenate([head, table[:, slots:]], 1)),
-            np.take_along_axis(positive, order, axis=1))  # fmt: skip
+    out = (jnp.asarray(np.concatenate([head, table[:, slots:]], 1)),
+           np.take_along_axis(positive, order, axis=1))  # fmt: skip
+    return out if surface is None else out + (surface.reordered(order),)
 
 
 def positive_first(positive: np.ndarray) -> np.ndarray | None:
@@ -120,13 +159,23 @@ def positive_first(positive: np.ndarray) -> np.ndarray | None:
 # One program wherever it is called: called eagerly, its array operations would each
 # compile a program of their own (about 30 per family and shape).
 @jit
-def _bound(family, nodes, sigma, points, indices, k: int) -> Binding:
+def _bound(family, nodes, sigma, points, indices, k: int, surface=None) -> Binding:
     idx = indices[:, :k]
-    d_max = None
+    d_max = share = None
+    if surface is not None:
+        share, beta = surface.shares(points)
     if family.extra_lookup:
-        far = indices[:, -1]
-        d_max = family.reach(points, nodes[far], sigma[far], k == nodes.shape[0])
+        if surface is None:
+            far = indices[:, -1]
+            d_max = family.reach(points, nodes[far], sigma[far], k == nodes.shape[0])
+        else:  # each corner's reach, blended as the shares are
+            far, every = surface.far, surface.every_node_bound
+            reach = [family.reach(points, nodes[far[:, v]], sigma[far[:, v]], every)
+                     for v in range(3)]  # fmt: skip
+            d_max = sum(beta[:, v] * reach[v] for v in range(3))
     w = family.weight_at_points(nodes[idx], sigma[idx], points, d_max)
+    if share is not None:
+        w = w * share
     dropped = jnp.zeros(w.shape[:1], w.dtype)
     if has_ball_support(family) and indices.shape[1] > k:
         far = indices[:, k]
@@ -175,3 +224,43 @@ def needed_support(family, nodes, sigma, points) -> np.ndarray:
 @jit
 def _weights(family, offsets, sigma):
     return family.weight(offsets, sigma)
+
+
+def face_node_sets(faces: np.ndarray, vertex_sets: np.ndarray, num_nodes: int):
+    """For every face `(F, 3)`, the union of its corners' node sets ``vertex_sets`` `(V, K)`
+    (distinct nodes, corner 0's set first, in its order, then what corners 1 and 2 add),
+    padded to the widest union ``U`` with distinct nodes that no corner holds; and whether
+    each corner holds each slot's node. Returns `(F, U)` int32 and `(F, U, 3)` bool (a
+    padding slot is held by no corner, so its share and weight are 0). Host code."""
+    faces = np.asarray(faces, dtype=np.int64)
+    sets = np.asarray(vertex_sets, dtype=np.int64)
+    k = sets.shape[1]
+    joined = sets[faces].reshape(len(faces), 3 * k)  # corner by corner
+    order = np.argsort(joined, axis=1, kind="stable")
+    ranked = np.take_along_axis(joined, order, axis=1)
+    first = np.ones(ranked.shape, dtype=bool)
+    first[:, 1:] = ranked[:, 1:] != ranked[:, :-1]
+    # Each distinct node at its first position in `joined`, those positions in order.
+    at = np.sort(np.where(first, order, 3 * k), axis=1)
+    width = int(first.sum(axis=1).max(initial=1))
+    at = at[:, :width]
+    real = at < 3 * k
+    union = np.take_along_axis(joined, np.minimum(at, 3 * k - 1), axis=1)
+    member = np.zeros(union.shape + (3,), dtype=bool)
+    for start in range(0, len(faces), 4096):  # bounded memory
+        rows = slice(start, start + 4096)
+        held = union[rows, :, None, None] == sets[faces[rows]][:, None, :, :]
+        member[rows] = held.any(axis=-1) & real[rows, :, None]
+    if not real.all():
+        # Padding: the lowest node ids that the row lacks (among the first 2U ids, or all
+        # nodes where there are fewer, at least U - |union| of them are missing).
+        ids = np.arange(min(num_nodes, 2 * width))
+        for start in range(0, len(faces), 4096):  # bounded memory
+            rows = slice(start, start + 4096)
+            lacks = ~((union[rows, :, None] == ids) & real[rows, :, None]).any(axis=1)
+            spare = ids[np.argsort(~lacks, axis=1, kind="stable")]
+            # The j-th padding slot of a row takes the row's j-th spare id.
+            slot = np.cumsum(~real[rows], axis=1) - 1
+            pad = np.take_along_axis(spare, np.maximum(slot, 0), axis=1)
+            union[rows] = np.where(real[rows], union[rows], pad)
+    return union.astype(np.int32), member

@@ -292,8 +292,9 @@ class PointSet(AbstractQuadrature):
         return cls(points, weights / weights.sum())
 
     def _binding(self, model):
-        b = bind(model.family, model.nodes, model.sigma, self.points, model.k_support,
-                 model.support_indices(self.points))
+        indices, surface = model.support(self.points)
+        b = bind(model.family, model.nodes, model.sigma, self.points, model.slots, indices,
+                 surface)  # fmt: skip
         return b.indices, b.weights * b.raw_sum[:, None]
 
     def node_density(self, model):

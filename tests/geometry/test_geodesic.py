@@ -102,15 +102,15 @@ def test_solve_binds_handles_through_the_model():
     model = rd.ReducedModel.from_mesh(v, f, num_nodes=60)
     upper = np.flatnonzero((v[:, 0] > 1.2) & (v[:, 2] > 0.1))
     prepared = rd.prepare(model, v[upper])
-    indices, _ = prepared.support
+    indices, _, _ = prepared.support
     table = np.asarray(model.support_indices(v[upper]))
     # Its slots are the positive ones of the model's surface support, then the budget
     # column; every row draws from its own row of that support.
     slots = prepared.problem.handles.binding.indices.shape[1]
     got = np.asarray(indices)
-    assert got.shape[1] == slots + table.shape[1] - model.k_support
-    np.testing.assert_array_equal(got[:, slots:], table[:, model.k_support:])
-    assert all(set(a) <= set(b) for a, b in zip(got[:, :slots], table[:, : model.k_support]))
+    assert got.shape[1] == slots + table.shape[1] - model.slots
+    np.testing.assert_array_equal(got[:, slots:], table[:, model.slots:])
+    assert all(set(a) <= set(b) for a, b in zip(got[:, :slots], table[:, : model.slots]))
     w = np.asarray(prepared.problem.handles.binding.weights)
     positive = np.asarray(model.bind(v[upper]).weights) > 0
     assert np.array_equal(np.sum(w > 0, axis=1), np.sum(positive, axis=1))
@@ -216,22 +216,117 @@ def test_widths_follow_the_surface_spacing():
     np.testing.assert_allclose(np.asarray(m.sigma), np.sort(d, axis=1)[:, 1:4].mean(1))
 
 
-def test_other_points_bind_through_their_nearest_vertex():
+def _dense(model, binding):
+    """A binding's normalised weights as a dense `(N, n)` matrix."""
+    w = np.zeros((binding.indices.shape[0], model.num_nodes))
+    np.add.at(w, (np.arange(len(w))[:, None], np.asarray(binding.indices)),
+              np.asarray(binding.weights))  # fmt: skip
+    return w
+
+
+def _in_face_segments(v, f, num, length, seed=0):
+    """``num`` points on the faces and a second point ``length`` from each, in the plane
+    of its face (possibly in the next face)."""
+    rng = np.random.default_rng(seed)
+    face = rng.integers(len(f), size=num)
+    beta = rng.dirichlet(np.ones(3), size=num)
+    a = np.einsum("nv,nvd->nd", beta, v[f[face]])
+    n = np.cross(v[f[face, 1]] - v[f[face, 0]], v[f[face, 2]] - v[f[face, 0]])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    step = rng.normal(size=a.shape)
+    step -= np.sum(step * n, axis=1, keepdims=True) * n
+    return a, a + length * step / np.linalg.norm(step, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("weight", ["gaussian", "wendland", "embedded"])
+def test_points_on_a_mesh_bind_continuously_through_their_closest_face(weight):
+    """Weights change by O(|a - b|) along the surface (short segments across the faces,
+    many of them across the boundaries of vertex cells), and the old rule (each point
+    binds to its nearest vertex's node set) fails the same bound."""
+    import scipy.spatial
+
+    from reddeform_jax._weights.binding import bind
+
+    v, f = tuning_fork()
+    m = rd.ReducedModel.from_mesh(v, f, num_nodes=40, weight=weight)
+    h = 1e-6
+    a, b = _in_face_segments(v, f, 2000, h)
+    # And segments across every edge's midpoint, along the edge: from one end's vertex
+    # cell into the other's.
+    p, q = v[f].reshape(-1, 3), v[np.roll(f, -1, axis=1)].reshape(-1, 3)
+    u = (q - p) / np.linalg.norm(q - p, axis=1, keepdims=True)
+    a = np.concatenate([a, (p + q) / 2 - h / 2 * u])
+    b = np.concatenate([b, (p + q) / 2 + h / 2 * u])
+    change = np.abs(_dense(m, m.bind(a)) - _dense(m, m.bind(b))).sum(axis=1) / h
+    # Embedded's weights have the steepest slopes (1 / d_max): up to 291 here, the same
+    # at steps of 1e-7 and 1e-8.
+    assert change.max() < 1e3, change.max()
+    sv, table = m._surface.vertices.array, m._surface.support.array
+    old = [bind(m.family, m.nodes, m.sigma, x, m.k_support,
+                table[scipy.spatial.cKDTree(sv).query(x)[1]]) for x in (a, b)]  # fmt: skip
+    jump = np.abs(_dense(m, old[0]) - _dense(m, old[1])).sum(axis=1) / h
+    assert jump.max() > 1e4
+    # The weights are a partition of unity everywhere on the surface.
+    np.testing.assert_allclose(_dense(m, m.bind(a)).sum(axis=1), 1.0, atol=1e-12)
+
+
+def test_a_point_on_a_face_binds_to_its_corners_node_sets():
+    """At a vertex, exactly the vertex's own set (as the model's build bound it); inside a
+    face, every node of its corners' sets that reaches the point, with the corners'
+    barycentric shares."""
+    from reddeform_jax._weights.binding import bind
+
+    v, f = tuning_fork()
+    m = rd.ReducedModel.from_mesh(v, f, num_nodes=40)
+    sv, table = m._surface.vertices.array, m._surface.support.array
+    order = {tuple(p): i for i, p in enumerate(sv)}
+    own = table[[order[tuple(p)] for p in v]]
+    np.testing.assert_allclose(
+        _dense(m, m.bind(v)), _dense(m, bind(m.family, m.nodes, m.sigma, v, m.k_support, own)),
+        atol=1e-14,
+    )
+    corners = v[f[:50]]
+    beta = np.array([0.2, 0.3, 0.5])
+    x = np.einsum("v,nvd->nd", beta, corners)
+    got = _dense(m, m.bind(x))
+    w = np.asarray(m.family.weight(x[:, None, :] - np.asarray(m.nodes)[None],
+                                   np.asarray(m.sigma)[None]))  # fmt: skip
+    share = np.zeros_like(w)
+    for c in range(3):
+        rows = own[f[:50, c], : m.k_support]
+        np.add.at(share, (np.arange(50)[:, None], rows), beta[c])
+    want = w * share / np.sum(w * share, axis=1, keepdims=True)
+    np.testing.assert_allclose(got, want, atol=1e-12)
+
+
+def test_traced_points_on_a_mesh_bind_as_concrete_ones():
+    """Traced points find their faces through the host search and agree; gradients reach
+    the points, nodes and sigma, and match central differences along the surface."""
     v, f = tuning_fork()
     m = rd.ReducedModel.from_mesh(v, f, num_nodes=40, weight="embedded")
-    near = v + 1e-3 * np.random.default_rng(0).normal(size=v.shape)
-    np.testing.assert_array_equal(
-        np.asarray(m.bind(near).indices), np.asarray(m.bind(v).indices)
-    )
-    # Traced points take the traced search and agree; gradients reach nodes and sigma.
-    T = rd.RigidTransforms.identity(m.num_nodes)
+    near, _ = _in_face_segments(v, f, 300, 0.0, seed=1)
     t = rd.RigidTransforms.from_matrices(
         np.tile(np.eye(3), (m.num_nodes, 1, 1)), np.tile([0.0, 0.0, 0.1], (m.num_nodes, 1))
     )
     out = jax.jit(lambda x: rd.deform(m, t, x))(jnp.asarray(near))
     np.testing.assert_allclose(np.asarray(out), near + [0, 0, 0.1], atol=1e-12)
-    grad = jax.grad(lambda mm: jnp.sum(rd.deform(mm, T, near) ** 2))(m)
+    rng = np.random.default_rng(2)
+    moved = rd.RigidTransforms.from_matrices(
+        np.tile(np.eye(3), (m.num_nodes, 1, 1)), 0.05 * rng.normal(size=(m.num_nodes, 3))
+    )
+    np.testing.assert_allclose(np.asarray(jax.jit(lambda x: rd.deform(m, moved, x))(near)),
+                               np.asarray(rd.deform(m, moved, near)), atol=1e-12)  # fmt: skip
+    grad = jax.grad(lambda mm: jnp.sum(rd.deform(mm, moved, near) ** 2))(m)
     assert np.all(np.isfinite(np.asarray(grad.nodes)))
+    assert np.all(np.isfinite(np.asarray(grad.sigma)))
+    # d/dx along the face: the shares' derivative included.
+    loss = lambda x: jnp.sum(jnp.sin(rd.deform(m, moved, x)))
+    g = np.asarray(jax.grad(loss)(jnp.asarray(near)))
+    a, b = _in_face_segments(v, f, 300, 1.0, seed=1)
+    d = b - a  # a unit direction in each point's face
+    e = 1e-6
+    fd = (float(loss(near + e * d)) - float(loss(near - e * d))) / (2 * e)
+    np.testing.assert_allclose(np.sum(g * d), fd, rtol=1e-6)
 
 
 def test_unwelded_mesh_is_one_surface():
@@ -369,9 +464,13 @@ def test_vertices_bind_to_their_surface_nearest_nodes_with_euclidean_weights(wei
     full = _geodesic.dijkstra(_geodesic.edge_graph(v, f), node_vertex).T  # (N, n)
     b = m.bind(v)
     idx = np.asarray(b.indices)
+    # Each vertex's own node set (a vertex binds to it alone: the shares of the other
+    # corners of its face are 0).
+    order = {tuple(p): i for i, p in enumerate(m._surface.vertices.array)}
+    own = m._surface.support.array[[order[tuple(p)] for p in v]]
     k = 7 if weight == "embedded" else 6  # embedded's d_max is the 7th
     # The supports are the nodes nearest along the surface (ties in any order).
-    got = np.take_along_axis(full, np.asarray(m.support_indices(v)), 1)
+    got = np.take_along_axis(full, own, 1)
     np.testing.assert_allclose(got, np.sort(full, axis=1)[:, :k], atol=1e-12)
     # Weights: the family on the Euclidean offset, normalised over that support.
     r = np.linalg.norm(v[:, None] - g[idx], axis=-1)
@@ -382,8 +481,9 @@ def test_vertices_bind_to_their_surface_nearest_nodes_with_euclidean_weights(wei
         q = np.minimum(r / sigma[idx], 1)
         w = (1 - q) ** 4 * (4 * q + 1)
     else:
-        d_max = np.linalg.norm(v - g[np.asarray(m.support_indices(v))[:, -1]], axis=1)
+        d_max = np.linalg.norm(v - g[own[:, -1]], axis=1)
         w = np.maximum(1 - r / d_max[:, None], 0) ** 2
+    w = w * (idx[:, :, None] == own[:, None, :6]).any(axis=-1)  # the vertex's own set only
     np.testing.assert_allclose(np.asarray(b.weights), w / w.sum(1, keepdims=True), atol=1e-12)
 
 

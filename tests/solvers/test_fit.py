@@ -209,7 +209,7 @@ def test_concrete_sources_bind_to_only_the_slots_they_fill(bar):
     from reddeform_jax._weights.families import bind
 
     model, pts, _, _, _ = bar
-    indices, slots = _support_indices(model, pts)
+    indices, slots, _ = _support_indices(model, pts)
     full = bind(model.family, model.nodes, model.sigma, pts, model.k_support)
     assert slots < full.indices.shape[1] and indices.shape[1] == slots + 1
     assert slots == int((np.asarray(full.weights) > 0).sum(axis=1).max())
