@@ -20,6 +20,7 @@ def support_size(weight, k_support: int, num_nodes: int) -> int:
     return _binding.support_size(resolve_family(weight), k_support, num_nodes)
 
 
-def bind(weight, nodes, sigma, points, k_support: int, indices=None) -> Binding:
+def bind(weight, nodes, sigma, points, k_support: int, indices=None, surface=None) -> Binding:
     """`reddeform_jax._weights.binding.bind` with ``weight`` a family or its alias."""
-    return _binding.bind(resolve_family(weight), nodes, sigma, points, k_support, indices)
+    return _binding.bind(resolve_family(weight), nodes, sigma, points, k_support, indices,
+                         surface)  # fmt: skip
