@@ -5,8 +5,10 @@
 ``distance="euclidean"`` and ``"geodesic"``, random node motions (rotations up to 0.3 rad,
 translations of 2% of the diagonal, one seed), and short segments ``a -> b`` inside the
 mesh's faces (``a`` sampled on the surface, ``b`` a step of 1e-5 of the diagonal in the
-plane of ``a``'s face). A continuous blend keeps ``|D(a) - D(b)| / |a - b|`` near the
-motions' own stretch; a jump of the blend shows as a ratio of its size over 1e-5.
+plane of ``a``'s face), and one segment of that length across the midpoint of every edge,
+along it (from one end's vertex cell into the other's, where a binding through the
+nearest vertex changes its node set). A continuous blend keeps ``|D(a) - D(b)| / |a - b|``
+near the motions' own stretch; a jump of the blend shows as a ratio of its size over 1e-5.
 """
 
 from __future__ import annotations
@@ -50,6 +52,11 @@ def main(argv=None) -> int:
     step /= np.linalg.norm(step, axis=1, keepdims=True)
     h = 1e-5 * diag
     b = a + h * step
+    edges = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]),
+                              axis=1), axis=0)  # fmt: skip
+    p, q = v[edges[:, 0]], v[edges[:, 1]]
+    along = (q - p) / np.linalg.norm(q - p, axis=1, keepdims=True)
+    a_e, b_e = (p + q) / 2 - h / 2 * along, (p + q) / 2 + h / 2 * along
     for distance in ("euclidean", "geodesic"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # budget notes for off-vertex points
@@ -59,12 +66,17 @@ def main(argv=None) -> int:
                 rng.normal(size=(n, 3)) * (0.3 * rng.random((n, 1)) / np.sqrt(3.0)))
             motion = rd.RigidTransforms.from_matrices(
                 rot.as_matrix(), 0.02 * diag * rng.normal(size=(n, 3)))
-            ratio = np.linalg.norm(np.asarray(rd.deform(model, motion, a))
-                                   - np.asarray(rd.deform(model, motion, b)), axis=1) / h
-        print(f"{args.mesh}, {n} nodes, {distance:9s} (K {model.k_support}): "
-              f"max |D(a) - D(b)| / |a - b| = {ratio.max():.3g}, 99.9th percentile "
-              f"{np.quantile(ratio, 0.999):.3g}, 99th {np.quantile(ratio, 0.99):.3g}; "
-              f"{int(np.sum(ratio > 50))} of {len(ratio)} segments above 50", flush=True)
+            ratios = [
+                np.linalg.norm(np.asarray(rd.deform(model, motion, x))
+                               - np.asarray(rd.deform(model, motion, y)), axis=1) / h
+                for x, y in ((a, b), (a_e, b_e))
+            ]  # fmt: skip
+        for what, ratio in zip(("in the faces", "across the edges"), ratios):
+            print(f"{args.mesh}, {n} nodes, {distance:9s} (K {model.k_support}), "
+                  f"{what}: max |D(a) - D(b)| / |a - b| = {ratio.max():.3g}, 99.9th "
+                  f"percentile {np.quantile(ratio, 0.999):.3g}, 99th "
+                  f"{np.quantile(ratio, 0.99):.3g}; {int(np.sum(ratio > 50))} of "
+                  f"{len(ratio)} segments above 50", flush=True)
     return 0
 
 

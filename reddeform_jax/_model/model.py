@@ -317,12 +317,20 @@ class ReducedModel(eqx.Module):
           three nearest other nodes;
         - binding: a vertex binds to its K nodes nearest along the surface (stored with
           the model), with the weight family evaluated on the Euclidean offset
-          ``x - g_j`` as everywhere else. Any other point binds to the node set of its
-          nearest vertex (Euclidean), so a point on a surface denser than the model's
-          binds like the vertex it sits on, and a handle given by vertex positions binds
-          exactly as that vertex. `support_indices` gives these node sets to whatever
-          binds points (`bind`, `rd.deform`); a solve must take its handles' nodes from
-          it too, not from a Euclidean search.
+          ``x - g_j`` as everywhere else. Any other point binds through the face closest
+          to it: to the union of the node sets of the face's three corners, each node's
+          weight multiplied by the barycentric share (at the face's closest point) of
+          the corners whose sets hold it, then normalised. At a vertex that is the
+          vertex's own set, so a handle given by vertex positions binds exactly as that
+          vertex; along the surface the blend is continuous (C1 inside each face, C0
+          across its edges, where both faces give the same shares), so a denser copy of
+          the mesh deforms without creases; off the surface it jumps only where the
+          closest face does (the surface's medial axis). A point cloud (no faces) binds
+          each point through its nearest vertex. `support` gives these nodes and shares
+          to whatever binds points (`bind`, `rd.deform`, a solve's handles, a fit's
+          sources). The closest face is found exactly on the host (`FaceSearch`; through
+          a callback for traced points): a point that is a vertex at once, other points
+          in about 25 us each on 2 cores.
         Keeping the weights Euclidean (and only their supports geodesic) keeps them
         differentiable in the points, nodes and widths, and keeps the energy's
         closed-form pair moments: the energy couples exactly the pairs of the geodesic
@@ -330,8 +338,10 @@ class ReducedModel(eqx.Module):
         node's Gaussian may still reach the other side, but no vertex there is bound to
         it and no pair joins it to nodes there.
 
-        The surface's vertices and their node sets are kept with the model (static),
-        ``(V, k)`` ints and ``(V, 3)`` floats.
+        The surface's vertices, faces and node sets are kept with the model (static):
+        ``(V, k)`` ints and ``(V, 3)`` floats, and per face its corners ``(F, 3)``, the
+        union of their sets ``(F, U)`` (``U``: `slots`) and which corners hold each
+        slot ``(F, U, 3)``.
 
         Raises `ValueError` as `from_points` does, and for faces of the wrong shape,
         non-integer, NaN or out-of-range indices, or fewer nodes than the surface has
