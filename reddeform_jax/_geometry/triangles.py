@@ -57,14 +57,16 @@ def closest_barycentric(corners, points, xp=jnp):
     inner = va + vb + vc
     v_in, w_in = ratio(vb, inner), ratio(vc, inner)
 
-    # The regions, in the order the tests take them (the first that holds wins).
+    # The regions, in the order the tests take them (the first that holds wins). An edge
+    # of length 0 has no region of its own (its tests hold trivially): its ends' do.
     regions = [
         ((d1 <= 0) & (d2 <= 0), (one, zero, zero)),
         ((d3 >= 0) & (d4 <= d3), (zero, one, zero)),
-        ((vc <= 0) & (d1 >= 0) & (d3 <= 0), (1 - v_ab, v_ab, zero)),
+        ((vc <= 0) & (d1 >= 0) & (d3 <= 0) & (d1 - d3 > 0), (1 - v_ab, v_ab, zero)),
         ((d6 >= 0) & (d5 <= d6), (zero, zero, one)),
-        ((vb <= 0) & (d2 >= 0) & (d6 <= 0), (1 - w_ac, zero, w_ac)),
-        ((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0), (zero, 1 - w_bc, w_bc)),
+        ((vb <= 0) & (d2 >= 0) & (d6 <= 0) & (d2 - d6 > 0), (1 - w_ac, zero, w_ac)),
+        ((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0) & ((d4 - d3) + (d5 - d6) > 0),
+         (zero, 1 - w_bc, w_bc)),
     ]
     out = (1 - v_in - w_in, v_in, w_in)
     for holds, coords in reversed(regions):

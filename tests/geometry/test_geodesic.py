@@ -314,8 +314,14 @@ def test_traced_points_on_a_mesh_bind_as_concrete_ones():
     moved = rd.RigidTransforms.from_matrices(
         np.tile(np.eye(3), (m.num_nodes, 1, 1)), 0.05 * rng.normal(size=(m.num_nodes, 3))
     )
+    concrete = np.asarray(rd.deform(m, moved, near))
     np.testing.assert_allclose(np.asarray(jax.jit(lambda x: rd.deform(m, moved, x))(near)),
-                               np.asarray(rd.deform(m, moved, near)), atol=1e-12)  # fmt: skip
+                               concrete, atol=1e-12)  # fmt: skip
+    # Under vmap the host search answers the batch in one call.
+    both = jax.jit(jax.vmap(lambda x: rd.deform(m, moved, x)))(jnp.stack([near, v[:300]]))
+    np.testing.assert_allclose(np.asarray(both[0]), concrete, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(both[1]), np.asarray(rd.deform(m, moved, v[:300])),
+                               atol=1e-12)  # fmt: skip
     grad = jax.grad(lambda mm: jnp.sum(rd.deform(mm, moved, near) ** 2))(m)
     assert np.all(np.isfinite(np.asarray(grad.nodes)))
     assert np.all(np.isfinite(np.asarray(grad.sigma)))
