@@ -95,6 +95,9 @@ class FaceSearch:
     centroid-to-corner distances, so a mesh with a few large faces keeps a tight bound.
     A face none of whose samples lies nearer than ``r`` is at least ``r - h`` away.
 
+    A face found within ``1e-12`` of the mesh's extent of a point is taken without proof:
+    a point on the surface rarely needs more than the first candidates.
+
     A point that is one of the mesh's vertices takes a face of that vertex at once (its
     closest point is the vertex itself, on every face around it): the common case of a
     mesh's own vertices and of handles given as vertex positions skips the search.
@@ -119,6 +122,7 @@ class FaceSearch:
             grid = np.einsum("sv,fvd->fsd", beta, corners[which])
             samples.append(grid.reshape(-1, 3))
             owner.append(np.repeat(which, len(beta)))
+        self.tie = 1e-12 * float(np.ptp(self.vertices, axis=0).max(initial=0.0))
         self.owner = np.concatenate(owner)
         self.tree = scipy.spatial.cKDTree(np.concatenate(samples))
         self.vertex_tree = scipy.spatial.cKDTree(self.vertices)
@@ -148,7 +152,10 @@ class FaceSearch:
             best = np.argmin(d2, axis=1)
             rows = np.arange(len(todo))
             face[todo] = cand[rows, best]
-            proved = (k == num_samples) | (np.sqrt(d2[rows, best]) <= far[:, -1] - self.h)
+            dist = np.sqrt(d2[rows, best])
+            # A face within `tie` (1e-12 of the mesh's extent) is as close as any: the
+            # binding is continuous across the faces it could otherwise take.
+            proved = (k == num_samples) | (dist <= far[:, -1] - self.h) | (dist <= self.tie)
             todo = todo[~proved]
             k = min(4 * k, num_samples)
         return face

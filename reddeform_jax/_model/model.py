@@ -329,8 +329,9 @@ class ReducedModel(eqx.Module):
           each point through its nearest vertex. `support` gives these nodes and shares
           to whatever binds points (`bind`, `rd.deform`, a solve's handles, a fit's
           sources). The closest face is found exactly on the host (`FaceSearch`; through
-          a callback for traced points): a point that is a vertex at once, other points
-          in about 25 us each on 2 cores.
+          a callback for traced points), per point on 2 cores: under 1 us for a vertex,
+          about 8 us for a point on a face, 50-110 us for one 1% of the diagonal off
+          the surface (the bunny and the armadillo).
         Keeping the weights Euclidean (and only their supports geodesic) keeps them
         differentiable in the points, nodes and widths, and keeps the energy's
         closed-form pair moments: the energy couples exactly the pairs of the geodesic
