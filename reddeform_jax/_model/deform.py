@@ -101,7 +101,8 @@ def deform(
 ) -> Float[Array, "N 3"]:
     """Deform ``points`` `(N, 3)` by the blend of the node-centred ``transforms``.
 
-    Each point is bound to its ``model.k_support`` nearest nodes by a KD-tree: at once when
+    Each point is bound to its ``model.k_support`` nearest nodes by a KD-tree (a model of
+    a mesh: to its closest face's corners' nodes, `ReducedModel.support`): at once when
     the points and the model are not traced (closed over by a `jax.jit` included: then
     the compiled function only blends), through a host callback when they are (on CPU;
     see `nearest_nodes`); pass ``binding`` from `ReducedModel.bind` to reuse one. Cost

@@ -244,7 +244,7 @@ class PointSet(AbstractQuadrature):
     Restricting the densities to these points is the "shape-aware" energy: it penalises
     differences only where there is material. Each point sees the nodes the model binds
     it to (its ``model.k_support`` nearest in space, or along the surface for a geodesic
-    model: `ReducedModel.support_indices`), so the cost is O(M K^2) plus the
+    model: `ReducedModel.support`), so the cost is O(M K^2) plus the
     nearest-node search (a KD-tree, on the host also inside a trace); terms whose nodes
     share no point get zero mass.
 
