@@ -199,9 +199,10 @@ def voronoi(graph, sources) -> tuple[np.ndarray, np.ndarray]:
 
 
 def nearest_sources(
-    graph, sources: np.ndarray, k: int, radius: float
+    graph, sources: np.ndarray, k: int, radius: float, targets: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The ``k`` nearest ``sources`` of every vertex in edge-path distance, nearest first.
+    """The ``k`` nearest ``sources`` of every vertex in edge-path distance, nearest first
+    (of the vertices ``targets`` alone, where given: their rows are all that is merged).
 
     Returns positions in ``sources`` `(N, k)` (-1 where the vertex's component holds fewer
     than ``k`` sources) and their distances `(N, k)` (``inf`` there); equal distances are
@@ -215,12 +216,13 @@ def nearest_sources(
     """
     sources = np.asarray(sources, dtype=np.int64)
     n, m = graph.shape[0], len(sources)
+    rows = np.arange(n) if targets is None else np.asarray(targets, dtype=np.int64)
     _, labels = components(graph)
     per_component = np.bincount(labels[sources], minlength=labels.max() + 1)
-    want = np.minimum(k, per_component[labels])
+    want = np.minimum(k, per_component[labels[rows]])
     chunk = max(1, _CHUNK_ELEMENTS // max(n, 1))
-    best_d = np.full((n, k), np.inf)
-    best_i = np.full((n, k), -1, dtype=np.int64)
+    best_d = np.full((len(rows), k), np.inf)
+    best_i = np.full((len(rows), k), -1, dtype=np.int64)
     active = np.arange(m)
     limit = float(radius) if radius > 0 else np.inf
     while True:
@@ -228,8 +230,9 @@ def nearest_sources(
         best_d[stale], best_i[stale] = np.inf, -1
         for start in range(0, len(active), chunk):
             part = active[start:start + chunk]
-            d = np.concatenate([best_d, dijkstra(graph, sources[part], limit=limit).T], 1)
-            i = np.concatenate([best_i, np.broadcast_to(part, (n, len(part)))], 1)
+            reached = dijkstra(graph, sources[part], limit=limit)
+            d = np.concatenate([best_d, (reached if targets is None else reached[:, rows]).T], 1)
+            i = np.concatenate([best_i, np.broadcast_to(part, (len(rows), len(part)))], 1)
             keep = np.argpartition(d, k - 1, axis=1)[:, :k]
             best_d = np.take_along_axis(d, keep, 1)
             best_i = np.take_along_axis(i, keep, 1)
@@ -238,7 +241,7 @@ def nearest_sources(
             break
         limit *= 2.0
         reach = scipy.sparse.csgraph.dijkstra(
-            graph, directed=True, indices=short, limit=limit, min_only=True
+            graph, directed=True, indices=rows[short], limit=limit, min_only=True
         )
         active = np.flatnonzero(np.isfinite(reach[sources]))
     best_i[~np.isfinite(best_d)] = -1

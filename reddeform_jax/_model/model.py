@@ -89,7 +89,7 @@ class _Surface:
         self.vertices = StaticArray(vertices)
         self.support = StaticArray(support.astype(np.int32))
         self.faces = self.face_nodes = self.face_member = self.far = self.search = None
-        self.every_node_bound = support.shape[1] <= k_support
+        self.every_node_bound = k_support >= num_nodes  # no node lies beyond a set
         if len(faces):
             self.faces = StaticArray(faces.astype(np.int32))
             nodes, member = face_node_sets(faces, support[:, :k_support], num_nodes)
@@ -408,16 +408,22 @@ class ReducedModel(eqx.Module):
         kg = min(k_neighbors, n - 1) + 1  # a node finds itself first
         cover = float(np.max(_geodesic.voronoi(graph, chosen)[0]))
 
-        def nearest_along(k):
+        def nearest_along(k, targets=None):
             radius = cover * max(2.0, np.sqrt(k)) if np.isfinite(cover) else np.inf
-            return _geodesic.nearest_sources(graph, chosen, k, radius)
+            return _geodesic.nearest_sources(graph, chosen, k, radius, targets)
 
-        given = DEFAULT_K_SUPPORT if k_support is None else k_support
-        k = max(support_size(family, given, n), kg, min(4, n))
-        near, dist = nearest_along(k)
+        # The nodes' own nearest nodes (the graph, the widths) first; every vertex's
+        # once K is known (with a given K, all at once: it is known now).
+        k = max(kg, min(4, n))
+        near = None
+        if k_support is None:
+            own, own_dist = nearest_along(k, chosen)
+        else:
+            k = max(k, support_size(family, k_support, n))
+            near, dist = nearest_along(k)
+            own, own_dist = near[chosen], dist[chosen]
 
         # Energy graph: each node's kg - 1 nearest others along the surface.
-        own = near[chosen]
         rows = np.repeat(np.arange(n), kg - 1)
         cols = own[:, 1:kg].reshape(-1)
         ok = cols >= 0
@@ -427,7 +433,7 @@ class ReducedModel(eqx.Module):
         # node alone in its component).
         spacing = _node_spacing(nodes, pts)
         if n > 1:
-            d3 = dist[chosen, 1:min(4, n)]
+            d3 = own_dist[:, 1:min(4, n)]
             has = np.isfinite(d3).all(axis=1)
             spacing[has] = d3[has].mean(axis=1)
         widths = _explicit_widths(family.default_width(spacing) * width_scale, sigma, n)
@@ -441,8 +447,8 @@ class ReducedModel(eqx.Module):
             k_support = _derive_k_support(family, nodes, widths, pts, None)
         k_support = min(k_support, n)
         ks = min(k_support + family.extra_lookup, n)
-        if ks > near.shape[1]:
-            near, dist = nearest_along(ks)
+        if near is None or ks > near.shape[1]:
+            near, _ = nearest_along(ks)
         support = near[:, :ks]
         short = np.flatnonzero((support < 0).any(axis=1))
         if len(short):  # a component with fewer than ks nodes: fill from the nearest others
@@ -516,7 +522,7 @@ class ReducedModel(eqx.Module):
         inside one, the first raise at run time (`equinox.error_if`), never a silent NaN,
         and the second is the value `Binding.dropped`. A concrete binding of ball
         supports keeps only as many columns as some point has nodes of positive weight
-        (`reddeform_jax._weights.binding.compacted`); a traced one has `k_support`.
+        (`reddeform_jax._weights.binding.compacted`); a traced one has `slots`.
         """
         points = check_points(points, "points", dtype=self.nodes.dtype)
         indices, surface = self.support(points)
