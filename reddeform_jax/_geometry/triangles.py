@@ -7,9 +7,9 @@
 - `FaceSearch`: the face of a mesh closest to every point, exact, on the host: a KD-tree of
   samples on the faces proposes candidates, and a bound proves them (`FaceSearch`); points
   the first candidates do not prove are searched again with more.
-- `closest_faces`: the search, also from inside a trace, by `jax.pure_callback`, which
-  remembers its last query (a compiled function called again with the same points skips
-  the search).
+- `LastQuery`: a host function for `jax.pure_callback` (the search from inside a trace)
+  that remembers its last query, so that a compiled function called again with the same
+  points skips the search.
 
 Ties (a point equally near two faces, such as one on a shared edge) go to either face;
 `closest_barycentric` makes the choice harmless where the faces share the closest point.
@@ -17,11 +17,13 @@ Ties (a point equally near two faces, such as one on a shared edge) go to either
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.spatial
-from jaxtyping import Array, ArrayLike, Int
+from jaxtyping import ArrayLike
 
 # Candidate faces proposed per point before the bound is checked.
 _CANDIDATES = 8
@@ -160,33 +162,23 @@ class FaceSearch:
             k = min(4 * k, num_samples)
         return face
 
-class _HostFaceSearch:
-    """The host side of `callback_closest_faces`: points `(..., N, 3)` -> `(..., N)`,
-    remembering its last query (copies of its inputs and answer: the buffers it is handed
-    are not its own). One instance belongs to one traced call site."""
+class LastQuery:
+    """A host function of points, for `jax.pure_callback`, that answers a repeated query
+    from its memory: ``fn(points)`` for points `(..., N, 3)` (a tuple of arrays or one),
+    computed again only when the points change. It keeps copies of the points and the
+    answer (the buffers it is handed are not its own); one instance belongs to one traced
+    call site."""
 
-    def __init__(self, search: FaceSearch):
-        self.search = search
-        self._last = None  # (points, faces); replaced whole, so reads are atomic
+    def __init__(self, fn: Callable):
+        self.fn = fn
+        self._last = None  # (points, answer); replaced whole, so reads are atomic
 
-    def __call__(self, points: ArrayLike) -> np.ndarray:
+    def __call__(self, points: ArrayLike):
         points = np.asarray(points)
         last = self._last
         if last is not None and np.array_equal(last[0], points):
             return last[1]
-        out = self.search(points.reshape(-1, 3)).reshape(points.shape[:-1])
-        self._last = (np.array(points), out.copy())
+        out = self.fn(points)
+        self._last = (np.array(points), jax.tree_util.tree_map(np.copy, out))
         return out
 
-
-def closest_faces(search: FaceSearch, points) -> Int[Array, " N"]:
-    """The closest face `(N,)` int32 of each of ``points`` `(N, 3)`: at once for concrete
-    points, through a host callback for traced ones (under jit, vmap and autodiff; the
-    faces are piecewise constant, so no gradient flows through them)."""
-    if not isinstance(points, jax.core.Tracer):
-        with jax.ensure_compile_time_eval():
-            return jnp.asarray(search(np.asarray(points)))
-    points = jax.lax.stop_gradient(points)
-    shape = jax.ShapeDtypeStruct(points.shape[:-1], jnp.int32)
-    return jax.pure_callback(_HostFaceSearch(search), shape, points,
-                             vmap_method="expand_dims")  # fmt: skip

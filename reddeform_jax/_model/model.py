@@ -14,7 +14,7 @@ from jaxtyping import Array, Float
 from .._geometry import geodesic as _geodesic, graph as _graph, sampling as _sampling
 from .._geometry.neighbours import nearest_nodes
 from .._geometry.static import StaticArray
-from .._geometry.triangles import FaceSearch, closest_faces
+from .._geometry.triangles import FaceSearch, LastQuery
 from .._geometry.validate import check_choice, check_points, check_positive_int, is_traced
 from .._weights.binding import (
     Binding,
@@ -74,26 +74,26 @@ class _Surface:
     """What a geodesic model binds through (static, hashed once): the surface's distinct
     vertices `(V, 3)` and each one's nodes `(V, k)`, nearest along the surface first, and
     for a mesh its faces `(F, 3)` with their node sets (`face_node_sets`: `(F, U)` and
-    which corners hold them, `(F, U, 3)`) and the search for a point's closest face.
+    which corners hold them, `(F, U)` bits) and the search for a point's closest face.
 
     ``k`` is `reddeform_jax._weights.binding.support_size`: one more than K for `embedded`,
     whose ``d_max`` is the distance to the last of them, and for families with ball
     supports, whose binding checks the last one.
     """
 
-    __slots__ = ("vertices", "support", "faces", "face_nodes", "face_member", "far",
+    __slots__ = ("vertices", "support", "faces", "face_nodes", "face_held", "far",
                  "every_node_bound", "search", "_hash")  # fmt: skip
 
     def __init__(self, vertices: np.ndarray, support: np.ndarray, faces: np.ndarray,
                  k_support: int, num_nodes: int):  # fmt: skip
         self.vertices = StaticArray(vertices)
         self.support = StaticArray(support.astype(np.int32))
-        self.faces = self.face_nodes = self.face_member = self.far = self.search = None
+        self.faces = self.face_nodes = self.face_held = self.far = self.search = None
         self.every_node_bound = k_support >= num_nodes  # no node lies beyond a set
         if len(faces):
             self.faces = StaticArray(faces.astype(np.int32))
-            nodes, member = face_node_sets(faces, support[:, :k_support], num_nodes)
-            self.face_nodes, self.face_member = StaticArray(nodes), StaticArray(member)
+            nodes, held = face_node_sets(faces, support[:, :k_support], num_nodes)
+            self.face_nodes, self.face_held = StaticArray(nodes), StaticArray(held)
             self.far = StaticArray(support[:, -1].astype(np.int32))
             self.search = FaceSearch(vertices, faces)
         self._hash = hash((self.vertices, self.support, self.faces))
@@ -105,22 +105,36 @@ class _Surface:
 
     def bound_through_faces(self, points, dtype):
         """``points`` `(N, 3)` on a mesh: their nodes `(N, U)` and `SurfaceSupport`,
-        concrete for concrete points (numpy gathers), else gathered in the trace."""
-        face = closest_faces(self.search, points)
-        concrete = not is_traced(face)
-        xp = np if concrete else jnp
-        face = np.asarray(face) if concrete else face
-        tables = (self.face_nodes, self.face_member, self.faces)
-        nodes, member, corners = (xp.asarray(t.array)[face] for t in tables)
-        far = None
-        if self.far is not None:
-            far = xp.asarray(self.far.array)[corners]
-        corners = xp.asarray(self.vertices.array)[corners]
-        with jax.ensure_compile_time_eval():
-            surface = SurfaceSupport(jnp.asarray(member, dtype), jnp.asarray(corners, dtype),
-                                     None if far is None else jnp.asarray(far),
-                                     self.every_node_bound)  # fmt: skip
-            return jnp.asarray(nodes), surface
+        concrete for concrete points; for traced ones, one host callback (`LastQuery`)
+        answers the whole support, so that the program holds none of the face tables."""
+        if not is_traced(points):
+            with jax.ensure_compile_time_eval():
+                return self._support_of(*self._host_support(np.asarray(points)), dtype)
+        points = jax.lax.stop_gradient(points)
+        u, lead = self.slots, points.shape[:-1]
+        shapes = (jax.ShapeDtypeStruct(lead + (u,), jnp.int32),
+                  jax.ShapeDtypeStruct(lead + (u,), jnp.uint8),
+                  jax.ShapeDtypeStruct(lead + (3, 3), self.vertices.array.dtype),
+                  jax.ShapeDtypeStruct(lead + (3,), jnp.int32))  # fmt: skip
+        found = jax.pure_callback(LastQuery(self._host_support), shapes, points,
+                                  vmap_method="expand_dims")  # fmt: skip
+        return self._support_of(*found, dtype)
+
+    def _host_support(self, points: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Host code: for points `(..., N, 3)`, the nodes `(..., N, U)` of their closest
+        faces, which corners hold them `(..., N, U)` (bits), the corners `(..., N, 3, 3)` and
+        the corners' far nodes `(..., N, 3)` (zeros where the family needs none)."""
+        face = self.search(points.reshape(-1, 3)).reshape(points.shape[:-1])
+        corner = self.faces.array[face]
+        far = np.zeros(corner.shape, np.int32) if self.far is None else self.far.array[corner]
+        return (self.face_nodes.array[face], self.face_held.array[face],
+                self.vertices.array[corner], far)  # fmt: skip
+
+    def _support_of(self, nodes, held, corners, far, dtype):
+        surface = SurfaceSupport(jnp.asarray(held), jnp.asarray(corners, dtype),
+                                 None if self.far is None else jnp.asarray(far),
+                                 self.every_node_bound)  # fmt: skip
+        return jnp.asarray(nodes), surface
 
     def __hash__(self):
         return self._hash
@@ -342,7 +356,7 @@ class ReducedModel(eqx.Module):
         The surface's vertices, faces and node sets are kept with the model (static):
         ``(V, k)`` ints and ``(V, 3)`` floats, and per face its corners ``(F, 3)``, the
         union of their sets ``(F, U)`` (``U``: `slots`) and which corners hold each
-        slot ``(F, U, 3)``.
+        slot ``(F, U)`` (bits).
 
         Raises `ValueError` as `from_points` does, and for faces of the wrong shape,
         non-integer, NaN or out-of-range indices, or fewer nodes than the surface has

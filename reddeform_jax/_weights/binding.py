@@ -15,7 +15,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import scipy.spatial
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Float, Int, UInt8
 
 from .._geometry.compiled import jit
 from .._geometry.neighbours import nearest_nodes
@@ -53,14 +53,15 @@ class SurfaceSupport(eqx.Module):
     is ``m_j(x) w_j(x)`` before normalisation.
 
     **Fields:**
-    - `member`: `(N, U, 3)` float, 1 where the slot's node is in that corner's set.
+    - `held`: `(N, U)` uint8, bit ``v`` set where corner ``v``'s set holds the slot's node
+      (a padding slot has none: its share and weight are 0).
     - `corners`: `(N, 3, 3)` the corners of each point's face.
     - `far`: `(N, 3)` int, each corner's first node beyond its set (for families with
       `extra_lookup`, whose reach is then ``sum_v beta_v reach_v``), or None;
       `every_node_bound` (static): the sets hold every node, and `far` is their last.
     """
 
-    member: Float[Array, "N U 3"]
+    held: UInt8[Array, "N U"]
     corners: Float[Array, "N 3 3"]
     far: Int[Array, "N 3"] | None = None
     every_node_bound: bool = eqx.field(static=True, default=False)
@@ -68,13 +69,15 @@ class SurfaceSupport(eqx.Module):
     def shares(self, points) -> tuple[Float[Array, "N U"], Float[Array, "N 3"]]:
         """``m_j(x)`` `(N, U)` of every slot, and the barycentric coordinates `(N, 3)`."""
         beta = closest_barycentric(self.corners, points)
-        return jnp.einsum("nuv,nv->nu", self.member, beta), beta
+        # Three masks of (N, U), not a product over a minor axis of 3 (2.4x slower).
+        share = sum(beta[:, v, None] * ((self.held >> v) & 1).astype(beta.dtype)
+                    for v in range(3))  # fmt: skip
+        return share, beta
 
     def reordered(self, order: np.ndarray) -> SurfaceSupport:
         """The slots taken in ``order`` `(N, U')` (concrete)."""
-        member = np.take_along_axis(np.asarray(self.member), order[..., None], axis=1)
-        return SurfaceSupport(jnp.asarray(member), self.corners, self.far,
-                              self.every_node_bound)
+        held = np.take_along_axis(np.asarray(self.held), order, axis=1)
+        return SurfaceSupport(jnp.asarray(held), self.corners, self.far, self.every_node_bound)
 
 
 def has_ball_support(family) -> bool:
@@ -229,9 +232,10 @@ def _weights(family, offsets, sigma):
 def face_node_sets(faces: np.ndarray, vertex_sets: np.ndarray, num_nodes: int):
     """For every face `(F, 3)`, the union of its corners' node sets ``vertex_sets`` `(V, K)`
     (distinct nodes, corner 0's set first, in its order, then what corners 1 and 2 add),
-    padded to the widest union ``U`` with distinct nodes that no corner holds; and whether
-    each corner holds each slot's node. Returns `(F, U)` int32 and `(F, U, 3)` bool (a
-    padding slot is held by no corner, so its share and weight are 0). Host code."""
+    padded to the widest union ``U`` with distinct nodes that no corner holds; and which
+    corners hold each slot's node. Returns `(F, U)` int32 and `(F, U)` uint8 with bit
+    ``v`` set where corner ``v`` holds it (a padding slot is held by none, so its share
+    and weight are 0). Host code."""
     faces = np.asarray(faces, dtype=np.int64)
     sets = np.asarray(vertex_sets, dtype=np.int64)
     k = sets.shape[1]
@@ -246,11 +250,11 @@ def face_node_sets(faces: np.ndarray, vertex_sets: np.ndarray, num_nodes: int):
     at = at[:, :width]
     real = at < 3 * k
     union = np.take_along_axis(joined, np.minimum(at, 3 * k - 1), axis=1)
-    member = np.zeros(union.shape + (3,), dtype=bool)
+    held = np.zeros(union.shape, dtype=np.uint8)
     for start in range(0, len(faces), 4096):  # bounded memory
         rows = slice(start, start + 4096)
-        held = union[rows, :, None, None] == sets[faces[rows]][:, None, :, :]
-        member[rows] = held.any(axis=-1) & real[rows, :, None]
+        corner = (union[rows, :, None, None] == sets[faces[rows]][:, None, :, :]).any(-1)
+        held[rows] = (corner & real[rows, :, None]) @ np.array([1, 2, 4], dtype=np.uint8)
     if not real.all():
         # Padding: the lowest node ids that the row lacks (among the first 2U ids, or all
         # nodes where there are fewer, at least U - |union| of them are missing).
@@ -263,4 +267,4 @@ def face_node_sets(faces: np.ndarray, vertex_sets: np.ndarray, num_nodes: int):
             slot = np.cumsum(~real[rows], axis=1) - 1
             pad = np.take_along_axis(spare, np.maximum(slot, 0), axis=1)
             union[rows] = np.where(real[rows], union[rows], pad)
-    return union.astype(np.int32), member
+    return union.astype(np.int32), held

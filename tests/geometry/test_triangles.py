@@ -73,25 +73,29 @@ def test_face_search_is_exact():
     np.testing.assert_allclose(all_d2[np.arange(len(x)), face], all_d2.min(axis=1), atol=1e-14)
 
 
-def test_traced_face_search_agrees_and_remembers_its_query():
+def test_a_traced_search_agrees_and_remembers_its_query():
     mesh = trimesh.creation.icosphere(subdivisions=2)
     v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
     search = T.FaceSearch(v, f)
     x = np.random.default_rng(3).normal(size=(50, 3))
-    want = np.asarray(T.closest_faces(search, x))
+    want = search(x)
+    calls = []
 
-    class Counting(T.FaceSearch):
-        calls = 0
+    def counted(points):
+        calls.append(points.shape)
+        return search(points.reshape(-1, 3)).reshape(points.shape[:-1])
 
-        def __call__(self, points):
-            self.calls += 1
-            return super().__call__(points)
+    def traced(p):
+        shape = jax.ShapeDtypeStruct(p.shape[:-1], jnp.int32)
+        return jax.pure_callback(T.LastQuery(counted), shape, p, vmap_method="expand_dims")
 
-    spy = Counting(v, f)
-    fn = jax.jit(lambda p: T.closest_faces(spy, p))
+    fn = jax.jit(traced)
     np.testing.assert_array_equal(np.asarray(fn(x)), want)
     np.testing.assert_array_equal(np.asarray(fn(x)), want)
-    assert spy.calls == 1  # the second call's points were the first's
-    batch = jax.jit(jax.vmap(lambda p: T.closest_faces(search, p)))(jnp.stack([x, -x]))
+    assert len(calls) == 1  # the second call's points were the first's
+    np.testing.assert_array_equal(np.asarray(fn(-x)), search(-x))
+    assert len(calls) == 2
+    batch = jax.jit(jax.vmap(traced))(jnp.stack([x, -x]))
+    assert calls[-1] == (2, 50, 3)  # the batch in one call
     np.testing.assert_array_equal(np.asarray(batch[0]), want)
-    np.testing.assert_array_equal(np.asarray(batch[1]), np.asarray(T.closest_faces(search, -x)))
+    np.testing.assert_array_equal(np.asarray(batch[1]), search(-x))
