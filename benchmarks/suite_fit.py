@@ -210,9 +210,16 @@ def rd_fit(scene: FitScene) -> np.ndarray:
     a model of `FIT_NODES` nodes built on the rest vertices (inside the timing), the
     rest mesh's vertex normals as source normals, the scan's normals, the landmarks."""
     import reddeform_jax as rd
+
+    return fit_with(rd.ReducedModel.from_points(scene.vertices, num_nodes=FIT_NODES, seed=0),
+                    scene)
+
+
+def fit_with(model, scene: FitScene) -> np.ndarray:
+    """`rd_fit`'s call of `reddeform_jax.fit` on a given ``model`` of the rest vertices."""
+    import reddeform_jax as rd
     from reddeform_jax._io.scan import face_normals_at_vertices
 
-    model = rd.ReducedModel.from_points(scene.vertices, num_nodes=FIT_NODES, seed=0)
     landmarks = None
     if scene.landmarks is not None:
         landmarks = (scene.landmarks, scene.landmark_targets)
@@ -232,6 +239,10 @@ METHODS: dict[str, Callable[[FitScene], np.ndarray]] = {
 }
 #: Methods that are references, not candidates for the targets.
 BASELINES = frozenset({SUMNER, "trimesh nricp_amberg"})
+
+#: The throughput row: the first scene's pose scanned with this many points, fitted by
+#: `fit_with` on a model of this many nodes built once, each warm fit within the goal.
+THROUGHPUT_POINTS, THROUGHPUT_NODES, THROUGHPUT_GOAL_S = 10_000, 300, 0.1
 
 
 # ---------------------------------------------------------------------------------------
@@ -318,6 +329,13 @@ def run(ctx: C.Context, methods: dict | None = None):
                 f"{scene.name}: {name} time", "<= 0.1 x nricp_sumner's time",
                 f"{C.fmt_ratio(row['time_ratio_vs_sumner'], 0.1)} x ({C.fmt_t(_time(row))} vs "
                 f"{C.fmt_t(_time(ref))})", row["time_ratio_vs_sumner"] <= 0.1))
+    if methods.get("rd.fit") is rd_fit:  # the row fits with rd_fit's settings
+        row = _throughput(ctx, scenes[0])
+        rows.append(row)
+        targets.append(C.target(
+            f"{row['scene']}: warm rd.fit", f"<= {THROUGHPUT_GOAL_S * 1e3:g} ms per fit",
+            f"{C.fmt_t(row['time_median_s'])} (first call {C.fmt_t(row['first_s'])})",
+            row["time_median_s"] <= THROUGHPUT_GOAL_S))
     if all(name in BASELINES for name in methods):
         targets.append(C.target(
             "every scene: a fit against nricp_sumner",
@@ -339,8 +357,33 @@ def run(ctx: C.Context, methods: dict | None = None):
         f"{repeats} further rounds, each calling every method once in turn (interleaved, "
         f"so that the shared machine's load falls on all alike), as many as fit in "
         f"{TIME_BUDGET_S:.0f} s per scene (time_runs says how many). The ratios use "
-        "time_median_s where measured, else first_s.")
+        "time_median_s where measured, else first_s. The throughput row scans the first "
+        "scene's pose afresh and fits it with rd.fit's settings above on a model built "
+        "once, outside the timing; its time_* are warm calls after the first.")
     return rows, targets, notes
+
+
+def _throughput(ctx: C.Context, scene: FitScene) -> dict:
+    """The throughput row: ``scene``'s pose scanned afresh with `THROUGHPUT_POINTS` points,
+    fitted on a model of `THROUGHPUT_NODES` nodes built outside the timing; the first
+    call (with compilation), then warm calls."""
+    import reddeform_jax as rd
+
+    # A smoke run takes the scene's own sizes, whose fit is compiled already.
+    num = ctx.pick(THROUGHPUT_POINTS, THROUGHPUT_POINTS, len(scene.target_points))
+    nodes = ctx.pick(THROUGHPUT_NODES, THROUGHPUT_NODES, FIT_NODES)
+    pts, nrm = scan_surface(scene.truth, scene.faces, num, 0.0025 * scene.diagonal, seed=4)
+    big = dataclasses.replace(scene, name=f"{scene.name.split(':')[0]}: {num} points, "
+                              f"{nodes} nodes", target_points=pts, target_normals=nrm)
+    model = rd.ReducedModel.from_points(scene.vertices, num_nodes=nodes, seed=0)
+    ctx.advance(f"{big.name}: rd.fit")
+    timings = _timed_interleaved(ctx, big, {"rd.fit": lambda s: fit_with(model, s)},
+                                 ctx.pick(7, 3, 1), TIME_BUDGET_S)["rd.fit"]
+    mean, worst = vertex_error_pct(big, timings["out"])
+    row = {"scene": big.name, "method": "rd.fit, model built once", "vertices":
+           len(big.vertices), "target_points": num, "outliers": 0, "landmarks": 0,
+           "first_s": timings["first"], "mean_error_pct": mean, "max_error_pct": worst}
+    return {**row, **C.stats_row("time", timings)}
 
 
 def _time(row: dict) -> float:
