@@ -12,6 +12,9 @@ noise, each with its triangle's normal. The posed vertices are the truth. Scenes
 - ``large motion + landmarks``: a 90-degree pose of the top fifth, the whole surface, and
   landmarks: vertices picked by farthest-point sampling with their true positions.
 
+A throughput row follows: the first scene's pose scanned afresh with 10k points, fitted
+as ``rd.fit`` is here but on a 300-node model built once, its warm time against 100 ms.
+
 Methods take a `FitScene` and return the fitted source vertices `(V, 3)`: `METHODS` maps
 a row's name to that callable, so another method is one function and one entry; every
 method that is not a baseline gets the issue's targets against `nricp_sumner`. The
@@ -241,7 +244,7 @@ METHODS: dict[str, Callable[[FitScene], np.ndarray]] = {
 BASELINES = frozenset({SUMNER, "trimesh nricp_amberg"})
 
 #: The throughput row: the first scene's pose scanned with this many points, fitted by
-#: `fit_with` on a model of this many nodes built once, each warm fit within the goal.
+#: `fit_with` on a model of this many nodes built once, and the goal for a warm fit (s).
 THROUGHPUT_POINTS, THROUGHPUT_NODES, THROUGHPUT_GOAL_S = 10_000, 300, 0.1
 
 
@@ -376,7 +379,6 @@ def _throughput(ctx: C.Context, scene: FitScene) -> dict:
     big = dataclasses.replace(scene, name=f"{scene.name.split(':')[0]}: {num} points, "
                               f"{nodes} nodes", target_points=pts, target_normals=nrm)
     model = rd.ReducedModel.from_points(scene.vertices, num_nodes=nodes, seed=0)
-    ctx.advance(f"{big.name}: rd.fit")
     timings = _timed_interleaved(ctx, big, {"rd.fit": lambda s: fit_with(model, s)},
                                  ctx.pick(7, 3, 1), TIME_BUDGET_S)["rd.fit"]
     mean, worst = vertex_error_pct(big, timings["out"])
