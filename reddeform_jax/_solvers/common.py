@@ -42,6 +42,10 @@ class SolverOptions(eqx.Module):
     # the static configuration, so the compiled program is specific to it.
     progress: Callable | None = eqx.field(static=True, default=None)
     exact_hessian: bool = eqx.field(static=True, default=True)  # `GaussNewton`'s
+    # A fixed budget of steps whose iterate alone is read (a fit's rounds): the last
+    # step's query computes no direction, which no step would take. Its cost: a point
+    # found stationary at the very last step reports `max_steps` instead.
+    budget: bool = eqx.field(static=True, default=False)
 
     @property
     def step_atol(self) -> float:

@@ -98,7 +98,8 @@ class FitResult(eqx.Module):
       distance to the partner, world units), ``"residual"`` (RMS data residual),
       ``"changed"`` (fraction of pairs that changed), ``"moved"`` (max node translation
       in the round, of the node diagonal), ``"scale"`` (robust scale), ``"energy"``
-      (the objective after the round), ``"steps"`` (Gauss-Newton steps).
+      (the objective after the round), ``"steps"`` (Gauss-Newton steps tried, those a
+      backtracking refused included).
     """
 
     transforms: RigidTransforms
@@ -369,7 +370,7 @@ def _loop(params: _Params, support: _Support, spec: _Spec, init: RigidTransforms
         step = jnp.sum((t.translation - c.t.translation) ** 2, axis=-1)
         moved_by = jnp.sqrt(jnp.mean(step)) / node_diag
         energy = sum_squares(problem.residuals(raw.transforms)) * problem.scale**2
-        row = _report_row(c.k, pairs, scale, info, moved_by, energy, raw.num_steps)
+        row = _report_row(c.k, pairs, scale, info, moved_by, energy, raw.num_steps - 1)
         row["changed"] = changed
         if spec.progress is not None:
             jax.debug.callback(lambda k, r: _dispatch(spec.progress, k, r), c.k, row,
@@ -650,7 +651,7 @@ def fit(
     search: str = "auto",
     anneal_rounds: int = 5,
     correspondence_tol: float = 0.01,
-    steps_per_round: int = 3,
+    steps_per_round: int = 2,
     init: RigidTransforms | None = None,
     linear_solver: str = "auto",
     xtol: float = 1e-3,
@@ -770,9 +771,11 @@ def fit(
     round_linear = linear
     if isinstance(linear, (CG, Auto)):
         round_linear = as_linear_solver(linear, cg_rtol=max(linear.cg_rtol, ROUND_CG_RTOL))
-    round_options = SolverOptions(max_steps=steps_per_round, rtol=max(1e-6, floor),
+    # optimistix's first step only evaluates the start: a round of `steps_per_round`
+    # steps is one more of its steps, the last computing no direction (`budget`).
+    round_options = SolverOptions(max_steps=steps_per_round + 1, rtol=max(1e-6, floor),
                                   xtol=max(xtol, floor), linear=round_linear,
-                                  exact_hessian=False)  # fmt: skip
+                                  exact_hessian=False, budget=True)  # fmt: skip
     # The last solve is the one differentiated: its minimiser must be met closely (with
     # exact Newton steps, which converge quadratically where Gauss-Newton's are linear).
     final_options = SolverOptions(max_steps=50, rtol=max(1e-12, floor), xtol=max(1e-10, floor),

@@ -168,6 +168,17 @@ class StructuredNewtonDescent(optx.AbstractDescent):
             (y, jnp.zeros_like(y), jnp.zeros_like(objective), jnp.array(True), state.step + 1,
              objective),
         )  # fmt: skip
+        if self.options.budget:
+            # Query k (from 0) comes at optimistix's step k + 1 at the earliest (from 1),
+            # and its direction is tried at the step after it: query `max_steps - 1`'s
+            # never is, and only its point is kept.
+            unused = state.step >= self.options.max_steps - 1
+            kept = lambda: eqx.tree_at(
+                lambda s: (s.y, s.newton, s.step, s.objective), state,
+                (y, jnp.zeros_like(y), state.step + 1, objective),
+            )  # fmt: skip
+            done = done | unused
+            answer = lambda a=answer: jax.lax.cond(unused, kept, a)
         return jax.lax.cond(done, answer, lambda: self._newton(y, f_info, state, objective))
 
     def _newton(self, y, f_info, state, objective):

@@ -38,6 +38,19 @@ def test_fit_recovers_a_bend(bar):
 
 
 @pytest.mark.slow
+def test_a_round_of_one_step_moves_the_nodes(bar):
+    """`steps_per_round` counts the steps taken: one step a round still fits (optimistix's
+    first step only evaluates the start, so a loop of one step would not move)."""
+    model, pts, truth, scan, normals = bar
+    result = rd.fit(model, pts, scan, target_normals=normals, steps_per_round=1,
+                    max_iterations=3)  # fmt: skip
+    report = {name: np.asarray(v) for name, v in result.report.items()}
+    np.testing.assert_array_equal(report["steps"][:3], 1.0)
+    assert np.all(report["moved"][:3] > 0)
+    assert _error(result, truth) < 0.5 * float(np.mean(np.linalg.norm(pts - truth, axis=1)))
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("data", ["point_to_point", "symmetric"])
 def test_other_data_terms_recover_the_bend(bar, data):
     model, pts, truth, scan, normals = bar

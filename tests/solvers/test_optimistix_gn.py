@@ -69,3 +69,41 @@ def test_the_dense_path_takes_exact_newton_steps():
     assert 2 * int(dense.num_steps) < int(plain.num_steps)
     np.testing.assert_allclose(float(dense.energy), float(cg.energy), rtol=1e-12)
     assert float(dense.energy) <= float(plain.energy)
+
+
+def test_a_budget_of_steps_keeps_the_iterate_and_solves_one_system_fewer(monkeypatch):
+    """A fixed budget of steps (a fit's rounds) keeps the same iterate as a plain run of
+    as many steps, without the last step's linear solve, whose direction no step takes."""
+    import dataclasses
+
+    import jax
+
+    import reddeform_jax._solvers.optimistix_gn as gn
+    from reddeform_jax._app.demo import bar_scene
+
+    solves = []
+    plain_solve = gn.solve_normal
+
+    def counted(*args, **kwargs):
+        jax.debug.callback(lambda: solves.append(1))
+        return plain_solve(*args, **kwargs)
+
+    monkeypatch.setattr(gn, "solve_normal", counted)
+    scene = bar_scene(num_nodes=40, edge=0.25)
+    sources = jnp.asarray(scene.mesh.vertices[scene.handle_indices])
+    prepared = rd.prepare(scene.model, sources, linear_solver="cg", exact_hessian=False)
+    problem = prepared.problem.with_targets(jnp.asarray(scene.targets))
+    init = rd.RigidTransforms.identity(scene.model.num_nodes)
+    counts, answers = [], []
+    for budget in (False, True):
+        options = dataclasses.replace(prepared.spec.options, max_steps=3, budget=budget)
+        solves.clear()
+        raw = gn.gauss_newton(problem, init, options)
+        jax.block_until_ready(raw.transforms)
+        counts.append(len(solves))
+        answers.append(raw)
+    assert counts == [3, 2]
+    assert int(answers[0].num_steps) == int(answers[1].num_steps) == 3
+    for a, b in zip(jax.tree_util.tree_leaves(answers[0].transforms),
+                    jax.tree_util.tree_leaves(answers[1].transforms)):  # fmt: skip
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
