@@ -270,11 +270,12 @@ def _timed_interleaved(ctx, scene, methods: dict, repeats: int, budget_s: float)
         ctx.advance(f"{scene.name}: {name}")
         first, out = call(name)
         stats[name] = {"first": first, "out": out}
-    one_round = sum(st["first"] for st in stats.values())
-    # At least one timed round when any is asked for: a first call that compiles (rd.fit's
-    # take a minute on a loaded machine) must not leave a method with no warm time.
-    rounds = int(min(repeats, max(1 if repeats else 0, budget_s // max(one_round, 1e-9))))
-    for _ in range(rounds):
+    # At least one timed round when any is asked for, then more while the budget lasts,
+    # judged by the warm rounds: the first calls compile (rd.fit's take half a minute).
+    start = time.perf_counter()
+    for done in range(repeats):
+        if done and time.perf_counter() - start >= budget_s * done / (done + 1):
+            break  # another round like the last ones would overrun the budget
         for name in methods:
             ctx.advance(f"{scene.name}: {name} (timed round)")
             elapsed, stats[name]["out"] = call(name)
@@ -298,7 +299,7 @@ def run(ctx: C.Context, methods: dict | None = None):
     if not scenes:
         ctx.log(f"fit suite: the meshes are not under {C.MESH_DIR}: skipped")
         return [], [], f"The shared meshes were not found under {C.MESH_DIR}: suite skipped."
-    repeats = ctx.pick(2, 1, 0)
+    repeats = ctx.pick(3, 1, 0)
     rows, targets = [], []
     for scene in scenes:
         base = {"scene": scene.name, "vertices": len(scene.vertices),
