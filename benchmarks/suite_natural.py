@@ -529,8 +529,8 @@ def run(ctx: C.Context):
     by_name = {r["call"]: r for r in rows}
     targets = []
     # The goals of the issue that asked for these rows: 1.5x where only the transforms are
-    # traced, 2x with the points or the model traced too (their weights are evaluated per
-    # call, which the tuned call's binding holds already).
+    # traced, 2x with the points or the model traced too (their binding goes to and from
+    # the host every call, which the tuned call holds already).
     for name, goal in (("deform: jit closing over model and numpy points", 1.5),
                        ("deform: jit, points traced (same points each call)", 2.0),
                        ("deform: jit, model traced, points closed over", 2.0),
@@ -559,9 +559,10 @@ def run(ctx: C.Context):
              "interleaved one by one with those of the row's tuned call. max_diff: largest "
              "difference from the tuned call's output, over the points' diagonal (deform) or "
              "the output's largest entry (gradients). Rows with traced points or model "
-             "re-evaluate the binding's weights (O(N K), with gathers) every call, which the "
-             "tuned call does not; their search is a host KD-tree callback that answers a "
-             "repeated query from memory (the 'new points' row searches every call). The vmapped "
+             "remember their binding on the host by the content of the points and the "
+             "model's arrays: a call with the same ones sends them to the host and gets the "
+             "binding back, which the tuned call does not; the 'new points' row binds every "
+             "call (its search a host KD-tree callback) and hands the binding over. The vmapped "
              f"solve rows solve {SOLVE_BATCH} target sets per call; their tuned call solves "
              "the same sets one after another with prepared.solve, so their ratio is per "
              "update against the tuned per-update time. steps: Newton steps of the row's "

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.custom_batching import custom_vmap
 from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Array, ArrayLike, Float
 
 from .._geometry.compiled import jit
+from .._geometry.remembered import Memo, remembered
 from .._geometry.rigid import RigidTransforms
 from .._geometry.validate import check_points, is_traced
 from .._weights.families import Binding
@@ -104,11 +107,13 @@ def deform(
     Each point is bound to its ``model.k_support`` nearest nodes by a KD-tree (a model of
     a mesh: to its closest face's corners' nodes, `ReducedModel.support`): at once when
     the points and the model are not traced (closed over by a `jax.jit` included: then
-    the compiled function only blends), through a host callback when they are (on CPU;
-    see `nearest_nodes`); pass ``binding`` from `ReducedModel.bind` to reuse one. Cost
-    O(N K) after binding. Pure, jit-able, vmap-able over transform sets, and differentiable
-    in the transforms, the points and the model's ``nodes`` and ``sigma``. Points outside
-    every node's support are an error.
+    the compiled function only blends); when they are, in the program (the search a host
+    callback on CPU, see `nearest_nodes`), and remembered on the host by the content of
+    the points and the model's arrays, so that a program called again with the same ones
+    fetches the binding (`remembered_binding`). Pass ``binding`` from `ReducedModel.bind`
+    to reuse one. Cost O(N K) after binding. Pure, jit-able, vmap-able over transform
+    sets, and differentiable in the transforms, the points and the model's ``nodes`` and
+    ``sigma``. Points outside every node's support are an error.
     """
     if transforms.quat_wxyz.shape[-2] != model.num_nodes:
         raise ValueError(
@@ -138,4 +143,39 @@ def _points_and_binding(model: ReducedModel, points, binding: Binding | None):
             points = check_points(points, "points")
             if binding is None and not (is_traced(model.nodes) or is_traced(model.sigma)):
                 binding = model.bind(points)
-    return points, model.bind(points) if binding is None else binding
+    return points, remembered_binding(model, points) if binding is None else binding
+
+
+def remembered_binding(model: ReducedModel, points) -> Binding:
+    """``model.bind(points)`` for traced points or a traced model, remembered on the host
+    by the content of the model's arrays and the points (`remembered`): a program called
+    again with the same model and points fetches the binding instead of evaluating every
+    point's weights again (the armadillo, 43k points on 300 nodes: most of a traced
+    deform's time). Its derivatives are `ReducedModel.bind`'s, taken in the program."""
+    memo = Memo()  # this call site's, held by the program it is traced into
+    dynamic, static = eqx.partition((model, points), eqx.is_array)
+
+    def bind_of(dynamic):
+        m, p = eqx.combine(dynamic, static)
+        return m.bind(p)
+
+    @custom_vmap
+    def fetched(dynamic):
+        return remembered(lambda: bind_of(dynamic), jax.lax.stop_gradient(dynamic), memo)
+
+    @fetched.def_vmap
+    def _batched(axis_size, in_batched, dynamic):
+        # A batch of point sets or models binds in the program: the memo holds one value.
+        axes = jax.tree_util.tree_map(lambda b: 0 if b else None, in_batched[0])
+        out = jax.vmap(bind_of, in_axes=(axes,))(dynamic)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    @jax.custom_jvp
+    def bound(dynamic):
+        return fetched(dynamic)
+
+    @bound.defjvp
+    def _derivative(primals, tangents):
+        return jax.jvp(bind_of, primals, tangents)
+
+    return bound(dynamic)

@@ -208,3 +208,62 @@ def test_points_may_be_a_list(setup):
     model, pts = setup
     T = rd.RigidTransforms.identity(model.num_nodes)
     np.testing.assert_allclose(rd.deform(model, T, np.asarray(pts).tolist()), pts, atol=1e-12)
+
+
+def _widened(model, sigma):
+    import equinox as eqx
+
+    return eqx.tree_at(lambda m: m.sigma, model, sigma)
+
+
+def test_a_traced_deform_remembers_its_binding(setup, monkeypatch):
+    """With traced points, or a traced model, a program binds once per content: called
+    again with the same model and points it fetches the binding from the host; other
+    points, or other widths, bind anew. Every call blends as the binding given would."""
+    from reddeform_jax._geometry.remembered import Memo
+
+    stores = []
+    plain = Memo.store
+    monkeypatch.setattr(Memo, "store", lambda self, *a: (stores.append(1), plain(self, *a)))
+    model, pts = setup
+    T = _random_transforms(model.num_nodes, 3)
+    shifted = pts + 1e-3
+    wider = _widened(model, 1.05 * model.sigma)
+    expect = {id(m): {id(p): rd.deform(m, T, p, m.bind(p)) for p in (pts, shifted)}
+              for m in (model, wider)}  # fmt: skip
+    by_points = jax.jit(lambda x: rd.deform(model, T, x))
+    by_model = jax.jit(lambda m: rd.deform(m, T, pts))
+    calls = [(by_points, pts, model, pts), (by_points, pts, model, pts),
+             (by_points, shifted, model, shifted), (by_points, shifted, model, shifted),
+             (by_model, model, model, pts), (by_model, model, model, pts),
+             (by_model, wider, wider, pts)]  # fmt: skip
+    counts = []
+    for fn, arg, m, p in calls:
+        out = fn(arg)
+        jax.effects_barrier()
+        counts.append(len(stores))
+        np.testing.assert_allclose(np.asarray(out), np.asarray(expect[id(m)][id(p)]),
+                                   atol=1e-13)  # fmt: skip
+    assert counts == [1, 1, 2, 2, 3, 3, 4]
+    # A batch of point sets binds in the program, each as its own binding would.
+    both = jax.jit(jax.vmap(lambda x: rd.deform(model, T, x)))(jnp.stack([pts, shifted]))
+    jax.effects_barrier()
+    assert len(stores) == 4
+    for out, p in zip(both, (pts, shifted)):
+        np.testing.assert_allclose(np.asarray(out), np.asarray(expect[id(model)][id(p)]),
+                                   atol=1e-13)  # fmt: skip
+
+
+def test_a_traced_deform_is_differentiated_through_its_weights(setup):
+    """The remembered binding's derivatives are the binding's own: the gradient of a
+    traced deform w.r.t. the points and the widths matches central differences."""
+    model, pts = setup
+    T = _random_transforms(model.num_nodes, 5)
+    loss = jax.jit(lambda x, s: jnp.sum(jnp.sin(rd.deform(_widened(model, s), T, x))))
+    gx, gs = jax.grad(loss, argnums=(0, 1))(pts, model.sigma)
+    rng = np.random.default_rng(2)
+    dx, ds = rng.normal(size=pts.shape), rng.normal(size=model.sigma.shape)
+    h = 1e-6
+    fd = (loss(pts + h * dx, model.sigma + h * ds)
+          - loss(pts - h * dx, model.sigma - h * ds)) / (2 * h)  # fmt: skip
+    assert float(jnp.sum(gx * dx) + jnp.sum(gs * ds)) == pytest.approx(float(fd), rel=1e-6)

@@ -746,7 +746,7 @@ def test_a_traced_set_up_remembers_its_host_work_and_factorisations(pcg_bar, mon
 
     pts, model, src, tg = pcg_bar
     stores, cliques = [], []
-    store, remembered = _solve._Memo.store, _solve._Remembered.__call__
+    store, remembered = _solve.Memo.store, _solve._Remembered.__call__
 
     def counted_store(self, *a):
         stores.append(1)
@@ -758,7 +758,7 @@ def test_a_traced_set_up_remembers_its_host_work_and_factorisations(pcg_bar, mon
         cliques.append(self.calls - before)
         return out
 
-    monkeypatch.setattr(_solve._Memo, "store", counted_store)
+    monkeypatch.setattr(_solve.Memo, "store", counted_store)
     monkeypatch.setattr(_solve._Remembered, "__call__", counted_call)
     fn = jax.jit(lambda m, s, t: rd.solve(m, s, t))
     prepared = rd.prepare(model, src)
