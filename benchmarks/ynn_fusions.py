@@ -1,7 +1,7 @@
 """The library's compile options against XLA's defaults, in one process (not a suite of
 `python -m benchmarks`).
 
-``python -m benchmarks.ynn_fusions [REPEATS]``: three programs, each compiled twice, with
+``python -m benchmarks.ynn_fusions [REPEATS]``: four programs, each compiled twice, with
 XLA's default options and with `reddeform_jax.compile_options()` (YNNPACK fusions for dots
 alone), then timed in turns (``REPEATS`` each, default 7), so that a shared machine's load
 falls on both alike:
@@ -12,7 +12,9 @@ falls on both alike:
 - a warm `rd.fit` of the fit suite's first scene (the bunny posed by libigl ARAP, an 8k
   point noisy scan, 150 nodes, Welsch), its program as `rd.fit` calls it;
 - the armadillo's tuned re-solve (300 nodes, the `natural` suite's nudged handles),
-  `PreparedSolve.solve` inside a jit.
+  `PreparedSolve.solve` inside a jit;
+- the weights of the armadillo's vertices on those 300 nodes, their nodes given: what a
+  traced deformation evaluates when it binds in the program.
 
 Prints the median and minimum of each, and their ratio.
 """
@@ -127,6 +129,14 @@ def main(argv=None) -> int:
     _report("armadillo tuned re-solve, 300 nodes",
             _timed({n: (lambda f=f: f(prepared, nudges[next(count) % 4], start))
                     for n, f in fns.items()}, repeats))  # fmt: skip
+
+    points = jnp.asarray(arm.vertices)
+    table = model.support_indices(points)
+    weights = lambda x, idx: bind(model.family, model.nodes, model.sigma, x, model.slots,
+                                  idx).weights  # fmt: skip
+    fns = {n: jax.jit(weights, compiler_options=o) for n, o in variants.items()}
+    _report(f"armadillo binding weights of traced points ({len(points)} points, 300 nodes)",
+            _timed({n: (lambda f=f: f(points, table)) for n, f in fns.items()}, repeats))
     return 0
 
 
