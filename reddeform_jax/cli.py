@@ -620,9 +620,11 @@ def demo(out_dir="out", *, quiet: bool = False, cache: Path | None = None) -> in
     try:
         obj = _check_output(out / "deformed.obj", ("obj",), "--out")
         png = _check_output(out / "before_after.png", ("png",), "--out")
+        from ._app.compiler import use_quick_compiles
         from ._app.demo import bar_scene
 
         scene = bar_scene()
+        use_quick_compiles(len(scene.mesh.vertices), scene.num_nodes)  # before the backend
         stored = _stored_program(cache, "demo")
         if stored.program is not None:
             _stored_model_line(quiet, stored.program.facts)
@@ -702,6 +704,7 @@ def deform_command(args, *, cache: Path | None = None) -> int:
     """``reddeform deform``: solve for node transforms from handles and deform the mesh."""
     import numpy as np
 
+    from ._app.compiler import use_quick_compiles
     from ._io.handle_file import load_handles
     from ._io.mesh import MESH_SAVE_FORMATS, load_mesh
 
@@ -724,6 +727,7 @@ def deform_command(args, *, cache: Path | None = None) -> int:
     distance = args.distance or ("euclidean" if args.weight == "cells" else "geodesic")
     settings = {"nodes": num_nodes, "weight": args.weight, "distance": distance,
                 "energy": args.energy, "method": args.method, "solver": args.solver}
+    use_quick_compiles(len(rest), num_nodes)  # before JAX's backend: `_stored_program` makes it
     stored = _stored_program(cache, "deform", rest, mesh.faces, indices, settings)
     if stored.program is not None:
         _stored_model_line(args.quiet, stored.program.facts)

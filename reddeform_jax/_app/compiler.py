@@ -12,8 +12,9 @@ XLA reads ``XLA_FLAGS`` once, when JAX creates its backend, and aborts the proce
 flag it does not know, so the flag is added only where the installed jaxlib names it and
 the user's own ``XLA_FLAGS`` does not set it either way.
 
-A command compiles one large program and runs it once: for a small model, LLVM's
-optimisations cost more time than they save (`program_options`).
+A command compiles its programs and runs each of them once: on a small mesh with a small
+model, LLVM's optimisations cost more time than they save, in the solve program
+(`program_options`) and in every program before it (`use_quick_compiles`).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from collections.abc import MutableMapping
 from pathlib import Path
 
 FUSION_EMITTERS = "xla_cpu_use_fusion_emitters"
+BACKEND_LEVEL = "xla_backend_optimization_level"
 
 
 def _jaxlib_knows(flag: str) -> bool:
@@ -69,7 +71,34 @@ def program_options(num_nodes: int) -> dict:
     """The XLA compile options (`jax.jit`'s ``compiler_options``) of a command's solve
     program for a model of ``num_nodes`` nodes: backend optimisation level 0 up to
     `SMALL_MODEL` nodes, XLA's defaults above."""
-    return {"xla_backend_optimization_level": 0} if num_nodes <= SMALL_MODEL else {}
+    return {BACKEND_LEVEL: 0} if num_nodes <= SMALL_MODEL else {}
+
+
+# Up to this many points (with at most `SMALL_MODEL` nodes), every program a command
+# compiles does so without LLVM's optimisations: building the model, binding, the solve's
+# set-up, the solve. A cold `reddeform deform`, interleaved runs with the flag and without
+# on a busy machine (identical outputs): the bunny (3.5k vertices, 200 nodes) 23.2 / 26.5
+# -> 20.9 / 23.7 s, its set-up's program 3.4-4.8 -> 1.3-2.1 s to compile; `reddeform
+# demo` (7k, 60 nodes) 19.7 / 21.0 -> 17.0 / 19.8 s. On the armadillo (43k vertices, 200
+# nodes) the set-up then ran 9 s slower than it compiled faster: 40.4 -> 46.7 s.
+SMALL_MESH = 10_000
+
+
+def use_quick_compiles(num_points: int, num_nodes: int,
+                       environ: MutableMapping[str, str] | None = None) -> bool:  # fmt: skip
+    """For a command on at most `SMALL_MESH` points and `SMALL_MODEL` nodes, add
+    ``--xla_backend_optimization_level=0`` to ``environ["XLA_FLAGS"]`` (default
+    `os.environ`), unless it already sets that level: every program of the process then
+    compiles without LLVM's optimisations. Like `use_fast_cpu_compiles`, it takes effect
+    only before JAX creates its backend. Returns whether ``XLA_FLAGS`` now sets level 0."""
+    environ = os.environ if environ is None else environ
+    flags = environ.get("XLA_FLAGS", "")
+    if BACKEND_LEVEL in flags:
+        return f"--{BACKEND_LEVEL}=0" in flags.split()
+    if num_points > SMALL_MESH or num_nodes > SMALL_MODEL:
+        return False
+    environ["XLA_FLAGS"] = f"{flags} --{BACKEND_LEVEL}=0".strip()
+    return True
 
 
 # The fit program's options. It closes over its model and points, and XLA's constant

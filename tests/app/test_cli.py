@@ -599,6 +599,31 @@ def test_sigint_during_the_solve_exits_130_with_one_line(tmp_path):
     assert sorted(f.name for f in tmp_path.iterdir()) == ["bar.obj", "h.json"]
 
 
+# Runs the command line in this process with `use_quick_compiles` watched: whether JAX's
+# backend already existed when it was called (then its flag would change nothing).
+_WATCH_QUICK = ("import os, sys; from jax._src import xla_bridge; from reddeform_jax import cli;"
+                " from reddeform_jax._app import compiler; seen = [];"
+                " real = compiler.use_quick_compiles;"
+                " compiler.use_quick_compiles = lambda *a: seen.append("
+                "xla_bridge.backends_are_initialized()) or real(*a);"
+                " code = cli.main(sys.argv[1:]); print(code, seen, os.environ['XLA_FLAGS'])")
+
+
+@pytest.mark.slow
+def test_a_small_deform_sets_its_quick_compiles_before_the_backend_starts(tmp_path):
+    mesh, h = _bar_files(tmp_path, 0.5)
+    env = _env(XLA_FLAGS="")  # without the suite's own level-0 flag
+    r = subprocess.run(
+        [sys.executable, "-c", _WATCH_QUICK, "deform", str(mesh), "--handles", str(h),
+         "--out", str(tmp_path / "o.obj"), "--nodes", "30", "--quiet", "--no-cache"],
+        env=env, capture_output=True, text=True, stdin=subprocess.DEVNULL, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    code, seen, flags = r.stdout.strip().splitlines()[-1].split(" ", 2)
+    assert code == "0" and seen == "[False]"
+    assert "--xla_backend_optimization_level=0" in flags.split()
+
+
 @pytest.mark.slow
 def test_a_second_run_compiles_nothing_new(tmp_path):
     mesh, h = _bar_files(tmp_path, 0.5)

@@ -37,3 +37,23 @@ def test_small_models_compile_without_llvm_optimisations():
     assert compiler.program_options(200) == level
     assert compiler.program_options(compiler.SMALL_MODEL) == level
     assert compiler.program_options(compiler.SMALL_MODEL + 1) == {}
+
+
+def test_small_commands_compile_every_program_quickly():
+    env = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=false"}
+    assert compiler.use_quick_compiles(3485, 200, env)
+    assert env["XLA_FLAGS"].split() == [
+        "--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=0"]
+    assert compiler.use_quick_compiles(3485, 200, env)  # a second call adds nothing
+    assert env["XLA_FLAGS"].count(compiler.BACKEND_LEVEL) == 1
+    assert compiler.use_quick_compiles(compiler.SMALL_MESH, compiler.SMALL_MODEL, {})
+
+
+def test_large_commands_and_a_users_own_level_keep_their_optimisations():
+    for size in ((compiler.SMALL_MESH + 1, 200), (3485, compiler.SMALL_MODEL + 1)):
+        env = {}
+        assert not compiler.use_quick_compiles(*size, env)
+        assert env == {}
+    env = {"XLA_FLAGS": "--xla_backend_optimization_level=2"}
+    assert not compiler.use_quick_compiles(3485, 200, env)
+    assert env == {"XLA_FLAGS": "--xla_backend_optimization_level=2"}
