@@ -76,10 +76,10 @@ def program_options(num_nodes: int) -> dict:
 
 # Up to this many points (with at most `SMALL_MODEL` nodes), every program a command
 # compiles does so without LLVM's optimisations: building the model, binding, the solve's
-# set-up, the solve. A cold `reddeform deform`, interleaved runs with the flag and without
-# on a busy machine (identical outputs): the bunny (3.5k vertices, 200 nodes) 23.2 / 26.5
-# -> 20.9 / 23.7 s, its set-up's program 3.4-4.8 -> 1.3-2.1 s to compile; `reddeform
-# demo` (7k, 60 nodes) 19.7 / 21.0 -> 17.0 / 19.8 s. On the armadillo (43k vertices, 200
+# set-up, the solve. Cold runs without the flag and with it, three interleaved pairs on a
+# busy machine, outputs byte-identical: `reddeform deform` on the bunny (3.5k vertices, 200
+# nodes) median 25.9 -> 22.7 s, its set-up's program 3.4-4.8 -> 1.3-2.1 s to compile;
+# `reddeform demo` (7k, 60 nodes) 19.5 -> 15.4 s. On the armadillo (43k vertices, 200
 # nodes) the set-up then ran 9 s slower than it compiled faster: 40.4 -> 46.7 s.
 SMALL_MESH = 10_000
 
