@@ -3,8 +3,9 @@
 Each command runs three times, each in a fresh cache folder (cold: the model is built, the
 solve traced, every program compiled and stored), and then `repeats` times in the last of
 those folders (repeated: the stored program is loaded and its compiled code read from
-JAX's cache). Interpreter start-up is timed on its own (``python -c "import
-reddeform_jax.cli"``), so that a repeated run's own work is its time less that."""
+JAX's cache). Start-up is timed on its own: the interpreter and JAX (``python -c "import
+jax"``), which every JAX program pays; the library loads its modules on first use, and a
+repeated run needs few of them. A repeated run's own work is its time less that."""
 
 from __future__ import annotations
 
@@ -105,9 +106,9 @@ def run(ctx: C.Context):
             filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))  # fmt: skip
         env.pop("XLA_FLAGS", None)  # as a user runs it
         ctx.advance("start-up")
-        start_up = _stats([_seconds(["-c", "import reddeform_jax.cli"], env)
+        start_up = _stats([_seconds(["-c", "import jax"], env)
                            for _ in range(repeats)])  # fmt: skip
-        rows.append({"command": "python -c 'import reddeform_jax.cli'", "mesh": "",
+        rows.append({"command": "python -c 'import jax'", "mesh": "",
                      "vertices": 0, "run": "start-up", **C.stats_row("time", start_up),
                      "less_start_up_s": 0.0})  # fmt: skip
         bar_vertices = _readme_bar(tmp)

@@ -36,10 +36,7 @@ import time
 import warnings
 from pathlib import Path
 
-from ._energy.abstract import METHODS
-from ._energy.registry import ENERGIES
-from ._solvers.solve import SOLVERS
-from ._weights.registry import WEIGHT_FAMILIES as WEIGHTS
+from ._app.choices import ENERGIES, METHODS, SOLVERS, WEIGHTS
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_CONVERGED, EXIT_INTERRUPTED = 0, 2, 3, 130
 # The choices of --energy, --method, --solver and --weight are the library's own aliases.
@@ -496,7 +493,7 @@ class _Solved:
     handle_error: float
     energy: float
     terms: dict  # the energy's "deformation" and "constraint" parts
-    result: object  # `reddeform_jax.RESULTS`
+    result: int  # the code of a `reddeform_jax.RESULTS` (`result_code`)
     deformed: object  # (N, 3) numpy
     compiled: _CompileWatch
     seconds: float  # the solve phase's time, compiling included
@@ -537,7 +534,6 @@ def _solve_and_deform(quiet, cache, targets, stored: _Stored, build):
 
     from ._app.compiler import program_options
     from ._app.programs import build as build_program
-    from ._solvers.results import result_of_code
 
     program = stored.program
     if program is None:
@@ -555,14 +551,16 @@ def _solve_and_deform(quiet, cache, targets, stored: _Stored, build):
         report.append(f"{'converged' if converged else 'NOT converged'} in {steps} steps")
     return _Solved(converged, steps, float(out["max_handle_error"]), float(out["energy"]),
                    {k: float(out[k]) for k in ("deformation", "constraint")},
-                   result_of_code(out["result"]), out["deformed"], report.watch,
+                   int(out["result"]), out["deformed"], report.watch,
                    time.perf_counter() - start, facts)  # fmt: skip
 
 
 def _not_converged(solved: _Solved) -> int:
     import reddeform_jax as rd
 
-    reason = rd.RESULTS[solved.result]
+    from ._solvers.results import result_of_code
+
+    reason = rd.RESULTS[result_of_code(solved.result)]
     print(f"reddeform: error: the solve did not converge after {solved.steps} steps "
           f"(max handle error {solved.handle_error:.3g})" + (f": {reason}" if reason else "")
           + "; nothing written", file=sys.stderr)  # fmt: skip

@@ -16,8 +16,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from .._solvers.fit import CONVERGED, DATA_TERMS, RESULT_NAMES
-from .._terms.robust import KERNELS
+from .choices import DATA_TERMS, KERNELS
 
 
 def add_parser(sub, kw: dict) -> None:
@@ -70,6 +69,7 @@ def fit_command(args, *, cache, cli) -> int:
     from .._io.handle_file import load_handles
     from .._io.mesh import MESH_SAVE_FORMATS, load_mesh
     from .._io.scan import face_normals_at_vertices, load_scan
+    from .._solvers.fit import CONVERGED, RESULT_NAMES
     from .compiler import FIT_OPTIONS
     from .programs import build as build_program
 

@@ -31,8 +31,6 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from .._geometry.compiled import compile_options
-
 OPTIONS = "compiler_options"  # the facts' entry of a program's XLA compile options
 _TRACED_BY = ("jax", "jaxlib", "equinox", "lineax", "optimistix", "jaxopt", "numpy", "scipy")
 
@@ -156,6 +154,8 @@ def build(fn: Callable, args: tuple, facts: dict, store: ProgramStore | None = N
     ``fn`` is traced here, so that the errors of the computation itself (bad input) are
     raised as they are. A program that cannot be exported (one with a host callback) is
     run without being stored, with a warning."""
+    from .._geometry.compiled import compile_options  # the library: loaded to build alone
+
     options = {**compile_options(), **(options or {})}  # the library's, then the command's
     facts = {**facts, OPTIONS: options}
     jitted = jax.jit(fn, compiler_options=options or None)

@@ -164,21 +164,28 @@ def test_help_exits_0(capsys):
 
 
 def test_choices_are_the_librarys_own_aliases():
-    """--energy, --method, --solver and --weight offer what the library registers (the very
-    objects, not copies that could drift), and nothing else."""
+    """--energy, --method, --solver and --weight, and the fit's --data and --robust, offer
+    what the library registers and nothing else. The parser names them itself
+    (`reddeform_jax._app.choices`): it runs before the library is loaded."""
     from reddeform_jax._energy import registry as energies
     from reddeform_jax._energy.abstract import METHODS
     from reddeform_jax._solvers import solve as solvers
+    from reddeform_jax._solvers.fit import DATA_TERMS
+    from reddeform_jax._terms.robust import KERNELS
     from reddeform_jax._weights import registry as families
 
-    assert cli.ENERGIES is energies.ENERGIES and set(cli.ENERGIES) == set(energies.ENERGY_CLASSES)
-    assert cli.SOLVERS is rd.SOLVERS and set(cli.SOLVERS) == set(solvers.SOLVER_CLASSES)
-    assert cli.WEIGHTS is rd.WEIGHT_FAMILIES and set(cli.WEIGHTS) == set(families.FAMILIES)
-    assert cli.METHODS is METHODS
-    deform = next(a for a in cli._parser()._actions if a.dest == "command").choices["deform"]
-    offered = {a.dest: tuple(a.choices) for a in deform._actions if a.choices}
-    assert offered["energy"] == rd.ENERGIES and offered["solver"] == rd.SOLVERS
-    assert offered["weight"] == rd.WEIGHT_FAMILIES and offered["method"] == METHODS
+    assert cli.ENERGIES == tuple(energies.ENERGIES) and set(cli.ENERGIES) == set(
+        energies.ENERGY_CLASSES)
+    assert cli.SOLVERS == rd.SOLVERS and set(cli.SOLVERS) == set(solvers.SOLVER_CLASSES)
+    assert cli.WEIGHTS == tuple(rd.WEIGHT_FAMILIES) and set(cli.WEIGHTS) == set(
+        families.FAMILIES)
+    assert cli.METHODS == METHODS
+    commands = next(a for a in cli._parser()._actions if a.dest == "command").choices
+    offered = {a.dest: tuple(a.choices) for a in commands["deform"]._actions if a.choices}
+    assert offered["energy"] == tuple(rd.ENERGIES) and offered["solver"] == rd.SOLVERS
+    assert offered["weight"] == tuple(rd.WEIGHT_FAMILIES) and offered["method"] == METHODS
+    offered = {a.dest: tuple(a.choices) for a in commands["fit"]._actions if a.choices}
+    assert offered["data"] == DATA_TERMS and offered["robust"] == (*KERNELS, "none")
 
 
 def test_subprocess_bad_json_exits_2_without_traceback(tmp_path, mesh_path):
@@ -723,3 +730,18 @@ def test_fit_that_does_not_converge_exits_3_and_writes_nothing(tmp_path, capsys,
     assert out.read_text() == "keep me" and not png.exists()
     assert not [p for p in tmp_path.iterdir() if p.name not in
                 {"sphere.off", "scan.xyz", "fitted.obj"}]  # no temporary files left
+
+
+def test_importing_the_command_line_loads_neither_jax_nor_the_library():
+    """A run that finds its program stored needs JAX, trimesh and a few modules of its own;
+    the parser loads nothing of the library (its names load on first use)."""
+    code = ("import sys, reddeform_jax.cli as c; c._parser();"
+            " print(sorted(m for m in sys.modules if m.split('.')[0] in"
+            " ('jax', 'equinox', 'optimistix', 'lineax', 'jaxopt', 'scipy', 'trimesh')"
+            " or m.startswith('reddeform_jax.')))")
+    r = subprocess.run([sys.executable, "-c", code], env=_env(), capture_output=True,
+                       text=True, stdin=subprocess.DEVNULL, timeout=120)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == [
+        "['reddeform_jax._app',", "'reddeform_jax._app.choices',",
+        "'reddeform_jax._app.fit_command',", "'reddeform_jax.cli']"], r.stdout
