@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import TYPE_CHECKING
 
 import numpy as np
 import trimesh
 
-from .._model.model import ReducedModel
+if TYPE_CHECKING:
+    from .._model.model import ReducedModel
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +40,8 @@ class BarScene:
     @functools.cached_property
     def model(self) -> ReducedModel:
         """The bar's reduced model: `ReducedModel.from_points` of its vertices."""
+        from .._model.model import ReducedModel  # the library, loaded to build alone
+
         v = np.asarray(self.mesh.vertices)
         return ReducedModel.from_points(v, num_nodes=self.num_nodes, k_neighbors=8)
 
