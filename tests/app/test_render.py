@@ -102,3 +102,14 @@ def test_draw_mesh_keeps_a_given_zoom():
     aspect = (hi - lo) * 1.8294640721620434 * 25 / 24 * 1.3 / np.linalg.norm(hi - lo)
     np.testing.assert_allclose(ax2.get_box_aspect(), aspect, rtol=1e-6)  # matplotlib's zoom
     plt.close(fig)
+
+
+def test_winding_is_consistent_until_one_face_turns_over():
+    from reddeform_jax._app.draw import _winding_consistent
+
+    faces = np.asarray(trimesh.creation.icosphere(subdivisions=2).faces)
+    assert _winding_consistent(faces)
+    flipped = faces.copy()
+    flipped[7] = flipped[7, ::-1]  # shares each edge in the same direction as a neighbour
+    assert not _winding_consistent(flipped)
+    assert _winding_consistent(faces[:0])
