@@ -39,7 +39,8 @@ from pathlib import Path
 from ._app.choices import ENERGIES, METHODS, SOLVERS, WEIGHTS
 
 EXIT_OK, EXIT_BAD_INPUT, EXIT_NOT_CONVERGED, EXIT_INTERRUPTED = 0, 2, 3, 130
-# The choices of --energy, --method, --solver and --weight are the library's own aliases.
+# The choices of --energy, --method, --solver and --weight (`_app.choices`) are the
+# library's own aliases, named there without loading the library (a test holds them equal).
 CACHE_ENV = "REDDEFORM_CACHE_DIR"
 
 _EPILOG = f"""\
