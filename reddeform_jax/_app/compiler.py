@@ -22,7 +22,7 @@ from __future__ import annotations
 import importlib.util
 import mmap
 import os
-from collections.abc import MutableMapping
+from collections.abc import Callable, MutableMapping
 from pathlib import Path
 
 FUSION_EMITTERS = "xla_cpu_use_fusion_emitters"
@@ -50,13 +50,20 @@ def use_fast_cpu_compiles(environ: MutableMapping[str, str] | None = None) -> bo
     `os.environ`) unless it already names that flag or this jaxlib lacks it. Takes effect
     only before JAX creates its backend (the first computation or device query of the
     process). Returns whether the flag is now in ``XLA_FLAGS`` with that value."""
+    return _add_flag(environ, FUSION_EMITTERS, "false", lambda: _jaxlib_knows(FUSION_EMITTERS))
+
+
+def _add_flag(environ, name: str, value: str, wanted: Callable[[], bool]) -> bool:
+    """Add ``--name=value`` to ``environ["XLA_FLAGS"]`` (default `os.environ`) where
+    ``wanted()``, unless ``XLA_FLAGS`` already names the flag (the user's setting wins).
+    Returns whether ``XLA_FLAGS`` now sets it to ``value``."""
     environ = os.environ if environ is None else environ
     flags = environ.get("XLA_FLAGS", "")
-    if FUSION_EMITTERS in flags:
-        return f"--{FUSION_EMITTERS}=false" in flags.split()
-    if not _jaxlib_knows(FUSION_EMITTERS):
+    if name in flags:
+        return f"--{name}={value}" in flags.split()
+    if not wanted():
         return False
-    environ["XLA_FLAGS"] = f"{flags} --{FUSION_EMITTERS}=false".strip()
+    environ["XLA_FLAGS"] = f"{flags} --{name}={value}".strip()
     return True
 
 
@@ -76,11 +83,11 @@ def program_options(num_nodes: int) -> dict:
 
 # Up to this many points (with at most `SMALL_MODEL` nodes), every program a command
 # compiles does so without LLVM's optimisations: building the model, binding, the solve's
-# set-up, the solve. Cold runs without the flag and with it, three interleaved pairs on a
-# busy machine, outputs byte-identical: `reddeform deform` on the bunny (3.5k vertices, 200
-# nodes) median 25.9 -> 22.7 s, its set-up's program 3.4-4.8 -> 1.3-2.1 s to compile;
-# `reddeform demo` (7k, 60 nodes) 19.5 -> 15.4 s. On the armadillo (43k vertices, 200
-# nodes) the set-up then ran 9 s slower than it compiled faster: 40.4 -> 46.7 s.
+# set-up, the solve. Cold runs without and with, interleaved on a busy machine (`python -m
+# benchmarks.quick_compiles 3`; medians): `reddeform demo` (7k vertices, 60 nodes) 18.7 ->
+# 13.9 s; `reddeform deform` on the bunny (3.5k vertices, 200 nodes) 21.8 -> 20.2 s. On
+# the armadillo (43k vertices, 200 nodes) the set-up runs slower by more than it compiles
+# faster: 38.3 -> 48.2 s (``2 --armadillo``).
 SMALL_MESH = 10_000
 
 
@@ -91,14 +98,8 @@ def use_quick_compiles(num_points: int, num_nodes: int,
     `os.environ`), unless it already sets that level: every program of the process then
     compiles without LLVM's optimisations. Like `use_fast_cpu_compiles`, it takes effect
     only before JAX creates its backend. Returns whether ``XLA_FLAGS`` now sets level 0."""
-    environ = os.environ if environ is None else environ
-    flags = environ.get("XLA_FLAGS", "")
-    if BACKEND_LEVEL in flags:
-        return f"--{BACKEND_LEVEL}=0" in flags.split()
-    if num_points > SMALL_MESH or num_nodes > SMALL_MODEL:
-        return False
-    environ["XLA_FLAGS"] = f"{flags} --{BACKEND_LEVEL}=0".strip()
-    return True
+    small = lambda: num_points <= SMALL_MESH and num_nodes <= SMALL_MODEL
+    return _add_flag(environ, BACKEND_LEVEL, "0", small)
 
 
 # The fit program's options. It closes over its model and points, and XLA's constant

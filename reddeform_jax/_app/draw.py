@@ -86,8 +86,7 @@ def _face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 def _winding_consistent(faces: np.ndarray) -> bool:
     # Consistent winding: every directed edge appears at most once. Each edge as one
-    # integer: sorting rows as records (`np.unique(axis=0)`) took 0.19 s of the demo's
-    # picture.
+    # integer key, so that one 1-D sort finds repeats (rows sorted as records are slow).
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
     keys = np.sort(e[:, 0] * (int(e.max(initial=0)) + 1) + e[:, 1])
     return not np.any(keys[1:] == keys[:-1])

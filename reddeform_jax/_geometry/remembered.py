@@ -24,11 +24,9 @@ from jax.experimental import io_callback
 class Memo:
     """The host side of `remembered`: one value and the key it was computed from (copies),
     replaced whole, and handed out as they are (XLA copies a callback's answer). One
-    instance per traced call site, never shared; ``stores`` counts the values computed
-    (for tests)."""
+    instance per traced call site, never shared."""
 
     def __init__(self):
-        self.stores = 0
         self._last = None
 
     def lookup(self, shapes, *key):
@@ -42,7 +40,6 @@ class Memo:
     def store(self, num_key, *arrays):
         key, value = arrays[:num_key], arrays[num_key:]
         self._last = (tuple(np.array(a) for a in key), tuple(np.array(v) for v in value))
-        self.stores += 1
 
 
 def remembered(build: Callable, key, memo: Memo):
