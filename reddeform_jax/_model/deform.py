@@ -58,10 +58,11 @@ def _gathered(table, idx, phi):
 
 def _times(rows, factors):
     """Per point, each group of four of ``rows`` `(N, 12)` dotted with ``factors`` `(N, 4)`:
-    `(N, 3)`, as a product with a constant `(12, 3)` matrix of ones, whose transpose
-    (reverse mode) is a product too."""
-    ones = np.kron(np.eye(3), np.ones((4, 1)))
-    return (rows * jnp.tile(factors, 3)) @ jnp.asarray(ones, rows.dtype)
+    `(N, 3)`, as a sum over a reshaped axis, whose transpose (reverse mode) is a broadcast.
+    Not as a product with a `(12, 3)` matrix of ones: with YNNPACK kept to dots (the
+    library's compile options) that dot took its element-wise operands into a slow
+    kernel of its own (a fit's data-term tangent, the bunny's 3,485 points: ~0.9 ms)."""
+    return jnp.sum((rows * jnp.tile(factors, 3)).reshape(rows.shape[0], 3, 4), axis=-1)
 
 
 def _mix_jvp(primals, tangents):

@@ -262,10 +262,10 @@ class PointJacobian(AbstractTermJacobian):
     """A `PointTerm`'s Jacobian: per (point, node) the scale ``c_lk`` and the arm
     ``a_lk``, the projectors, (with clique sums) ``J^T J`` as a `RotatedGram`, and (with
     projectors) the Jacobian's rows ``d r_lm / d(increment of node k)`` `(L, K, m, 6)`,
-    which the products take: one ``J^T J z`` of a fit's data term (the bunny's 3,485
-    points on 9 nodes each, point-to-plane) took 0.18 ms over them against 0.27-0.28 ms
-    from the arms, and 0.27-0.29 against 0.51-0.53 ms with XLA's default compile options
-    (``python -m benchmarks.ynn_fusions``)."""
+    which the products take. One ``J^T J z`` of a fit's data term (the bunny's 3,485
+    points on 9 nodes each, point-to-plane; ``python -m benchmarks.ynn_fusions``, one
+    process) took 0.9x the time over them that it took from the arms, and with the
+    library's compile options 0.44x the time it took with XLA's defaults."""
 
     nodes: Int[Array, "L K"]
     scale: Float[Array, "L K"]
@@ -284,10 +284,9 @@ class PointJacobian(AbstractTermJacobian):
     def mv(self, x):
         h = self.nodes
         if self.rows is not None:
-            rows = jnp.swapaxes(self.rows, 1, 2)  # (L, m, K, 6)
-            num, m = rows.shape[:2]
-            flat = rows.reshape(num, m, -1)  # (L, m, K 6)
-            return jnp.sum(flat * x[h].reshape(num, 1, -1), axis=-1)
+            # Summed over the slots and the increment's axis at once: over the rows
+            # flattened to (L, m, K 6), XLA's CPU backend materialised the product first.
+            return jnp.sum(self.rows * x[h][:, :, None, :], axis=(1, 3))
         moved = x[h, :3] + jnp.cross(x[h, 3:], self.arm)
         out = jnp.sum(self.scale[..., None] * moved, axis=1)
         if self.projector is not None:
