@@ -284,8 +284,12 @@ class PointJacobian(AbstractTermJacobian):
     def mv(self, x):
         h = self.nodes
         if self.rows is not None:
-            # Summed over the slots and the increment's axis at once: over the rows
-            # flattened to (L, m, K 6), XLA's CPU backend materialised the product first.
+            # The product in the rows' own layout, then summed: over the rows transposed
+            # to (L, m, K 6), XLA's CPU backend materialised the product in a copy first.
+            num, k, m, _ = self.rows.shape
+            if m == 1:  # one contiguous sum over K 6 entries, the fastest under both
+                # the library's compile options and XLA's defaults
+                return jnp.sum((self.rows[:, :, 0] * x[h]).reshape(num, k * 6), -1)[:, None]
             return jnp.sum(self.rows * x[h][:, :, None, :], axis=(1, 3))
         moved = x[h, :3] + jnp.cross(x[h, 3:], self.arm)
         out = jnp.sum(self.scale[..., None] * moved, axis=1)
