@@ -4,11 +4,11 @@ By default XLA's CPU backend hands fused element-wise and reduction kernels to Y
 (``xla_cpu_experimental_ynn_fusion_type``), and dots too. This library's inner loops are
 gathers of node increments at each point's nodes, a few products and sums per point and a
 scatter back; as YNNPACK kernels those ran slower than XLA's own loop fusions. With
-YNNPACK kept to dots, in one process (``python -m benchmarks.ynn_fusions``), a CG product
-of a fit's data term (the bunny's 3,485 points on 9 of 150 nodes) took 0.63-0.66x the
-time (0.53x in the form it had before its rows were formed), a warm fit 0.91-0.93x, the
-armadillo's tuned re-solve 0.96-0.99x. So the library's programs leave YNNPACK the dots
-alone. Where the installed XLA has no such option, they compile with its defaults.
+YNNPACK kept to dots, in one process (``python -m benchmarks.ynn_fusions``, two runs), a CG
+product of a fit's data term (the bunny's 3,485 points on 9 of 150 nodes) took 0.55-0.66x
+the time, a warm fit 0.72-0.76x, the armadillo's tuned re-solve 0.89-0.90x. So the
+library's programs leave YNNPACK the dots alone. Where the installed XLA has no such
+option, they compile with its defaults.
 
 Under a caller's own `jax.jit` the caller's options apply (a jitted function called inside
 a trace is inlined into the enclosing program): `compile_options` gives ours for it.

@@ -264,8 +264,9 @@ class PointJacobian(AbstractTermJacobian):
     projectors) the Jacobian's rows ``d r_lm / d(increment of node k)`` `(L, K, m, 6)`,
     which the products take. One ``J^T J z`` of a fit's data term (the bunny's 3,485
     points on 9 nodes each, point-to-plane; ``python -m benchmarks.ynn_fusions``, one
-    process) took 0.9x the time over them that it took from the arms, and with the
-    library's compile options 0.44x the time it took with XLA's defaults."""
+    process, its quieter run) took 0.55x the time over them that it took from the arms,
+    and with the library's compile options 0.55-0.66x the time it took with XLA's
+    defaults (two runs)."""
 
     nodes: Int[Array, "L K"]
     scale: Float[Array, "L K"]
