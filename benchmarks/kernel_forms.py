@@ -6,9 +6,9 @@ Welsch, adaptive scale) of the fit suite's partial scan with outliers (150 nodes
 scan points of the posed bunny (300 nodes), each program traced twice, with the forms the
 library had before (kept here) and with its own:
 
-- the product ``J z`` of a scalar residual's rows `(L, K, 1, 6)`: before, over the rows
-  transposed to `(L, 1, K 6)`, which XLA's CPU backend materialised in a copy; now in their
-  own layout, then one contiguous sum;
+- the product ``J z`` of a projected point term's rows `(L, K, m, 6)` (a fit's data term:
+  ``m = 1``): before, over the rows transposed to `(L, m, K 6)`, which XLA's CPU backend
+  materialised in a copy; now per residual row in their own layout, then one contiguous sum;
 - the blend's tangent, per point each group of four of `(N, 12)` rows dotted with `(N, 4)`:
   before, a product with a `(12, 3)` matrix of ones, whose dot (YNNPACK is kept to dots)
   took its element-wise operands into a slow kernel; now a sum over a reshaped axis.

@@ -263,10 +263,10 @@ class PointJacobian(AbstractTermJacobian):
     ``a_lk``, the projectors, (with clique sums) ``J^T J`` as a `RotatedGram`, and (with
     projectors) the Jacobian's rows ``d r_lm / d(increment of node k)`` `(L, K, m, 6)`,
     which the products take. One ``J^T J z`` of a fit's data term (the bunny's 3,485
-    points on 9 nodes each, point-to-plane; ``python -m benchmarks.ynn_fusions``, one
-    process, its quieter run) took 0.55x the time over them that it took from the arms,
-    and with the library's compile options 0.55-0.66x the time it took with XLA's
-    defaults (two runs)."""
+    points on 9 nodes each, point-to-plane; ``python -m benchmarks.ynn_fusions``, two
+    runs) took 0.55x and 1.07x the time over them that it took from the arms (the
+    quieter run first), and with the library's compile options 0.55-0.66x the time it
+    took with XLA's defaults."""
 
     nodes: Int[Array, "L K"]
     scale: Float[Array, "L K"]
@@ -285,13 +285,15 @@ class PointJacobian(AbstractTermJacobian):
     def mv(self, x):
         h = self.nodes
         if self.rows is not None:
-            # The product in the rows' own layout, then summed: over the rows transposed
-            # to (L, m, K 6), XLA's CPU backend materialised the product in a copy first.
+            # Per residual row, the product in the rows' own (L, K, 6) layout, then one
+            # contiguous sum over its K 6 entries: over the rows transposed to (L, m, K 6),
+            # XLA's CPU backend materialised the product in a copy first. Of the forms
+            # tried, the fastest under the library's compile options and XLA's defaults
+            # alike (`python -m benchmarks.kernel_forms`).
             num, k, m, _ = self.rows.shape
-            if m == 1:  # one contiguous sum over K 6 entries, the fastest under both
-                # the library's compile options and XLA's defaults
-                return jnp.sum((self.rows[:, :, 0] * x[h]).reshape(num, k * 6), -1)[:, None]
-            return jnp.sum(self.rows * x[h][:, :, None, :], axis=(1, 3))
+            xh = x[h]
+            return jnp.stack([jnp.sum((self.rows[:, :, c] * xh).reshape(num, k * 6), -1)
+                              for c in range(m)], -1)  # fmt: skip
         moved = x[h, :3] + jnp.cross(x[h, 3:], self.arm)
         out = jnp.sum(self.scale[..., None] * moved, axis=1)
         if self.projector is not None:
