@@ -31,7 +31,6 @@ def main(argv=None) -> int:
 
     jax.config.update("jax_enable_x64", True)
     import reddeform_jax as rd
-    from reddeform_jax._io.scan import face_normals_at_vertices
     from reddeform_jax._solvers import fit as F
 
     from . import _common as C, suite_fit as S
@@ -48,19 +47,8 @@ def main(argv=None) -> int:
                               target_normals=nrm)  # fmt: skip
     for scene, nodes in [(sc, S.FIT_NODES) for sc in scenes] + [(big, 300)]:
         model = rd.ReducedModel.from_points(scene.vertices, num_nodes=nodes, seed=0)
-        landmarks = None
-        if scene.landmarks is not None:
-            landmarks = (scene.landmarks, scene.landmark_targets)
-        captured = {}
+        params, support, after, init = S.fit_arguments(model, scene)
         compiled = F._fit_jit
-        F._fit_jit = lambda *a: captured.update(args=a)  # the fit's arguments, unrun
-        try:
-            rd.fit(model, scene.vertices, scene.target_points,
-                   target_normals=scene.target_normals, robust="welsch", landmarks=landmarks,
-                   source_normals=face_normals_at_vertices(scene.vertices, scene.faces))
-        finally:
-            F._fit_jit = compiled
-        params, support, after, init = captured["args"]
         before = dataclasses.replace(
             after, round_options=dataclasses.replace(after.round_options, budget=False))
 

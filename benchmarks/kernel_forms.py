@@ -63,7 +63,6 @@ def main(argv=None) -> int:
 
     jax.config.update("jax_enable_x64", True)
     import reddeform_jax as rd
-    from reddeform_jax._io.scan import face_normals_at_vertices
     from reddeform_jax._solvers import fit as F
 
     from . import _common as C, suite_fit as S
@@ -83,17 +82,8 @@ def main(argv=None) -> int:
              (big, 300, ours, "library's options")]
     for scene, nodes, options, label in cases:
         model = rd.ReducedModel.from_points(scene.vertices, num_nodes=nodes, seed=0)
-        captured = {}
-        compiled = F._fit_jit
-        F._fit_jit = lambda *a: captured.update(args=a)  # the fit's arguments, unrun
-        try:
-            rd.fit(model, scene.vertices, scene.target_points,
-                   target_normals=scene.target_normals, robust="welsch",
-                   source_normals=face_normals_at_vertices(scene.vertices, scene.faces))
-        finally:
-            F._fit_jit = compiled
-        params, support, spec, init = captured["args"]
-        fit = compiled.__wrapped__  # the function itself: `compiled` would reuse its trace
+        params, support, spec, init = S.fit_arguments(model, scene)
+        fit = F._fit_jit.__wrapped__  # the function itself: `_fit_jit` would reuse its trace
         programs = {}
         for name, forms in (("before", _forms_before), ("after", contextlib.nullcontext)):
             program = jax.jit(lambda p, s, i: fit(p, s, spec, i), compiler_options=options)

@@ -220,18 +220,37 @@ def rd_fit(scene: FitScene) -> np.ndarray:
 
 def fit_with(model, scene: FitScene) -> np.ndarray:
     """`rd_fit`'s call of `reddeform_jax.fit` on a given ``model`` of the rest vertices."""
+    return np.asarray(_fit(model, scene).points)
+
+
+def _fit(model, scene: FitScene):
     import reddeform_jax as rd
     from reddeform_jax._io.scan import face_normals_at_vertices
 
     landmarks = None
     if scene.landmarks is not None:
         landmarks = (scene.landmarks, scene.landmark_targets)
-    result = rd.fit(
+    return rd.fit(
         model, scene.vertices, scene.target_points, target_normals=scene.target_normals,
         source_normals=face_normals_at_vertices(scene.vertices, scene.faces),
         robust="welsch", landmarks=landmarks,
     )  # fmt: skip
-    return np.asarray(result.points)
+
+
+def fit_arguments(model, scene: FitScene) -> tuple:
+    """What `fit_with` hands the fit's compiled program, unrun: ``(params, support, spec,
+    init)`` for ``reddeform_jax._solvers.fit._fit_jit``, whose ``__wrapped__`` traces anew
+    (the benchmarks that time variants of that program)."""
+    from reddeform_jax._solvers import fit as F
+
+    captured = {}
+    compiled = F._fit_jit
+    F._fit_jit = lambda *a: captured.update(args=a)
+    try:
+        _fit(model, scene)  # returns what the stand-in does: nothing
+    finally:
+        F._fit_jit = compiled
+    return captured["args"]
 
 
 #: name -> callable(scene) -> fitted vertices; the rows of the suite, in order.

@@ -59,7 +59,6 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
     import reddeform_jax as rd
     from reddeform_jax import RigidTransforms
-    from reddeform_jax._io.scan import face_normals_at_vertices
     from reddeform_jax._solvers import fit as F
     from reddeform_jax.internal import PointTerm, bind
 
@@ -102,16 +101,8 @@ def main(argv=None) -> int:
 
     ctx = C.Context(quick=False, smoke=False, repeats=1, device="cpu", rows=())
     fit_scene = S.make_scenes(ctx)[0]
-    captured = {}
+    params, support, spec, init = S.fit_arguments(model, fit_scene)
     compiled = F._fit_jit
-    F._fit_jit = lambda *a: captured.update(args=a)  # the fit's arguments, unrun
-    try:
-        rd.fit(model, fit_scene.vertices, fit_scene.target_points,
-               target_normals=fit_scene.target_normals, robust="welsch",
-               source_normals=face_normals_at_vertices(fit_scene.vertices, fit_scene.faces))
-    finally:
-        F._fit_jit = compiled
-    params, support, spec, init = captured["args"]
     run = lambda p, s, i: compiled(p, s, spec, i)
     fns = {n: jax.jit(run, compiler_options=o) for n, o in variants.items()}
     _report("warm fit, bunny, 150 nodes",

@@ -288,8 +288,8 @@ class PointJacobian(AbstractTermJacobian):
             # Per residual row, the product in the rows' own (L, K, 6) layout, then one
             # contiguous sum over its K 6 entries: over the rows transposed to (L, m, K 6),
             # XLA's CPU backend materialised the product in a copy first. Of the forms
-            # tried, the fastest under the library's compile options and XLA's defaults
-            # alike (`python -m benchmarks.kernel_forms`).
+            # tried on a fit's scalar rows, the fastest under the library's compile options
+            # and XLA's defaults alike (`python -m benchmarks.kernel_forms`).
             num, k, m, _ = self.rows.shape
             xh = x[h]
             return jnp.stack([jnp.sum((self.rows[:, :, c] * xh).reshape(num, k * 6), -1)
