@@ -61,7 +61,7 @@ def _times(rows, factors):
     `(N, 3)`, as a sum over a reshaped axis, whose transpose (reverse mode) is a broadcast.
     Not as a product with a `(12, 3)` matrix of ones: with YNNPACK kept to dots (the
     library's compile options) that dot took its element-wise operands into a slow
-    kernel of its own (a fit's data-term tangent, the bunny's 3,485 points: ~0.9 ms)."""
+    kernel of its own (``python -m benchmarks.kernel_forms`` times a fit both ways)."""
     return jnp.sum((rows * jnp.tile(factors, 3)).reshape(rows.shape[0], 3, 4), axis=-1)
 
 
